@@ -1,0 +1,127 @@
+"""Calibration boards: their specification and their points in the board frame (mm).
+
+The board frame has its origin at the first detected point (first inner corner for a
+chessboard, first circle for a grid, the board's first inner corner for ChArUco), x along
+a row, y along a column, z into the board (so a board facing the camera has z pointing away
+from it), as OpenCV detects them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calib.errors import FabScanError
+
+BOARD_TYPES = ("chessboard", "circles", "acircles", "charuco")
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A board: ``type``, its grid (``cols`` x ``rows`` points), pitch in mm, and ChArUco extras.
+
+    - chessboard: ``cols`` x ``rows`` inner corners, ``square_mm`` their pitch.
+    - circles: symmetric grid of ``cols`` x ``rows`` circles, ``square_mm`` centre pitch.
+    - acircles: OpenCV's asymmetric grid, ``cols`` x ``rows`` as OpenCV counts them, ``square_mm``
+      the distance between neighbouring circles in a row divided by 2 (OpenCV's convention).
+    - charuco: ``cols`` x ``rows`` squares, ``square_mm``, ``marker_mm`` and an ArUco ``dictionary``.
+    """
+
+    type: str
+    cols: int
+    rows: int
+    square_mm: float
+    marker_mm: float | None = None
+    dictionary: str | None = None
+
+    @property
+    def label(self) -> str:
+        return f"{self.cols}x{self.rows} {self.type}"
+
+    def object_points(self) -> np.ndarray:
+        """Board points (N,3) in mm in the board frame, in the order the detector returns them."""
+        if self.type == "chessboard" or self.type == "circles":
+            j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+            xy = np.stack([i.ravel(), j.ravel()], axis=1) * self.square_mm
+        elif self.type == "acircles":
+            j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+            xy = np.stack([(2 * i + j % 2).ravel(), j.ravel()], axis=1) * self.square_mm
+        elif self.type == "charuco":
+            j, i = np.mgrid[0 : self.rows - 1, 0 : self.cols - 1]
+            xy = np.stack([i.ravel() + 1, j.ravel() + 1], axis=1) * self.square_mm
+        else:  # pragma: no cover - validated at construction
+            raise ValueError(self.type)
+        return np.column_stack([xy, np.zeros(len(xy))]).astype(float)
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """``(rows, cols)`` of the point grid (ChArUco: inner corners)."""
+        if self.type == "charuco":
+            return self.rows - 1, self.cols - 1
+        return self.rows, self.cols
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``board`` entry of ``capture.json``."""
+        d: dict[str, Any] = {"type": self.type, "square_mm": self.square_mm}
+        if self.type == "chessboard":
+            d["inner_corners"] = [self.cols, self.rows]
+        elif self.type == "charuco":
+            d["squares"] = [self.cols, self.rows]
+            d["marker_mm"] = self.marker_mm
+            d["dictionary"] = self.dictionary
+        else:
+            d["circles"] = [self.cols, self.rows]
+        return d
+
+
+def board_from_dict(d: dict[str, Any]) -> BoardSpec:
+    """The inverse of :meth:`BoardSpec.to_dict` (the ``board`` entry of ``capture.json``)."""
+    try:
+        t = d["type"]
+        key = {"chessboard": "inner_corners", "charuco": "squares"}.get(t, "circles")
+        cols, rows = (int(v) for v in d[key])
+        return _make(t, cols, rows, float(d["square_mm"]), d.get("marker_mm"), d.get("dictionary"))
+    except (KeyError, TypeError, ValueError) as e:
+        raise FabScanError(f"board entry {d!r} is incomplete ({e})") from None
+
+
+def _make(t: str, cols: int, rows: int, square: float, marker: Any, dictionary: Any) -> BoardSpec:
+    if t not in BOARD_TYPES:
+        raise FabScanError(f"board type '{t}' is not one of {', '.join(BOARD_TYPES)}")
+    if cols < 2 or rows < 2:
+        raise FabScanError(f"a {t} needs at least 2x2 points, got {cols}x{rows}")
+    if not square > 0:
+        raise FabScanError(f"board square size must be positive, got {square}")
+    if t == "charuco":
+        if marker is None or not 0 < float(marker) < square:
+            raise FabScanError("a charuco board needs a marker size smaller than its square size")
+        import cv2
+
+        dictionary = dictionary or "DICT_4X4_50"
+        if not hasattr(cv2.aruco, dictionary):
+            raise FabScanError(f"unknown ArUco dictionary '{dictionary}' (e.g. DICT_4X4_50, DICT_5X5_100)")
+        return BoardSpec(t, cols, rows, square, float(marker), dictionary)
+    return BoardSpec(t, cols, rows, square)
+
+
+_SPEC = re.compile(
+    r"^(?P<type>[a-z]+):(?P<cols>\d+)x(?P<rows>\d+):(?P<sq>[0-9.]+)(mm)?"
+    r"(:(?P<marker>[0-9.]+)(mm)?)?(:(?P<dict>DICT_\w+))?$"
+)
+
+
+def parse_board(spec: str) -> BoardSpec:
+    """Parse a board option such as ``chessboard:9x6:30mm``, ``acircles:4x11:20mm`` or
+    ``charuco:7x5:30mm:22mm:DICT_4X4_50`` (ChArUco counts squares, the others points)."""
+    m = _SPEC.match(spec.strip())
+    if not m:
+        raise FabScanError(
+            f"cannot read board '{spec}': expected TYPE:COLSxROWS:SIZEmm, e.g. chessboard:9x6:30mm, "
+            "circles:4x11:20mm, charuco:7x5:30mm:22mm:DICT_4X4_50"
+        )
+    return _make(
+        m["type"], int(m["cols"]), int(m["rows"]), float(m["sq"]), m["marker"], m["dict"]
+    )
