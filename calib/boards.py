@@ -1,7 +1,7 @@
 """Calibration boards: their specification and their points in the board frame (mm).
 
 The board frame has its origin at the first detected point (first inner corner for a
-chessboard, first circle for a grid, the board's first inner corner for ChArUco), x along
+chessboard and ChArUco board, first circle for a grid), x along
 a row, y along a column, z into the board (so a board facing the camera has z pointing away
 from it), as OpenCV detects them.
 """
@@ -41,27 +41,39 @@ class BoardSpec:
     def label(self) -> str:
         return f"{self.cols}x{self.rows} {self.type}"
 
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        """``(width_n, height_n)`` of the regular grid of pitch ``square_mm`` that holds every point.
+
+        A chessboard or symmetric circle grid fills its grid; an asymmetric circle grid uses
+        every other node of a ``2*cols`` x ``rows`` grid; ChArUco has ``(cols-1)`` x ``(rows-1)``
+        inner corners. This is the layout mrcal's board model needs (missing nodes get weight -1).
+        """
+        if self.type == "charuco":
+            return self.cols - 1, self.rows - 1
+        if self.type == "acircles":
+            return 2 * self.cols, self.rows
+        return self.cols, self.rows
+
+    def grid_indices(self) -> np.ndarray:
+        """Flat grid index (N,) of each board point, in the order the detector returns them."""
+        wn, _ = self.grid_size
+        if self.type == "acircles":
+            j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+            return (j * wn + 2 * i + j % 2).ravel()
+        _, hn = self.grid_size
+        return np.arange(wn * hn)
+
     def object_points(self) -> np.ndarray:
-        """Board points (N,3) in mm in the board frame, in the order the detector returns them."""
-        if self.type == "chessboard" or self.type == "circles":
-            j, i = np.mgrid[0 : self.rows, 0 : self.cols]
-            xy = np.stack([i.ravel(), j.ravel()], axis=1) * self.square_mm
-        elif self.type == "acircles":
-            j, i = np.mgrid[0 : self.rows, 0 : self.cols]
-            xy = np.stack([(2 * i + j % 2).ravel(), j.ravel()], axis=1) * self.square_mm
-        elif self.type == "charuco":
-            j, i = np.mgrid[0 : self.rows - 1, 0 : self.cols - 1]
-            xy = np.stack([i.ravel() + 1, j.ravel() + 1], axis=1) * self.square_mm
-        else:  # pragma: no cover - validated at construction
-            raise ValueError(self.type)
+        """Board points (N,3) in mm in the board frame (z = 0), in the order the detector returns them."""
+        wn, _ = self.grid_size
+        g = self.grid_indices()
+        xy = np.stack([g % wn, g // wn], axis=1) * self.square_mm
         return np.column_stack([xy, np.zeros(len(xy))]).astype(float)
 
     @property
-    def grid_shape(self) -> tuple[int, int]:
-        """``(rows, cols)`` of the point grid (ChArUco: inner corners)."""
-        if self.type == "charuco":
-            return self.rows - 1, self.cols - 1
-        return self.rows, self.cols
+    def n_points(self) -> int:
+        return len(self.grid_indices())
 
     def to_dict(self) -> dict[str, Any]:
         """The ``board`` entry of ``capture.json``."""

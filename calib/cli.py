@@ -1,0 +1,98 @@
+"""``calibrate``: the calibration stage's command (thin: parse, call the library, print)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from calib.errors import FabScanError
+
+
+def _add_camera(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "camera",
+        help="camera intrinsics from board images (mrcal or OpenCV)",
+        description="Solve camera intrinsics from images of a calibration board and write an mrcal .cameramodel.",
+    )
+    p.add_argument("inputs", nargs="+", type=Path, help="images, folders of images, or camera-calibration capture directories")
+    p.add_argument("--board", help="board, e.g. chessboard:9x6:30mm, circles:4x11:20mm, acircles:4x11:20mm, "
+                   "charuco:7x5:30mm:22mm:DICT_4X4_50 (default: from the capture)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="camera model to write (.cameramodel)")
+    p.add_argument("--solver", choices=("mrcal", "opencv"), default="mrcal")
+    p.add_argument("--lensmodel", default="opencv5", help="opencv4, opencv5 (default), opencv8 or splined")
+    p.add_argument("--detector", choices=("auto", "sb", "classic"), default="auto",
+                   help="chessboard detector: SB with classic fallback (auto), SB only, classic only")
+    p.add_argument("--no-refine", action="store_true", help="do not refine SB corners with cornerSubPix")
+    p.add_argument("--subpix-window", type=int, default=5, help="cornerSubPix half window (px)")
+    p.add_argument("--subpix-iters", type=int, default=30)
+    p.add_argument("--subpix-eps", type=float, default=0.01)
+    p.add_argument("--reject-sigma", type=float, default=4.0,
+                   help="opencv solver: drop points beyond K times the per-axis RMS and re-solve (0: off)")
+    p.add_argument("--no-outlier-rejection", action="store_true")
+    p.add_argument("--opencv-yaml", type=Path, help="also write OpenCV/ROS YAML intrinsics")
+    p.add_argument("--report-dir", type=Path, help="where camera-report.json and the plots go (default: next to -o)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_camera)
+
+
+def _run_camera(args: argparse.Namespace) -> int:
+    from calib.boards import parse_board
+    from calib.camera_calibration import lensmodel_name
+    from calib.camera_files import calibrate_camera_files, format_report
+    from calib.detect import DetectorOptions
+
+    board = parse_board(args.board) if args.board else None
+    det = DetectorOptions(args.detector, not args.no_refine, args.subpix_window, args.subpix_iters, args.subpix_eps)
+    with _progress(args.quiet, "detecting boards") as progress:
+        run = calibrate_camera_files(
+            args.inputs, board, args.output, solver=args.solver, lensmodel=lensmodel_name(args.lensmodel),
+            detector=det, reject_sigma=args.reject_sigma, outlier_rejection=not args.no_outlier_rejection,
+            opencv_yaml=args.opencv_yaml, report_dir=args.report_dir, plots=not args.no_plots, progress=progress,
+        )
+    print(format_report(run))
+    return 0
+
+
+class _progress:
+    """A rich progress bar on stderr, as a ``progress(done, total)`` callback."""
+
+    def __init__(self, quiet: bool, what: str) -> None:
+        self.quiet, self.what, self.bar, self.task = quiet or not sys.stderr.isatty(), what, None, None
+
+    def __enter__(self):
+        if self.quiet:
+            return None
+        from rich.progress import Progress
+
+        self.bar = Progress(transient=True)
+        self.bar.__enter__()
+        self.task = self.bar.add_task(self.what, total=None)
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        self.bar.update(self.task, completed=done, total=total)
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(*exc)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_camera(sub)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except FabScanError as e:
+        print(f"calibrate {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"calibrate {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

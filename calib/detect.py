@@ -1,0 +1,225 @@
+"""Board detection in images: chessboards, circle grids and ChArUco boards (OpenCV detects).
+
+A :class:`Detection` holds the image coordinates (px, centre-of-pixel convention) of the
+board points found in one image, and their indices into :meth:`BoardSpec.object_points`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calib.boards import BoardSpec
+from calib.errors import FabScanError
+
+DETECTORS = ("auto", "sb", "classic")
+
+
+@dataclass(frozen=True)
+class DetectorOptions:
+    """How to find chessboard corners.
+
+    ``detector``: ``auto`` (findChessboardCornersSB, then the classic detector if SB fails),
+    ``sb`` or ``classic``. ``refine``: run cornerSubPix after SB too (the classic detector
+    always does). ``subpix_window`` is cornerSubPix's half window (px); ``subpix_iters`` and
+    ``subpix_eps`` its stop criteria.
+    """
+
+    detector: str = "auto"
+    refine: bool = True
+    subpix_window: int = 5
+    subpix_iters: int = 30
+    subpix_eps: float = 0.01
+
+    def key(self) -> str:
+        return f"{self.detector}:{int(self.refine)}:{self.subpix_window}:{self.subpix_iters}:{self.subpix_eps}"
+
+
+@dataclass
+class Detection:
+    """Board points found in one image: ``points`` (N,2) px and ``ids`` (N,) into the board's points."""
+
+    path: str
+    image_size: tuple[int, int]
+    points: np.ndarray
+    ids: np.ndarray
+    method: str = ""
+    error: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def found(self) -> bool:
+        return self.error is None and len(self.ids) > 0
+
+    def to_dict(self) -> dict:
+        return {
+            "path": self.path,
+            "image_size": list(self.image_size),
+            "points": self.points.tolist(),
+            "ids": self.ids.tolist(),
+            "method": self.method,
+            "error": self.error,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Detection":
+        return cls(
+            path=d["path"],
+            image_size=tuple(d["image_size"]),
+            points=np.asarray(d["points"], float).reshape(-1, 2),
+            ids=np.asarray(d["ids"], int).reshape(-1),
+            method=d.get("method", ""),
+            error=d.get("error"),
+        )
+
+
+def read_grey(path: Path | str) -> np.ndarray:
+    """Read an image as 8-bit grey; an unreadable or non-image file is a one-line :class:`FabScanError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise FabScanError(f"{p}: no such image file")
+    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise FabScanError(f"{p}: not a readable image")
+    return img
+
+
+def _subpix(grey: np.ndarray, pts: np.ndarray, opt: DetectorOptions) -> np.ndarray:
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, opt.subpix_iters, opt.subpix_eps)
+    w = opt.subpix_window
+    return cv2.cornerSubPix(grey, pts.astype(np.float32).reshape(-1, 1, 2), (w, w), (-1, -1), crit)
+
+
+def detect_chessboard(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions) -> tuple[np.ndarray | None, str]:
+    """Inner corners (N,2) of a ``cols`` x ``rows`` chessboard, or None; and the method used."""
+    size = (board.cols, board.rows)
+    if opt.detector in ("auto", "sb"):
+        ok, pts = cv2.findChessboardCornersSB(
+            grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+        )
+        if ok:
+            if opt.refine:
+                return _subpix(grey, pts, opt).reshape(-1, 2), "sb+subpix"
+            return pts.reshape(-1, 2), "sb"
+        if opt.detector == "sb":
+            return None, "sb"
+    ok, pts = cv2.findChessboardCorners(grey, size)
+    if not ok:
+        return None, "classic"
+    return _subpix(grey, pts, opt).reshape(-1, 2), "classic+subpix"
+
+
+def detect_circles(grey: np.ndarray, board: BoardSpec) -> np.ndarray | None:
+    """Circle centres (N,2) of a symmetric or asymmetric circle grid, or None."""
+    flags = cv2.CALIB_CB_ASYMMETRIC_GRID if board.type == "acircles" else cv2.CALIB_CB_SYMMETRIC_GRID
+    ok, pts = cv2.findCirclesGrid(grey, (board.cols, board.rows), flags=flags)
+    if not ok:
+        # dark circles on light paper are the default; also try light on dark
+        ok, pts = cv2.findCirclesGrid(255 - grey, (board.cols, board.rows), flags=flags)
+    return pts.reshape(-1, 2) if ok else None
+
+
+def charuco_board(board: BoardSpec) -> cv2.aruco.CharucoBoard:
+    """The OpenCV ChArUco board object for ``board`` (for detection and for printing)."""
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
+    return cv2.aruco.CharucoBoard((board.cols, board.rows), board.square_mm, board.marker_mm, dictionary)
+
+
+def detect_charuco(grey: np.ndarray, board: BoardSpec, min_corners: int = 6) -> tuple[np.ndarray, np.ndarray] | None:
+    """ChArUco inner corners (N,2) and their ids (N,); partial boards allowed (>= ``min_corners``)."""
+    detector = cv2.aruco.CharucoDetector(charuco_board(board))
+    corners, ids, _, _ = detector.detectBoard(grey)
+    if ids is None or len(ids) < min_corners:
+        return None
+    return corners.reshape(-1, 2).astype(float), ids.reshape(-1).astype(int)
+
+
+def detect_board(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions | None = None, path: str = "") -> Detection:
+    """Find ``board`` in a grey image (H,W) uint8; a miss is a Detection with ``error`` set."""
+    opt = opt or DetectorOptions()
+    size = (grey.shape[1], grey.shape[0])
+    all_ids = np.arange(board.n_points)
+    if board.type == "chessboard":
+        pts, method = detect_chessboard(grey, board, opt)
+        if pts is None:
+            return Detection(path, size, np.zeros((0, 2)), np.zeros(0, int), method, f"no {board.label} found")
+        return Detection(path, size, pts.astype(float), all_ids, method)
+    if board.type in ("circles", "acircles"):
+        pts = detect_circles(grey, board)
+        if pts is None:
+            return Detection(path, size, np.zeros((0, 2)), np.zeros(0, int), "circles", f"no {board.label} found")
+        return Detection(path, size, pts.astype(float), all_ids, "circles")
+    res = detect_charuco(grey, board)
+    if res is None:
+        return Detection(path, size, np.zeros((0, 2)), np.zeros(0, int), "charuco", f"no {board.label} found")
+    return Detection(path, size, res[0], res[1], "charuco")
+
+
+def _cache_key(path: Path, board: BoardSpec, opt: DetectorOptions) -> str:
+    st = path.stat()
+    h = hashlib.sha1(f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{board}|{opt.key()}".encode())
+    return h.hexdigest()
+
+
+def detect_images(
+    paths: Sequence[Path | str],
+    board: BoardSpec,
+    opt: DetectorOptions | None = None,
+    cache_file: Path | None = None,
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    transform: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> list[Detection]:
+    """Detect ``board`` in every image, in parallel threads (OpenCV releases the GIL).
+
+    Detections are cached in ``cache_file`` (JSON, keyed by file, size, mtime, board and
+    options), so a re-run with other solver options does not detect again. An unreadable
+    image raises :class:`FabScanError`; an image without the board gives a Detection with
+    ``error``. ``progress(done, total)`` is called after each image. ``transform`` (e.g. a
+    rotation) is applied to each grey image before detection; it disables the cache.
+    """
+    opt = opt or DetectorOptions()
+    paths = [Path(p) for p in paths]
+    cache: dict[str, dict] = {}
+    if cache_file is not None and transform is None and Path(cache_file).is_file():
+        try:
+            cache = json.loads(Path(cache_file).read_text()).get("detections", {})
+        except (json.JSONDecodeError, OSError, AttributeError):
+            cache = {}
+    for p in paths:  # fail fast on a missing file, before any work
+        if not p.is_file():
+            raise FabScanError(f"{p}: no such image file")
+    keys = [_cache_key(p, board, opt) for p in paths]
+
+    def work(i: int) -> Detection:
+        if transform is None and keys[i] in cache:
+            return Detection.from_dict(cache[keys[i]])
+        grey = read_grey(paths[i])
+        if transform is not None:
+            grey = transform(grey)
+        return detect_board(grey, board, opt, str(paths[i]))
+
+    results: list[Detection | None] = [None] * len(paths)
+    n_workers = workers or min(len(paths), os.cpu_count() or 1) or 1
+    with ThreadPoolExecutor(max_workers=n_workers) as pool:
+        futures = {pool.submit(work, i): i for i in range(len(paths))}
+        done = 0
+        for fut in futures:
+            results[futures[fut]] = fut.result()
+            done += 1
+            if progress:
+                progress(done, len(paths))
+    dets = [r for r in results if r is not None]
+    if cache_file is not None and transform is None:
+        cache.update({k: d.to_dict() for k, d in zip(keys, dets)})
+        Path(cache_file).parent.mkdir(parents=True, exist_ok=True)
+        Path(cache_file).write_text(json.dumps({"format": "fabscan.detections/1", "detections": cache}))
+    return dets

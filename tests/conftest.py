@@ -1,0 +1,24 @@
+"""Shared fixtures: where the real reference data lives (skip cleanly when it is absent)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("FABSCAN_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+
+def shared_data_path(*parts: str) -> Path:
+    """A path under ../shared/data, or skip the test with a message naming what is missing."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"real reference data not present: {p} (see ../shared/data/README.md)")
+    return p
+
+
+@pytest.fixture
+def shared_data():
+    return shared_data_path
