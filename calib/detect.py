@@ -103,7 +103,7 @@ def detect_chessboard(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions) 
     size = (board.cols, board.rows)
     if opt.detector in ("auto", "sb"):
         ok, pts = cv2.findChessboardCornersSB(
-            grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+            grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
         )
         if ok:
             if opt.refine:
