@@ -1,0 +1,222 @@
+"""Laser-line extraction against synthetic stripes with known centres, and one real Ciclop frame."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from reconstruct.laser_line import (
+    LaserLineInputError,
+    estimate_noise_sigma,
+    extract_laser_line,
+    laser_candidates,
+    laser_channel_pair,
+    synthetic_stripe_pair,
+)
+
+REPO = Path(__file__).parents[2]
+sys.path.insert(0, str(REPO))
+from bench.horus_baseline import horus_laser_line  # noqa: E402
+
+CICLOP = REPO / ".." / "shared" / "data" / "ciclop" / "laser_segmentation_object"
+H, W = 240, 320
+
+
+def random_track(rng: np.random.Generator, height: int = H, width: int = W) -> np.ndarray:
+    """A slightly slanted, slightly curved stripe with a random sub-pixel offset, (height,) px."""
+    t = (np.arange(height) - height / 2) / height
+    return (
+        width / 2 + rng.uniform(-40, 40) + rng.uniform(-0.1, 0.1) * height * t
+        + rng.uniform(-15, 15) * t * t
+    )
+
+
+def errors(sigma: float, frames: int, rng: np.random.Generator, **noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """Errors (px) of ours and of Horus, every row of several random frames (peak 60..250 DN)."""
+    ours, horus = [], []
+    for _ in range(frames):
+        x0 = random_track(rng)
+        laser, background = synthetic_stripe_pair(
+            x0, W, sigma=sigma, peak=rng.uniform(60, 250, H), rng=rng, **noise
+        )
+        line = extract_laser_line(laser, background)
+        assert len(line) == H, "a row with a clear stripe was lost"
+        ours.append(line.cols - x0[line.rows])
+        rows, cols = horus_laser_line(laser, background)
+        horus.append(cols - x0[rows])
+    return np.concatenate(ours), np.concatenate(horus)
+
+
+def rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(e * e)))
+
+
+# Realistic webcam noise: read noise 1 DN, photon noise variance 0.05 DN per DN of signal
+# (~5000 e- full well), scene 30 DN +- 8 DN of texture; both frames 8-bit.
+REALISTIC = dict(read_noise=1.0, shot_gain=0.05)
+# Per-row Cramer-Rao bound under REALISTIC for peaks 60..250 DN is ~0.026/0.037/0.046 px at
+# sigma 1/2/3, so 0.05 px is only a little above what any estimator can do.
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
+def test_bias_and_rms_on_gaussian_stripes(sigma: float) -> None:
+    e, _ = errors(sigma, 3, np.random.default_rng(int(sigma * 10)), **REALISTIC)
+    assert abs(e.mean()) < 0.02
+    assert rms(e) < 0.05
+    # Pixel locking: the mean error must not depend on the sub-pixel phase of the centre.
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
+def test_no_pixel_locking_and_horus_is_five_times_worse(sigma: float) -> None:
+    # Low noise (read 0.5 DN, no photon noise): what is left is the estimator's own systematic
+    # error. Horus's threshold-to-zero centroid locks to pixels; ours must be >= 5x better.
+    rng = np.random.default_rng(100 + int(sigma))
+    e, eh = errors(sigma, 2, rng, read_noise=0.5, shot_gain=0.0)
+    assert rms(e) < 0.02
+    assert rms(eh) > 5.0 * rms(e), f"ours {rms(e):.4f} px, Horus {rms(eh):.4f} px"
+
+
+def test_horus_is_worse_under_realistic_noise_at_sigma_1() -> None:
+    e, eh = errors(1.0, 2, np.random.default_rng(7), **REALISTIC)
+    assert rms(eh) > 3.0 * rms(e)
+
+
+def test_stripe_at_the_image_border_keeps_rows_and_centre() -> None:
+    rng = np.random.default_rng(3)
+    for centre in (0.3, W - 1.4):
+        x0 = np.full(H, centre)
+        laser, background = synthetic_stripe_pair(x0, W, sigma=1.5, peak=150.0, rng=rng, **REALISTIC)
+        line = extract_laser_line(laser, background)
+        assert line.rows[0] == 0 and line.rows[-1] == H - 1
+        assert len(line) == H
+        e = line.cols - centre
+        assert abs(e.mean()) < 0.05 and rms(e) < 0.1
+
+
+def test_reflection_loses_to_the_stripe_and_both_are_candidates() -> None:
+    rng = np.random.default_rng(4)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=1.5, peak=150.0, rng=rng, **REALISTIC)
+    # A weak reflection 40 px to the right over the whole frame, brighter than the stripe in 4 rows.
+    glint = np.full(H, 60.0)
+    glint[100:104] = 230.0
+    refl, _ = synthetic_stripe_pair(
+        x0 + 40, W, sigma=1.5, peak=glint, background_level=0, texture=0, read_noise=0,
+        shot_gain=0, rng=rng,
+    )
+    laser = cv2.add(laser, refl)
+    line = extract_laser_line(laser, background)
+    assert len(line) == H
+    assert np.max(np.abs(line.cols - x0)) < 0.3
+    cand = laser_candidates(laser, background, k=2)
+    assert cand.valid.all()
+    found = np.sort(cand.cols, axis=1) - np.stack([x0, x0 + 40], axis=1)
+    assert np.max(np.abs(found)) < 0.3
+    assert np.all(cand.cols[100:104, 0] > x0[100:104] + 30), "brightest candidate is the glint"
+    # The fast single-peak path follows the glint there, so it must drop those rows, not keep them.
+    fast = extract_laser_line(laser, background, candidates=1)
+    assert np.max(np.abs(fast.cols - x0[fast.rows])) < 0.3
+
+
+def test_isolated_speckle_is_dropped() -> None:
+    rng = np.random.default_rng(5)
+    x0 = np.full(H, np.nan)
+    x0[50:200] = 150.3
+    laser, background = synthetic_stripe_pair(x0, W, sigma=1.5, peak=120.0, rng=rng, **REALISTIC)
+    laser[10:12, 40:43, 2] = 250  # a 2-row speck far from the stripe
+    line = extract_laser_line(laser, background)
+    assert line.rows.min() == 50 and line.rows.max() == 199 and len(line) == 150
+
+
+def test_saturated_plateau_gives_its_centre() -> None:
+    rng = np.random.default_rng(6)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=2.0, peak=600.0, rng=rng, **REALISTIC)
+    lc, _ = laser_channel_pair(laser, background)
+    assert (lc == 255).sum(axis=1).min() >= 3, "the stripe must be clipped to a plateau"
+    line = extract_laser_line(laser, background)
+    assert len(line) == H and line.saturated.all()
+    assert np.max(np.abs(line.cols - x0)) < 0.1
+
+
+def test_no_stripe_no_detection() -> None:
+    rng = np.random.default_rng(8)
+    for noise in (REALISTIC, dict(read_noise=2.0, shot_gain=0.5)):
+        laser, background = synthetic_stripe_pair(np.full(H, np.nan), W, rng=rng, texture=20, **noise)
+        line = extract_laser_line(laser, background)
+        assert len(line) == 0 or line.confidence.max() < 0.05
+        assert not laser_candidates(laser, background).valid.any()
+
+
+def test_noise_estimate_matches_the_simulated_noise() -> None:
+    rng = np.random.default_rng(9)
+    laser, background = synthetic_stripe_pair(
+        random_track(rng), W, read_noise=2.0, shot_gain=0.0, rng=rng
+    )
+    lc, bc = laser_channel_pair(laser, background)
+    assert estimate_noise_sigma(lc, bc) == pytest.approx(2.0 * np.sqrt(2.0), rel=0.1)
+
+
+def test_mask_restricts_the_search() -> None:
+    rng = np.random.default_rng(10)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=1.5, peak=150.0, rng=rng, **REALISTIC)
+    mask = np.zeros((H, W), bool)
+    mask[60:180, :] = True
+    line = extract_laser_line(laser, background, mask=mask)
+    assert line.rows.min() == 60 and line.rows.max() == 179
+    assert np.max(np.abs(line.cols - x0[line.rows])) < 0.3
+
+
+def test_grey_frames() -> None:
+    rng = np.random.default_rng(11)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=2.0, peak=150.0, colour=False, rng=rng)
+    line = extract_laser_line(laser, background)
+    assert len(line) == H and rms(line.cols - x0) < 0.05
+
+
+@pytest.mark.parametrize(
+    ("laser", "background", "kwargs", "words"),
+    [
+        (np.zeros((10, 12, 3), np.uint8), np.zeros((10, 13, 3), np.uint8), {}, "differs"),
+        (np.zeros((10, 12), np.float32), np.zeros((10, 12), np.float32), {}, "uint8"),
+        (np.zeros((10, 12), np.uint8), np.zeros((10, 12), np.uint8), {"channel": 2}, "grey"),
+        (np.zeros((10, 12, 3), np.uint8), np.zeros((10, 12, 3), np.uint8), {"channel": 3}, "out of range"),
+        (np.zeros((10, 12, 3), np.uint8), np.zeros((10, 12, 3), np.uint8), {"mask": np.ones((10, 11), bool)}, "mask"),
+        (np.zeros((10, 12, 3), np.uint8), np.zeros((10, 12, 3), np.uint8), {"mask": np.ones((10, 12))}, "bool"),
+        (np.zeros((10, 12, 2), np.uint8), np.zeros((10, 12, 2), np.uint8), {}, "shape"),
+        ([[0]], np.zeros((10, 12), np.uint8), {}, "numpy"),
+    ],
+)
+def test_bad_inputs_raise_one_line_value_error(laser, background, kwargs, words) -> None:
+    for call in (extract_laser_line, laser_candidates):
+        with pytest.raises(ValueError, match=words) as info:
+            call(laser, background, **kwargs)
+        assert "\n" not in str(info.value)
+    assert issubclass(LaserLineInputError, ValueError)
+
+
+def test_real_ciclop_frame() -> None:
+    if not CICLOP.is_dir():
+        pytest.skip(f"real data absent: {CICLOP.resolve()} (see DESIGN.md, Real data)")
+    laser = cv2.imread(str(CICLOP / "laser.png"))
+    background = cv2.imread(str(CICLOP / "laser_background.png"))
+    line = extract_laser_line(laser, background)  # red channel, as stored (960 wide, 1280 tall)
+    rows, cols = line.rows, line.cols
+    # Looked at: the stripe crosses the bust from row ~51 (top of the helmet) to ~1123 (its base,
+    # where it meets the turntable), always between columns 500 and 600; below the base the laser
+    # also lights the white rim of the turntable (rows ~1225..1279, column ~778), a real surface.
+    # Everything else (wall, table, cube, the blue motor) is background.
+    on_object = (rows <= 1130)
+    obj_rows = rows[on_object]
+    assert obj_rows.min() >= 45 and obj_rows.min() <= 55
+    assert obj_rows.max() >= 1115
+    assert np.all(np.diff(obj_rows) == 1), "the stripe on the object is one continuous run of rows"
+    assert np.all((cols[on_object] > 495) & (cols[on_object] < 605))
+    rest = ~on_object
+    assert np.all((rows[rest] >= 1215) & (np.abs(cols[rest] - 778) < 8)), "points in the background"
