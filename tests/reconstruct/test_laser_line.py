@@ -67,7 +67,6 @@ def test_bias_and_rms_on_gaussian_stripes(sigma: float) -> None:
     e, _ = errors(sigma, 3, np.random.default_rng(int(sigma * 10)), **REALISTIC)
     assert abs(e.mean()) < 0.02
     assert rms(e) < 0.05
-    # Pixel locking: the mean error must not depend on the sub-pixel phase of the centre.
 
 
 @pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
