@@ -22,3 +22,7 @@ def shared_data_path(*parts: str) -> Path:
 @pytest.fixture
 def shared_data():
     return shared_data_path
+
+import sys
+
+sys.path.insert(0, str(Path(__file__).parent / "calib"))  # synthetic_rig helpers

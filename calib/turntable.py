@@ -1,0 +1,243 @@
+"""Turntable axis from a board standing on the turntable, by nonlinear least squares.
+
+Every board pose is modelled as ``T_cam_table · Rz(direction·scale·2π·step/spr) · T_table_board``
+and the axis (point and direction), the board's pose on the table, and optionally a step scale
+(a check of the microstepping) are solved from all corners of all frames by minimising their
+reprojection error through the full lens model. The rotation sign (``direction``) is chosen from
+the data. Camera frame, mm, px.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import mrcal
+import numpy as np
+from scipy.optimize import least_squares
+
+from calib.errors import FabScanError
+from calib.pose import board_pose
+from calib.rig import Turntable, rotation_about_axis
+
+MIN_POSES = 3
+
+
+@dataclass
+class BoardObservation:
+    """Board points seen in one frame: ``pixels`` (N,2) px of board points ``ids`` (N,) at a step."""
+
+    turntable_step: int
+    pixels: np.ndarray
+    ids: np.ndarray
+    name: str = ""
+
+
+@dataclass
+class TurntableCalibration:
+    """Result of :func:`calibrate_turntable`.
+
+    ``turntable``: axis point (on the table surface) and unit up direction in the camera frame,
+    with the fitted direction sign. ``rt_table_board`` (6,): the board's pose on the table at step 0.
+    ``step_scale``: fitted scale of the step angle (1 = the configured steps per revolution is right).
+    ``covariance``: ``axis`` (3,3), ``point`` (3,3) mm², ``step_scale`` (1,1); ``axis_sigma_deg``
+    and ``point_sigma_mm`` are their 1-sigma summaries (largest direction).
+    ``frame_rms_px`` (Nframes,): reprojection RMS per frame.
+    """
+
+    turntable: Turntable
+    rt_table_board: np.ndarray
+    step_scale: float
+    step_scale_sigma: float
+    covariance: dict[str, np.ndarray]
+    axis_sigma_deg: float
+    point_sigma_mm: float
+    rms_px: float
+    frame_rms_px: np.ndarray
+    pixel_sigma: float
+    angle_span_deg: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def _tangent_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 0, 1.0])
+    e1 = np.cross(a, t)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(a, e1)
+
+
+def _kasa_circle(xy: np.ndarray) -> np.ndarray:
+    A = np.column_stack([2 * xy, np.ones(len(xy))])
+    b = np.sum(xy**2, axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    return sol[:2]
+
+
+def _T(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def initial_axis(
+    poses_rt: np.ndarray, steps: np.ndarray, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0])
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Axis direction (unit, pointing along ``up_hint``), a point on it, and the rotation sign,
+    from per-frame board poses (Nframes,6) and their steps, without iteration."""
+    R = [cv2.Rodrigues(np.asarray(r[:3], float))[0] for r in poses_rt]
+    ref = int(np.argmin(steps))
+    ws = []
+    for k in range(len(R)):
+        w, _ = cv2.Rodrigues(R[k] @ R[ref].T)
+        ws.append(w.ravel())
+    ws = np.array(ws)
+    ang = np.linalg.norm(ws, axis=1)
+    use = ang > np.radians(3)
+    if not use.any():
+        raise FabScanError("the board poses span less than 3 degrees: turn the table further between frames")
+    # all rotation vectors are ± the axis: align their signs before summing
+    w0 = ws[use][np.argmax(ang[use])]
+    a = np.sum(ws[use] * np.sign(ws[use] @ w0)[:, None], axis=0)
+    a /= np.linalg.norm(a)
+    if a @ up_hint < 0:
+        a = -a
+    dsteps = steps - steps[ref]
+    s = np.sum((ws[use] @ a) * dsteps[use])
+    direction = 1 if s >= 0 else -1
+    # board origins go round a circle about the axis
+    t = np.array([p[3:] for p in poses_rt])
+    e1, e2 = _tangent_basis(a)
+    c2 = _kasa_circle(np.column_stack([t @ e1, t @ e2]))
+    point = c2[0] * e1 + c2[1] * e2 + np.mean(t @ a) * a
+    return a, point, direction
+
+
+def calibrate_turntable(
+    model: mrcal.cameramodel,
+    object_points: np.ndarray,
+    observations: Sequence[BoardObservation],
+    steps_per_revolution: int = 3200,
+    base_mm: float | None = None,
+    fit_step_scale: bool = True,
+    up_hint: np.ndarray = np.array([0.0, -1.0, 0.0]),
+) -> TurntableCalibration:
+    """Solve the turntable axis from a board standing on the table, seen at many steps.
+
+    ``object_points`` (N,3) mm in the board frame; each observation holds the pixels of the
+    board points it saw. ``base_mm`` is the distance from the board's lowest row of points down
+    to the table surface (Horus' "pattern origin distance"); the axis point is put on the table
+    surface with it (None: on the lowest row's height, with a warning). ``up_hint`` is the
+    camera-frame direction that is roughly up (default: −y, an upright camera).
+    """
+    obs = [o for o in observations if len(o.ids) >= 4]
+    if len(obs) < MIN_POSES:
+        raise FabScanError(f"only {len(obs)} usable board poses; at least {MIN_POSES} are needed (20+ over 160 degrees recommended)")
+    steps = np.array([o.turntable_step for o in obs], float)
+    obj = np.asarray(object_points, float)
+    poses = np.array([board_pose(model, obj[o.ids], o.pixels)[0] for o in obs])
+    a0, p0, direction = initial_axis(poses, steps, up_hint)
+    e1, e2 = _tangent_basis(a0)
+    spr = float(steps_per_revolution)
+
+    def cam_table(x):
+        a = a0 + x[0] * e1 + x[1] * e2
+        a /= np.linalg.norm(a)
+        p = p0 + x[2] * e1 + x[3] * e2
+        R, _ = Turntable(p, a).T_cam_table()
+        return R, p, a
+
+    # board pose on the table from the first frame
+    R_ct, p_init, _ = cam_table(np.zeros(4))
+    ref = 0
+    theta0 = direction * 2 * math.pi * steps[ref] / spr
+    T_cb = _T(cv2.Rodrigues(poses[ref, :3])[0], poses[ref, 3:])
+    T_tb = np.linalg.inv(_T(R_ct @ rotation_about_axis(np.array([0, 0, 1.0]), theta0), p_init)) @ T_cb
+    x0 = np.concatenate([np.zeros(4), cv2.Rodrigues(T_tb[:3, :3])[0].ravel(), T_tb[:3, 3], [0.0] if fit_step_scale else []])
+    ids_all = [o.ids for o in obs]
+    q_all = np.concatenate([o.pixels for o in obs])
+    lens = model.intrinsics()
+
+    def points_cam(x):
+        R_ct, p, _ = cam_table(x)
+        R_tb = cv2.Rodrigues(x[4:7])[0]
+        scale = math.exp(x[10]) if fit_step_scale else 1.0
+        out = []
+        for k, o in enumerate(obs):
+            th = direction * scale * 2 * math.pi * steps[k] / spr
+            Rz = rotation_about_axis(np.array([0, 0, 1.0]), th)
+            X = obj[ids_all[k]] @ R_tb.T + x[7:10]
+            out.append((X @ Rz.T) @ R_ct.T + p)
+        return np.concatenate(out)
+
+    def resid(x):
+        return (mrcal.project(points_cam(x), *lens) - q_all).ravel()
+
+    sol = least_squares(resid, x0, method="lm", x_scale="jac")
+    x = sol.x
+    r = sol.fun.reshape(-1, 2)
+    m, n = sol.fun.size, x.size
+    sigma2 = float(np.sum(sol.fun**2) / max(m - n, 1))
+    J = sol.jac
+    try:
+        cov_x = np.linalg.inv(J.T @ J) * sigma2
+    except np.linalg.LinAlgError:
+        raise FabScanError("the turntable solve is degenerate: the board poses do not constrain the axis") from None
+
+    R_ct, p, a = cam_table(x)
+    E = np.column_stack([e1, e2])
+    # d a / d u: projection of the tangent step onto the sphere at a
+    P = np.eye(3) - np.outer(a, a)
+    Ja = P @ E / np.linalg.norm(a0 + x[0] * e1 + x[1] * e2)
+    cov_axis = Ja @ cov_x[0:2, 0:2] @ Ja.T
+    cov_point = E @ cov_x[2:4, 2:4] @ E.T
+    scale = math.exp(x[10]) if fit_step_scale else 1.0
+    scale_sigma = scale * math.sqrt(cov_x[10, 10]) if fit_step_scale else 0.0
+
+    # put the axis point on the table surface: the lowest board row, minus the base offset
+    R_tb = cv2.Rodrigues(x[4:7])[0]
+    z_board = (obj @ R_tb.T + x[7:10])[:, 2]
+    warnings = []
+    z_table = float(np.min(z_board))
+    if base_mm is None:
+        warnings.append("no board base offset given: the table surface is taken at the board's lowest row of points")
+    else:
+        z_table -= float(base_mm)
+    p_surface = p + z_table * a
+    t_tb = x[7:10] - np.array([0, 0, z_table])
+
+    frame_rms = []
+    i = 0
+    for o in obs:
+        k = len(o.ids)
+        frame_rms.append(float(np.sqrt(np.mean(np.sum(r[i : i + k] ** 2, axis=1)))))
+        i += k
+    span = float(np.degrees(2 * math.pi * (steps.max() - steps.min()) / spr))
+    if span < 90:
+        warnings.append(f"the board poses span only {span:.0f} degrees: 160 or more pins the axis down much better")
+    if len(obs) < 10:
+        warnings.append(f"only {len(obs)} board poses: 20 or more are recommended")
+    if fit_step_scale and abs(scale - 1) > max(5 * scale_sigma, 0.01):
+        better = spr / scale
+        warnings.append(
+            f"the turntable turned {scale:.4f} times the expected angle per step: the data fit "
+            f"{better:.0f} steps per revolution better than the configured {spr:.0f} (check the microstepping)"
+        )
+    tt = Turntable(p_surface, a, int(steps_per_revolution), direction)
+    axis_sigma = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov_axis).max(), 0))))
+    point_sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov_point).max(), 0)))
+    return TurntableCalibration(
+        turntable=tt,
+        rt_table_board=np.concatenate([x[4:7], t_tb]),
+        step_scale=scale,
+        step_scale_sigma=scale_sigma,
+        covariance={"axis": cov_axis, "point": cov_point, "step_scale": np.array([[scale_sigma**2]])},
+        axis_sigma_deg=axis_sigma,
+        point_sigma_mm=point_sigma,
+        rms_px=float(np.sqrt(np.mean(np.sum(r**2, axis=1)))),
+        frame_rms_px=np.array(frame_rms),
+        pixel_sigma=math.sqrt(sigma2),
+        angle_span_deg=span,
+        warnings=warnings,
+    )
