@@ -104,7 +104,7 @@ static void on_step(stepper_t *s, avr_cycle_count_t now)
         avr_cycle_count_t period = now - s->last;
         if (s->since_mark == 1 || period < s->min_period)
             s->min_period = period;
-        if (period > s->max_period)
+        if (s->since_mark == 1 || period > s->max_period)
             s->max_period = period;
     } else {
         s->first = now;

@@ -1,8 +1,8 @@
 /* FabScan firmware for the Arduino Uno (ATmega328P, 16 MHz) on the Watterott
  * FabScan shield: the hardware side of protocol.h.
  *
- * Timers: Timer0 counts milliseconds (the parse timeout), Timer1 times the
- * STEP pulses (polled, CTC at 2 MHz), Timer2 drives the light's software PWM
+ * Timers: Timer0 counts milliseconds (the parse timeout), Timer1 makes the
+ * STEP pulses (CTC at 2 MHz, edges in its ISR), Timer2 drives the light's software PWM
  * (A3 has no hardware PWM).  USART0 receives into a ring buffer by interrupt,
  * so bytes sent during a move are kept and executed after it.
  */
@@ -137,43 +137,77 @@ void fs_hw_direction(uint8_t stepper, bool cw)
         PORTD &= (uint8_t)~bit;
 }
 
-static void wait_half_period(void)
+/* The move in progress, shared with the Timer1 ISR that makes the edges. */
+static volatile uint8_t move_bit;        /* STEP pin of the moving stepper */
+static volatile uint8_t move_high;       /* STEP is high: the second half of a step */
+static volatile uint16_t move_left;      /* steps not yet finished */
+static volatile uint16_t move_next_half; /* half period of the step that starts next */
+static volatile uint8_t move_started;    /* a step began: compute the one after it */
+static volatile uint8_t move_done;
+
+ISR(TIMER1_COMPA_vect)
 {
-    while (!(TIFR1 & _BV(OCF1A)))
-        ;
-    TIFR1 = _BV(OCF1A);
+    /* CTC: the timer restarted by itself at this match, so edges keep exact
+     * time however long the main loop takes to compute the next period. */
+    if (!move_high) {
+        PORTD |= move_bit; /* the step */
+        move_high = 1;
+        return;
+    }
+    if (--move_left == 0) {
+        TCCR1B = 0;
+        move_done = 1;
+        return;
+    }
+    PORTD &= (uint8_t)~move_bit;
+    move_high = 0;
+    OCR1A = (uint16_t)(move_next_half - 1u); /* TCNT1 is a few ticks: far below it */
+    move_started = 1;
 }
 
 void fs_hw_move(uint8_t stepper, uint16_t steps, uint16_t rate, uint16_t accel)
 {
-    uint8_t bit = stepper == FS_TURNTABLE_STEPPER ? _BV(TT_STEP) : _BV(LS_STEP);
-    uint16_t half = fs_motion_half_period(0, steps, rate, accel);
-    uint16_t k;
+    fs_ramp ramp;
+    uint16_t k, half;
+
+    fs_ramp_init(&ramp, steps, rate, accel);
+    half = fs_ramp_half_period(&ramp, 0);
+    move_bit = stepper == FS_TURNTABLE_STEPPER ? _BV(TT_STEP) : _BV(LS_STEP);
+    move_high = 0;
+    move_left = steps;
+    move_next_half = fs_ramp_half_period(&ramp, 1);
+    move_started = 0;
+    move_done = 0;
 
     /* The millisecond tick only times the parser, which is idle during a
      * move; stopping it takes its jitter off the STEP edges. */
     TIMSK0 = 0;
-    /* CTC: the timer restarts by itself at each match, so the period does
-     * not drift with the time spent computing the next one. */
-    TCCR1B = 0;
+    PORTD &= (uint8_t)~move_bit;
     TCCR1A = 0;
     TCNT1 = 0;
-    OCR1A = (uint16_t)(half - 1);
+    OCR1A = (uint16_t)(half - 1u);
     TIFR1 = _BV(OCF1A);
+    TIMSK1 = _BV(OCIE1A);
     TCCR1B = _BV(WGM12) | _BV(CS11);
-    for (k = 0; k < steps; k++) {
-        uint16_t next = half;
-        PORTD &= (uint8_t)~bit;
-        if (accel && k + 1u < steps)
-            next = fs_motion_half_period((uint16_t)(k + 1u), steps, rate, accel);
-        wait_half_period();
-        PORTD |= bit; /* the step */
-        wait_half_period();
-        /* Just after a match TCNT1 is a few ticks, far below any half period. */
-        OCR1A = (uint16_t)(next - 1);
-        half = next;
+
+    /* Each step gives a whole period to compute the next one.  When late,
+     * the ISR repeats the previous period rather than stretch an edge, and
+     * the index below, taken from the ISR's count, keeps the ramp in step. */
+    while (!move_done) {
+        if (move_started) {
+            uint16_t left, next;
+            cli();
+            move_started = 0;
+            left = move_left;
+            sei();
+            k = (uint16_t)(steps - left + 1u); /* the step after the one running */
+            next = k < steps ? fs_ramp_half_period(&ramp, k) : half;
+            cli();
+            move_next_half = next;
+            sei();
+        }
     }
-    TCCR1B = 0;
+    TIMSK1 = 0;
     TIMSK0 = _BV(OCIE0A);
 }
 

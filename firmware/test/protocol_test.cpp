@@ -193,3 +193,11 @@ TEST(Motion, SlowestSpeedIsTheMinimumRate)
 {
     EXPECT_EQ(fs_motion_half_period(0, 100, 1000, 1), 62500);
 }
+
+TEST(Motion, RampKeptAcrossStepsMatchesOneShot)
+{
+    fs_ramp r;
+    fs_ramp_init(&r, 1000, 8000, 30000);
+    for (uint16_t k = 0; k < 1000; k += 7)
+        EXPECT_EQ(fs_ramp_half_period(&r, k), fs_motion_half_period(k, 1000, 8000, 30000));
+}

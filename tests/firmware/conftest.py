@@ -132,3 +132,18 @@ def harness(firmware_build: Path):
     h = Harness(firmware_build)
     yield h
     h.stop()
+
+
+@pytest.fixture
+def harness_factory(firmware_build: Path):
+    """Starts harnesses with options (``speed``, ``trace``); all are stopped at the end of the test."""
+    started: list[Harness] = []
+
+    def start(**options) -> Harness:
+        h = Harness(firmware_build, **options)
+        started.append(h)
+        return h
+
+    yield start
+    for h in started:
+        h.stop()

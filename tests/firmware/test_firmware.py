@@ -6,6 +6,7 @@ from the simulator's counters, never inferred from the replies alone.
 
 from __future__ import annotations
 
+import math
 import os
 import pty
 import subprocess
@@ -53,6 +54,25 @@ def exchange(port: serial.Serial, *data: int, timeout: float = 5.0) -> bytes:
             return got
         got += b
     raise AssertionError(f"no pong within {timeout} s (got {got!r})")
+
+
+def wait_sim(harness, seconds: float) -> None:
+    """Wait until the simulated clock has advanced by ``seconds`` (it may lag the wall clock)."""
+    start = harness.status()["sim_us"]
+    deadline = time.monotonic() + 10 * seconds + 5
+    while harness.status()["sim_us"] - start < seconds * 1e6:
+        assert time.monotonic() < deadline, "the simulator stalled"
+        time.sleep(0.02)
+
+
+def ramp_periods_us(n: int, rate: int, accel: int) -> list[float]:
+    """Step periods the firmware should make (a mirror of firmware/src/motion.c)."""
+    half = []
+    for k in range(n):
+        d = min(k, n - 1 - k)
+        v = max(math.sqrt(2.0 * accel * (d + 0.5)), 16.0) if accel else rate
+        half.append(round(1e6 / min(v, rate)) * 0.5)  # 0.5 us timer ticks
+    return [a + b for a, b in zip(half, half[1:])]
 
 
 def test_host_unit_tests(firmware_build):
@@ -169,7 +189,7 @@ def test_209_and_junk_do_not_hang(harness, port):
 
 def test_interrupted_command_is_dropped_after_the_parse_timeout(harness, port):
     port.write(bytes([202]))  # a step command whose count never comes
-    time.sleep(0.4)  # > FS_PARSE_TIMEOUT_MS (250 ms)
+    wait_sim(harness, 0.4)  # > FS_PARSE_TIMEOUT_MS (250 ms)
     assert exchange(port) == b""  # so this ping is a ping, not "210 steps"
     assert harness.status()["tt_steps"] == 0
     port.write(bytes([202]))
@@ -231,6 +251,21 @@ def test_acceleration_ramp(harness):
     assert s["tt_max_period_us"] > 10 * 1e6 / rate  # it starts slowly
     duration_s = (s["tt_last_us"] - s["tt_first_us"]) * 1e-6
     assert duration_s == pytest.approx(move_duration(n, rate, accel), rel=0.05)
+    assert duration_s * 1e6 == pytest.approx(sum(ramp_periods_us(n, rate, accel)), abs=50)
+
+
+def test_ramp_at_top_rate_follows_the_profile(harness_factory, tmp_path):
+    # Near 10000 steps/s the firmware has one period (1600 cycles) to compute the next.
+    trace = tmp_path / "trace.txt"
+    h = harness_factory(trace=trace)
+    with SerialDevice(h.pty, step_rate=10000, acceleration=65535) as dev:
+        dev.turn_table(6400)
+    h.stop()  # flushes the trace
+    rises = [int(line.split()[0]) for line in trace.read_text().splitlines() if line.endswith("tt_step 1")]
+    periods = [(b - a) / 16.0 for a, b in zip(rises, rises[1:])]  # 16 cycles per us
+    expected = ramp_periods_us(6400, 10000, 65535)
+    assert len(periods) == len(expected)
+    assert max(abs(p - e) for p, e in zip(periods, expected)) <= 3.0
 
 
 def test_top_step_rate(harness):
