@@ -410,4 +410,6 @@ class SerialDevice:
 def _reason(e: BaseException) -> str:
     """The last line of an exception's message, for one-line errors."""
     text = str(e).strip() or type(e).__name__
+    if "returned no data" in text:  # pyserial's words for a port that went away
+        return "the device disconnected"
     return text.splitlines()[-1]
