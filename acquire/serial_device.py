@@ -206,11 +206,18 @@ class SerialDevice:
         raise DeviceError(f"no FabScan answered on {self.port} within {self.timeout:g} s")
 
     def close(self) -> None:
-        """Turn the laser off, release the steppers and close the port; safe to call twice."""
+        """Turn the laser off, release the steppers, restore the original protocol's
+        behaviour (no acks, default timing) and close the port; safe to call twice."""
         if self._serial is None:
             return
         try:
             self._write(bytes([LASER_OFF]))
+            if self.firmware.ack:
+                self._send(SET_ACK, 0)
+            if self.step_rate != ORIGINAL_STEP_RATE:
+                self._send(SET_RATE, 0, 0)
+            if self.acceleration:
+                self._send(SET_ACCEL, 0, 0)
             for stepper, enabled in self._enabled.items():
                 if enabled:
                     self.select_stepper(stepper)

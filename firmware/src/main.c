@@ -8,6 +8,7 @@
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
+#include <avr/wdt.h>
 
 #include "motion.h"
 #include "protocol.h"
@@ -213,6 +214,10 @@ void fs_hw_move(uint8_t stepper, uint16_t steps, uint16_t rate, uint16_t accel)
 
 static void init_hardware(void)
 {
+    /* Some bootloaders leave the watchdog running after a watchdog reset. */
+    MCUSR = 0;
+    wdt_disable();
+
     /* Steppers disabled (ENABLE high), STEP low, DIR low (CCW). */
     PORTD = _BV(TT_ENABLE) | _BV(LS_ENABLE);
     DDRD = _BV(TT_ENABLE) | _BV(TT_STEP) | _BV(TT_DIR) | _BV(LS_ENABLE) | _BV(LS_STEP) | _BV(LS_DIR);

@@ -240,6 +240,16 @@ def test_driver_with_extensions(harness):
     assert (s["laser"], s["tt_enable"], s["ls_enable"]) == (0, 1, 1)
 
 
+def test_close_restores_the_original_behaviour(harness, port):
+    with SerialDevice(harness.pty, step_rate=5000, acceleration=1000):
+        pass
+    harness.mark()
+    assert exchange(port, 202, 3) == b""  # no acknowledgement any more
+    s = harness.status()
+    assert s["tt_min_period_us"] == pytest.approx(6000, rel=0.002)
+    assert s["tt_max_period_us"] == pytest.approx(6000, rel=0.002)
+
+
 def test_acceleration_ramp(harness):
     rate, accel, n = 2000, 20000, 400
     with SerialDevice(harness.pty, step_rate=rate, acceleration=accel) as dev:
