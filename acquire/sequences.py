@@ -1,0 +1,289 @@
+"""Capture sequences for every capture kind, for any :class:`acquire.device.Scanner`.
+
+A sequence is first *planned* — the list of frames to take, each with the full scanner state
+it needs (:class:`Shot`) — and then *run*: the runner moves the scanner from shot to shot
+(relative motions, counted from the capture's start), grabs and records each frame with
+:class:`acquire.capture.CaptureWriter`. The plan is a pure function of the kind, the scanner's
+lasers and the options, and the options are stored in ``capture.json``, so an interrupted
+capture resumes by re-planning and skipping the frames already recorded.
+
+Kinds (``capture.json`` roles in brackets):
+
+- ``scan``: per turntable position, per laser step, one background (laser off) and one laser
+  frame per laser; then optionally one texture frame (light on).
+- ``camera-calibration``: board frames, the board held in a new pose each time.
+- ``laser-calibration``: the board on the turntable; per turntable position and laser step a
+  board frame (light on), a background and one laser frame per laser (light low).
+- ``turntable-calibration``: the board on the turntable, board frames over ``turntable_degrees``
+  centred on the start position (the board faces the camera at step 0).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from acquire.capture import KINDS, CaptureWriter, Frame, read_capture
+from acquire.device import LaserInfo, Scanner
+from calib.boards import BoardSpec
+from calib.errors import FabScanError
+
+TURNTABLE = "turntable"
+
+
+@dataclass
+class SequenceOptions:
+    """What a capture takes; the defaults are the ``full`` preset, :data:`PRESETS` has others.
+
+    Angles are in degrees (the user's edge); they are turned into microsteps by rounding.
+    """
+
+    scan_positions: int = 400  # turntable positions per revolution (the "resolution")
+    scan_degrees: float = 360.0
+    laser_steps: list[int] = field(default_factory=lambda: [0])  # positions of movable lasers while scanning
+    texture: bool = True
+    board_poses: int = 30  # camera calibration
+    laser_calibration_degrees: list[float] = field(default_factory=lambda: [-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0])
+    laser_calibration_laser_steps: list[int] = field(default_factory=lambda: [-66, 0, 66])  # movable lasers
+    turntable_degrees: float = 180.0
+    turntable_positions: int = 73
+    scan_light: int = 0  # LED level for background and laser frames
+    texture_light: int = 200
+    board_light: int = 200
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SequenceOptions":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "small": {
+        "scan_positions": 60,
+        "board_poses": 24,
+        "laser_calibration_degrees": [-40.0, -20.0, 0.0, 20.0, 40.0],
+        "laser_calibration_laser_steps": [-66, 0, 66],
+        "turntable_positions": 37,
+    },
+}
+
+
+def preset_options(preset: str, **overrides: Any) -> SequenceOptions:
+    """The options of a preset (``full`` or ``small``), with ``overrides`` that are not None."""
+    if preset not in PRESETS:
+        raise FabScanError(f"preset '{preset}' is not one of {', '.join(PRESETS)}")
+    d = SequenceOptions().to_dict()
+    d.update(PRESETS[preset])
+    d.update({k: v for k, v in overrides.items() if v is not None})
+    return SequenceOptions.from_dict(d)
+
+
+@dataclass(frozen=True)
+class Shot:
+    """One frame to take and the scanner state it needs.
+
+    ``laser`` is the id of the one laser on (None: all off); ``laser_steps`` the position of
+    every movable laser; ``board`` None, :data:`TURNTABLE` or the index of a hand-held pose.
+    """
+
+    role: str
+    turntable_step: int
+    laser_steps: tuple[tuple[int, int], ...]  # (laser id, step) for movable lasers
+    laser: int | None
+    light: int
+    board: int | str | None = None
+
+    @property
+    def laser_step(self) -> int:
+        """The laser step recorded with the frame: the lit laser's, else the movable lasers' common one."""
+        steps = dict(self.laser_steps)
+        if self.laser is not None:
+            return steps.get(self.laser, 0)
+        return self.laser_steps[0][1] if self.laser_steps else 0
+
+    def matches(self, f: Frame) -> bool:
+        return (f.role, f.turntable_step, f.laser, f.laser_step) == (
+            self.role, self.turntable_step, self.laser, self.laser_step)
+
+
+def _degrees_to_steps(deg: float, spr: int) -> int:
+    return int(round(deg / 360.0 * spr))
+
+
+def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: SequenceOptions) -> list[Shot]:
+    """The frames a capture of ``kind`` takes, in order (see the module docstring)."""
+    if kind not in KINDS:
+        raise FabScanError(f"capture kind '{kind}' is not one of {', '.join(KINDS)}")
+    if not lasers and kind in ("scan", "laser-calibration"):
+        raise FabScanError(f"a {kind} capture needs a scanner with a laser")
+    movable = [las.id for las in lasers if las.movable]
+    shots: list[Shot] = []
+
+    def at(s: int) -> tuple[tuple[int, int], ...]:
+        return tuple((lid, s) for lid in movable)
+
+    def laser_block(tt: int, steps: list[int], light: int, board: Any, with_board_frame: bool) -> None:
+        for i, s in enumerate(steps if movable else [0]):
+            if with_board_frame and i == 0:
+                shots.append(Shot("board", tt, at(s), None, opts.board_light, board))
+            shots.append(Shot("background", tt, at(s), None, light, board))
+            for las in lasers:
+                shots.append(Shot("laser", tt, at(s), las.id, light, board))
+
+    if kind == "scan":
+        n = _positive(opts.scan_positions, "scan positions (--steps)")
+        count = max(1, int(round(n * opts.scan_degrees / 360.0)))
+        for k in range(count):
+            tt = int(round(k * turntable_spr / n))
+            laser_block(tt, list(opts.laser_steps), opts.scan_light, None, False)
+            if opts.texture:
+                last = list(opts.laser_steps)[-1] if movable else 0
+                shots.append(Shot("texture", tt, at(last), None, opts.texture_light, None))
+    elif kind == "camera-calibration":
+        n = _positive(opts.board_poses, "board poses")
+        shots += [Shot("board", 0, at(0), None, opts.board_light, i) for i in range(n)]
+    elif kind == "laser-calibration":
+        for deg in opts.laser_calibration_degrees:
+            laser_block(_degrees_to_steps(deg, turntable_spr), list(opts.laser_calibration_laser_steps),
+                        opts.scan_light, TURNTABLE, True)
+    else:
+        n = _positive(opts.turntable_positions, "turntable positions")
+        half = opts.turntable_degrees / 2.0
+        for k in range(n):
+            deg = -half + (opts.turntable_degrees * k / (n - 1) if n > 1 else half)
+            shots.append(Shot("board", _degrees_to_steps(deg, turntable_spr), at(0), None, opts.board_light, TURNTABLE))
+    return shots
+
+
+def _positive(v: int, what: str) -> int:
+    if int(v) < 1:
+        raise FabScanError(f"the number of {what} must be at least 1, got {v}")
+    return int(v)
+
+
+@dataclass
+class CaptureSummary:
+    """What :func:`run_capture` did: where, what kind, frames taken now and in all, and how long."""
+
+    path: Path
+    kind: str
+    frames_taken: int
+    frames_total: int
+    seconds: float
+    resumed_from: int = 0
+
+
+def run_capture(
+    kind: str,
+    device: Scanner,
+    out: Path | str,
+    options: SequenceOptions | None = None,
+    board: BoardSpec | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    on_frame: Callable[[Frame, Shot], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    stop_after: int | None = None,
+) -> CaptureSummary:
+    """Take a capture of ``kind`` with ``device`` into the directory ``out``.
+
+    ``board`` is required for calibration kinds (its spec goes to ``capture.json``).
+    ``resume`` continues an interrupted capture with the options it was started with (the
+    scanner must still be where the capture left it). ``on_frame(frame, shot)`` is called after
+    each recorded frame, ``progress(done, total)`` too. ``stop_after`` ends the run after that
+    many new frames (to test interruptions). Lasers and light are switched off at the end.
+    """
+    out = Path(out)
+    t0 = time.monotonic()
+    if kind != "scan" and board is None:
+        raise FabScanError(f"a {kind} capture needs a board (e.g. --board chessboard:9x6:15mm)")
+    if resume:
+        if not (out / "capture.json").is_file():
+            raise FabScanError(f"{out}: there is no capture to resume (no capture.json)")
+        cap = read_capture(out)
+        if cap.kind != kind:
+            raise FabScanError(f"{out}: holds a {cap.kind} capture, not a {kind} capture")
+        stored = cap.extra.get("sequence")
+        if not isinstance(stored, dict):
+            raise FabScanError(f"{out}: capture.json has no 'sequence' options to resume with")
+        options = SequenceOptions.from_dict(stored)
+        writer = CaptureWriter.resume(out)
+    else:
+        options = options or SequenceOptions()
+        writer = CaptureWriter.create(
+            out, kind, device.image_size, device.turntable_steps_per_revolution,
+            lasers=[las.to_dict() for las in device.lasers],
+            board=None if board is None else board.to_dict(),
+            device=device.info(), overwrite=overwrite, sequence=options.to_dict(),
+        )
+    plan = plan_capture(kind, device.lasers, device.turntable_steps_per_revolution, options)
+    done = writer.frames
+    if len(done) > len(plan):
+        raise FabScanError(f"{out}: holds {len(done)} frames, more than its plan of {len(plan)}")
+    for i, f in enumerate(done):
+        if not plan[i].matches(f):
+            raise FabScanError(f"{out}: frame {f.file} does not match the capture's plan; start a new capture")
+
+    movable = [las.id for las in device.lasers if las.movable]
+    # where the motors are, from the capture's start
+    if done:
+        last = plan[len(done) - 1]
+        tt_pos, laser_pos = last.turntable_step, dict(last.laser_steps)
+        device.restore_state(tt_pos, dict(laser_pos))
+    else:
+        tt_pos, laser_pos = 0, {lid: 0 for lid in movable}
+    lit: dict[int, bool] = {}
+    light: int | None = None
+    board_state: Any = None  # assume no board at the start; on resume the hook is called again
+    taken = 0
+    try:
+        for las in device.lasers:
+            device.set_laser(False, las.id)
+            lit[las.id] = False
+        for shot in plan[len(done):]:
+            if stop_after is not None and taken >= stop_after:
+                break
+            if shot.board != board_state:
+                if shot.board is None:
+                    device.remove_board()
+                elif shot.board == TURNTABLE:
+                    device.mount_board()
+                else:
+                    device.present_board(int(shot.board), options.board_poses)
+                board_state = shot.board
+            if shot.turntable_step != tt_pos:
+                device.turn_table(shot.turntable_step - tt_pos)
+                tt_pos = shot.turntable_step
+            for lid, s in shot.laser_steps:
+                if s != laser_pos.get(lid, 0):
+                    device.turn_laser(s - laser_pos.get(lid, 0), lid)
+                    laser_pos[lid] = s
+            for las in device.lasers:
+                want = shot.laser == las.id
+                if lit.get(las.id) != want:
+                    device.set_laser(want, las.id)
+                    lit[las.id] = want
+            if shot.light != light:
+                device.set_light(shot.light)
+                light = shot.light
+            image = device.grab()
+            frame = writer.add_frame(image, shot.role, shot.turntable_step, shot.laser, shot.laser_step)
+            taken += 1
+            if on_frame is not None:
+                on_frame(frame, shot)
+            if progress is not None:
+                progress(len(done) + taken, len(plan))
+    finally:
+        for las in device.lasers:
+            if lit.get(las.id):
+                device.set_laser(False, las.id)
+        if light:
+            device.set_light(0)
+    return CaptureSummary(out, kind, taken, len(done) + taken, time.monotonic() - t0, len(done))
