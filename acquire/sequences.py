@@ -220,7 +220,7 @@ def run_capture(
         writer = CaptureWriter.create(
             out, kind, device.image_size, device.turntable_steps_per_revolution,
             lasers=[las.to_dict() for las in device.lasers],
-            board=None if board is None else board.to_dict(),
+            board=None if board is None or kind == "scan" else board.to_dict(),
             device=device.info(), overwrite=overwrite, sequence=options.to_dict(),
         )
     plan = plan_capture(kind, device.lasers, device.turntable_steps_per_revolution, options)

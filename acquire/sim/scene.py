@@ -285,8 +285,8 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
     mount_y = b.number("mount_offset_mm", 0.0)
     hand = b.table("hand", {})
     hand_poses = {
-        "min_distance_mm": hand.number("min_distance_mm", 170.0, positive=True),
-        "max_distance_mm": hand.number("max_distance_mm", 330.0, positive=True),
+        "min_distance_mm": hand.number("min_distance_mm", 200.0, positive=True),
+        "max_distance_mm": hand.number("max_distance_mm", 450.0, positive=True),
         "max_tilt_deg": hand.number("max_tilt_deg", 35.0, lo=0.0, hi=70.0),
     }
     hand.done()
@@ -349,30 +349,32 @@ def hand_board_pose(scene: Scene, index: int, seed: int) -> tuple[np.ndarray, np
     hp = scene.hand_poses
     lens, intr = scene.camera.intrinsics()
     rng = np.random.default_rng([seed, 9137, index])
-    # a 3x3 grid of image targets first, then random ones
-    grid = [(0.5, 0.5)] + [(x, y) for y in (0.2, 0.5, 0.8) for x in (0.2, 0.5, 0.8) if (x, y) != (0.5, 0.5)]
-    margin = 0.04 * w
-    for attempt in range(2000):
-        if index < len(grid) and attempt < 400:
+    # a 3x3 grid of image targets first (centre, edges and corners), then random ones; the board
+    # is pulled from its target towards the image centre until it is wholly in view
+    grid = [(0.5, 0.5)] + [(x, y) for y in (0.05, 0.5, 0.95) for x in (0.05, 0.5, 0.95) if (x, y) != (0.5, 0.5)]
+    margin = 0.01 * w
+    mt = math.radians(hp["max_tilt_deg"])
+    for attempt in range(500):
+        if index < len(grid):
             tx, ty = grid[index]
-            tx += rng.uniform(-0.05, 0.05)
-            ty += rng.uniform(-0.05, 0.05)
         else:
-            tx, ty = rng.uniform(0.15, 0.85), rng.uniform(0.15, 0.85)
-        dist = rng.uniform(hp["min_distance_mm"], hp["max_distance_mm"])
-        if attempt > 1000:
-            dist = hp["max_distance_mm"]
-        mt = math.radians(hp["max_tilt_deg"])
+            tx, ty = rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0)
+        lo_d, hi_d = hp["min_distance_mm"], hp["max_distance_mm"]
+        if (tx, ty) != (0.5, 0.5) and index < len(grid):
+            lo_d = (lo_d + hi_d) / 2  # far enough to reach the image's edges and corners
+        dist = rng.uniform(lo_d, hi_d)
         ax, ay, az = rng.uniform(-mt, mt), rng.uniform(-mt, mt), rng.uniform(-0.35, 0.35)
         R = (rotation_about_axis(np.array([0, 0, 1.0]), az) @ rotation_about_axis(np.array([1.0, 0, 0]), ax)
              @ rotation_about_axis(np.array([0, 1.0, 0]), ay))
-        ray = mrcal.unproject(np.array([tx * (w - 1), ty * (h - 1)]), lens, intr, normalize=True)
-        c = ray * dist / ray[2]
-        t = c - R @ centre
-        pts = outline @ R.T + t
-        if np.any(pts[:, 2] < 50):
-            continue
-        px = mrcal.project(pts, lens, intr)
-        if np.all((px[:, 0] > margin) & (px[:, 0] < w - 1 - margin) & (px[:, 1] > margin) & (px[:, 1] < h - 1 - margin)):
-            return R, t
+        for alpha in np.linspace(1.0, 0.0, 21):
+            target = np.array([0.5 + alpha * (tx - 0.5), 0.5 + alpha * (ty - 0.5)]) * [w - 1, h - 1]
+            ray = mrcal.unproject(target, lens, intr, normalize=True)
+            t = ray * dist / ray[2] - R @ centre
+            pts = outline @ R.T + t
+            if np.any(pts[:, 2] < 50):
+                continue
+            px = mrcal.project(pts, lens, intr)
+            if np.all((px[:, 0] > margin) & (px[:, 0] < w - 1 - margin)
+                      & (px[:, 1] > margin) & (px[:, 1] < h - 1 - margin)):
+                return R, t
     raise FabScanError(f"cannot place hand-held board pose {index}: the board is too large for the view")
