@@ -44,6 +44,7 @@ class SimScanner:
         self.object_visible = True
         self.table_visible = True
         self.grabs = 0
+        self._hand_poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def board_spec(self) -> BoardSpec:
@@ -77,7 +78,9 @@ class SimScanner:
         """The current state as the renderer takes it (board pose resolved)."""
         board = self.board
         if isinstance(board, tuple):
-            R, t = hand_board_pose(self.scene, board[1], self.seed)
+            if board[1] not in self._hand_poses:
+                self._hand_poses[board[1]] = hand_board_pose(self.scene, board[1], self.seed)
+            R, t = self._hand_poses[board[1]]
             board = ("hand", R, t)
         return SimState(self.turntable_step, tuple(self.laser_steps), tuple(self.lasers_on), self.light,
                         board, self.object_visible, self.table_visible)

@@ -31,7 +31,7 @@ OBJECT_FORMAT = "fabscan.object"
 OBJECT_TYPES = ("truncated_cone", "cylinder", "sphere", "mesh")
 _UP = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0), "+z": (2, 1.0), "-z": (2, -1.0)}
 
-# sections per revolution for analytic solids: chord error r(1 - cos(pi/N)) < 0.001 mm for r <= 100
+# sections per revolution for analytic solids: chord error r(1 - cos(pi/N)) < 0.0003 mm for r <= 100
 _SECTIONS = 1440
 
 
@@ -98,9 +98,12 @@ def object_mesh(obj: ReferenceObject) -> trimesh.Trimesh:
         rb = p.get("bottom_radius_mm", p.get("radius_mm"))
         rt = p.get("top_radius_mm", p.get("radius_mm"))
         h = p["height_mm"]
-        profile = [[0.0, 0.0], [rb, 0.0], [rt, h], [0.0, h]] if rt > 0 else [[0.0, 0.0], [rb, 0.0], [0.0, h]]
-        # revolve wants the profile from the axis outwards, counter-clockwise in (r, z)
-        mesh = trimesh.creation.revolve(np.array(profile[::-1]), sections=_SECTIONS)
+        # (r, z) profile from the top centre down the side to the bottom centre, with points along
+        # every segment: long sliver triangles make embree's BVH slow
+        top = [(r, h) for r in np.linspace(0.0, rt, 9)] if rt > 0 else [(0.0, h)]
+        side = [(rt + (rb - rt) * k / 32, h - h * k / 32) for k in range(1, 33)]
+        bottom = [(r, 0.0) for r in np.linspace(rb, 0.0, 9)[1:]]
+        mesh = trimesh.creation.revolve(np.array(top + side + bottom), sections=_SECTIONS)
     elif obj.type == "sphere":
         r = p["radius_mm"]
         mesh = trimesh.creation.icosphere(subdivisions=6, radius=r)

@@ -31,6 +31,47 @@ _SHEET_SIGMAS = 4.0  # the sheet is evaluated out to this many sigmas from the p
 _SHADOW_EPS_MM = 0.01
 
 
+_RAYS: dict = {}
+_BVHS: dict = {}
+
+
+def camera_rays(model: mrcal.cameramodel):
+    """Unit rays (N,3) float64 and float32 of every pixel (row-major), and which are valid.
+
+    Unprojecting a frame's pixels through the lens model costs more than casting them, so the
+    rays are cached per camera (a few cameras at most).
+    """
+    lens, intr = model.intrinsics()
+    w, h = (int(v) for v in model.imagersize())
+    key = (lens, tuple(np.round(intr, 12)), w, h)
+    if key not in _RAYS:
+        x, y = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        rays = mrcal.unproject(np.stack([x.ravel(), y.ravel()], axis=1), lens, intr, normalize=True)
+        bad = ~np.all(np.isfinite(rays), axis=1) | (rays[:, 2] <= 0)
+        rays[bad] = [0.0, 0.0, 1.0]
+        rays = np.ascontiguousarray(rays)
+        if len(_RAYS) >= 4:
+            _RAYS.pop(next(iter(_RAYS)))
+        _RAYS[key] = (rays, rays.astype(np.float32), ~bad)
+    return _RAYS[key]
+
+
+def _object_bvh(obj):
+    """The object's mesh, face normals, bounding sphere and embree scene (cached per definition)."""
+    key = repr(obj.to_dict())
+    if key not in _BVHS:
+        mesh = object_mesh(obj)
+        lo, hi = mesh.bounds
+        centre = (lo + hi) / 2
+        bound = (centre, float(np.linalg.norm(mesh.vertices - centre, axis=1).max()) * 1.001 + 0.01)
+        bvh = em_scene.EmbreeScene()
+        em_mesh.TriangleMesh(bvh, np.ascontiguousarray(mesh.vertices[mesh.faces], dtype=np.float32))
+        if len(_BVHS) >= 4:
+            _BVHS.pop(next(iter(_BVHS)))
+        _BVHS[key] = (mesh, np.asarray(mesh.face_normals, dtype=float), bound, bvh)
+    return _BVHS[key]
+
+
 @dataclass
 class SimState:
     """What the simulated scanner is doing: steps, lasers, light and where the board is.
@@ -67,25 +108,11 @@ class Renderer:
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
         self.width, self.height = scene.image_size
-        lens, intr = scene.camera.intrinsics()
-        x, y = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
-        rays = mrcal.unproject(np.stack([x.ravel(), y.ravel()], axis=1), lens, intr, normalize=True)
-        bad = ~np.all(np.isfinite(rays), axis=1) | (rays[:, 2] <= 0)
-        rays[bad] = [0.0, 0.0, 1.0]
-        self.rays = np.ascontiguousarray(rays)  # (N,3) float64 unit, camera frame
-        self._rays32 = self.rays.astype(np.float32)
-        self._ray_ok = ~bad
+        self.rays, self._rays32, self._ray_ok = camera_rays(scene.camera)
         self._mesh = None
         self._embree = None
         if scene.object is not None:
-            mesh = object_mesh(scene.object.object)
-            self._mesh = mesh
-            self._face_normals = np.asarray(mesh.face_normals, dtype=float)
-            lo, hi = mesh.bounds
-            centre = (lo + hi) / 2
-            self._bound = (centre, float(np.linalg.norm(mesh.vertices - centre, axis=1).max()) * 1.001 + 0.01)
-            self._embree = em_scene.EmbreeScene()
-            em_mesh.TriangleMesh(self._embree, np.ascontiguousarray(mesh.vertices[mesh.faces], dtype=np.float32))
+            self._mesh, self._face_normals, self._bound, self._embree = _object_bvh(scene.object.object)
         self._cache_key = None
         self._cache: Geometry | None = None
 
@@ -116,7 +143,7 @@ class Renderer:
             hit, dist, prim = self._cast_object(R, t)
             depth[hit] = dist
             kind[hit] = OBJECT
-            nrm = (self._face_normals[prim] @ R.T).astype(np.float32)
+            nrm = _times(self._face_normals[prim], R.T).astype(np.float32)
             # normals face the camera (surfaces are opaque: the side the camera sees is the lit side)
             flip = np.einsum("ij,ij->i", nrm, self._rays32[hit]) > 0
             nrm[flip] *= -1
@@ -161,7 +188,7 @@ class Renderer:
             cos_max = math.sqrt(1.0 - (radius / dc) ** 2)
             cand = np.flatnonzero((self._rays32 @ (c / dc).astype(np.float32) > cos_max - 1e-6) & self._ray_ok)
         origin = (-R.T @ t).astype(np.float32)
-        dirs = np.ascontiguousarray(self._rays32[cand] @ R.astype(np.float32))  # R^T d
+        dirs = _times(self._rays32[cand], R.astype(np.float32))  # R^T d
         origins = np.broadcast_to(origin, dirs.shape).copy()
         res = self._embree.run(origins, dirs, query="INTERSECT", output=1)
         prim = res["primID"]
@@ -177,7 +204,7 @@ class Renderer:
         with np.errstate(divide="ignore", invalid="ignore"):
             tb = (nb @ t) / (self.rays @ nb)
         # board-frame (u, v) of every pixel's ray on the board plane: R^T (tb * ray - t)
-        uv = tb[:, None] * (self.rays @ R[:, :2]) - (t @ R[:, :2])
+        uv = tb[:, None] * _times(self.rays, R[:, :2]) - (t @ R[:, :2])
         u0, u1, v0, v1 = sc.board.extent
         with np.errstate(invalid="ignore"):
             on_board = ((tb > 0) & (tb < depth) & self._ray_ok & (uv[:, 0] >= u0) & (uv[:, 0] <= u1)
@@ -277,8 +304,8 @@ class Renderer:
         start = p + _SHADOW_EPS_MM * (ldir + g.normal[idx].astype(float))
         if g.T_cam_obj is not None:
             R, t = g.T_cam_obj
-            o = np.ascontiguousarray(((start - t) @ R).astype(np.float32))
-            d = np.ascontiguousarray((ldir @ R).astype(np.float32))
+            o = _times(start - t, R).astype(np.float32)
+            d = _times(ldir, R).astype(np.float32)
             occ = self._embree.run(o, d, dists=(r - 2 * _SHADOW_EPS_MM).astype(np.float32), query="OCCLUDED")
             shadow |= np.asarray(occ) >= 0
         if g.T_cam_board is not None:
@@ -288,7 +315,7 @@ class Renderer:
             with np.errstate(divide="ignore", invalid="ignore"):
                 s = (nb @ t - start @ nb) / den
             ok = np.isfinite(s) & (s > 0) & (s < r) & (g.kind[idx] != BOARD)
-            q = (start + ldir * np.where(ok, s, 0.0)[:, None] - t) @ R
+            q = _times(start + ldir * np.where(ok, s, 0.0)[:, None] - t, R)
             u0, u1, v0, v1 = self.scene.board.extent
             shadow |= ok & (q[:, 0] >= u0) & (q[:, 0] <= u1) & (q[:, 1] >= v0) & (q[:, 1] <= v1)
         return shadow
@@ -318,6 +345,14 @@ class Renderer:
         np.clip(dn, 0, 255, out=dn)
         img = dn.astype(np.uint8)
         return np.ascontiguousarray(img[:, :, ::-1]) if img.ndim == 3 else img
+
+def _times(X: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``X @ M`` for points (N,3) and a (3,k) matrix; OpenCV's transform is ~30x faster than matmul here."""
+    if len(X) == 0:
+        return np.zeros((0, M.shape[1]), X.dtype)
+    out = cv2.transform(np.ascontiguousarray(X).reshape(-1, 1, 3), np.ascontiguousarray(M.T, dtype=X.dtype))
+    return out.reshape(len(X), M.shape[1])
+
 
 def _tri(u: np.ndarray, sq: float) -> np.ndarray:
     """Primitive of the square wave that is +1 on [0, sq), -1 on [sq, 2 sq), periodic."""
