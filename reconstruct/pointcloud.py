@@ -1,0 +1,281 @@
+"""Point clouds in the turntable frame: the container, filtering, normals, merging.
+
+All positions are in the turntable frame, in mm: origin where the rotation axis meets the table
+surface, z up along the axis, so the scanned object stands on the plane z = 0. Every function takes
+numpy arrays (or a :class:`PointCloud` of them) and returns new ones; nothing is changed in place.
+
+Typical use, after triangulation::
+
+    cloud = filter_scan(cloud, lower_limit_mm=0.5, roi_radius_mm=120, roi_height_mm=200)
+    cloud = estimate_normals(cloud)          # local PCA, oriented away from the turntable axis
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from calib.errors import FabScanError
+
+__all__ = [
+    "PointCloud",
+    "merge_clouds",
+    "lower_limit_mask",
+    "remove_below",
+    "cylinder_roi_mask",
+    "crop_cylinder",
+    "statistical_outlier_mask",
+    "remove_statistical_outliers",
+    "pca_normals",
+    "orient_normals_turntable",
+    "estimate_normals",
+    "filter_scan",
+    "median_spacing",
+]
+
+_CHUNK = 100_000  # points per k-NN/PCA batch: bounds the (chunk, k, 3) neighbour arrays to ~40 MB
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """Points with per-point attributes, in the turntable frame.
+
+    positions: (N,3) float64, mm, turntable frame.
+    normals:   (N,3) float64 unit vectors (outward), or None.
+    colors:    (N,3) uint8 RGB, or None.
+    sigma:     (N,) float64, mm, each point's position standard deviation, or None.
+    frame:     (N,) int64, index of the capture frame the point came from, or None.
+    laser:     (N,) int64, id of the laser whose line made the point, or None.
+    pixel:     (N,2) float64, image coordinates (u, v) of the laser-line sample, px, or None.
+    """
+
+    positions: np.ndarray
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+    frame: np.ndarray | None = None
+    laser: np.ndarray | None = None
+    pixel: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.positions, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise FabScanError(f"point positions must be an (N,3) array, got shape {p.shape}")
+        object.__setattr__(self, "positions", p)
+        n = len(p)
+        spec = {"normals": (np.float64, (n, 3)), "colors": (np.uint8, (n, 3)), "sigma": (np.float64, (n,)),
+                "frame": (np.int64, (n,)), "laser": (np.int64, (n,)), "pixel": (np.float64, (n, 2))}
+        for name, (dtype, shape) in spec.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if name == "colors":
+                value = np.asarray(value)
+                if value.dtype != np.uint8:
+                    if np.issubdtype(value.dtype, np.floating) and value.size and value.max() <= 1.0:
+                        value = np.round(value * 255.0)
+                    value = np.clip(value, 0, 255).astype(np.uint8)
+            else:
+                value = np.asarray(value, dtype=dtype)
+            if value.shape != shape:
+                raise FabScanError(f"point {name} must have shape {shape}, got {value.shape}")
+            object.__setattr__(self, name, value)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def attributes(self) -> dict[str, np.ndarray]:
+        """The per-point arrays that are present, by field name (positions first)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+    def select(self, index: np.ndarray) -> PointCloud:
+        """The points picked by a boolean mask (N,) or an integer index array, with all their attributes."""
+        index = np.asarray(index)
+        return PointCloud(**{k: v[index] for k, v in self.attributes().items()})
+
+    def with_normals(self, normals: np.ndarray) -> PointCloud:
+        """The same points with `normals` (N,3) replaced."""
+        return replace(self, normals=normals)
+
+
+def merge_clouds(clouds: list[PointCloud]) -> PointCloud:
+    """Concatenate clouds (all in the same frame). An attribute is kept only if every cloud has it."""
+    clouds = [c for c in clouds]
+    if not clouds:
+        raise FabScanError("no point clouds to merge")
+    names = [f.name for f in fields(PointCloud)]
+    merged = {}
+    for name in names:
+        values = [getattr(c, name) for c in clouds]
+        if all(v is not None for v in values):
+            merged[name] = np.concatenate(values, axis=0)
+    return PointCloud(**merged)
+
+
+# ---------------------------------------------------------------- filtering: table, ROI, outliers
+
+
+def lower_limit_mask(positions: np.ndarray, lower_limit_mm: float = 0.5) -> np.ndarray:
+    """(N,) bool, True for points at or above the lower limit: z >= lower_limit_mm (turntable frame, mm).
+
+    The table surface is z = 0; the limit sits a little above it (FabScan's "Lower Limit") so that the
+    laser line on the plate and everything below it (the plate's edge, the floor) is dropped.
+    """
+    return np.asarray(positions, dtype=np.float64)[:, 2] >= lower_limit_mm
+
+
+def remove_below(cloud: PointCloud, lower_limit_mm: float = 0.5) -> PointCloud:
+    """The cloud without the table surface and everything below `lower_limit_mm` (mm above the table)."""
+    return cloud.select(lower_limit_mask(cloud.positions, lower_limit_mm))
+
+
+def cylinder_roi_mask(positions: np.ndarray, radius_mm: float, height_mm: float,
+                      z_min_mm: float = -np.inf) -> np.ndarray:
+    """(N,) bool, True inside the region-of-interest cylinder about the turntable axis.
+
+    Inside means distance to the z axis <= radius_mm and z_min_mm <= z <= height_mm (turntable frame, mm).
+    """
+    if radius_mm <= 0 or height_mm <= 0:
+        raise FabScanError(f"ROI cylinder needs a positive radius and height, got {radius_mm} and {height_mm} mm")
+    p = np.asarray(positions, dtype=np.float64)
+    r2 = p[:, 0] ** 2 + p[:, 1] ** 2
+    return (r2 <= radius_mm**2) & (p[:, 2] <= height_mm) & (p[:, 2] >= z_min_mm)
+
+
+def crop_cylinder(cloud: PointCloud, radius_mm: float, height_mm: float) -> PointCloud:
+    """The points inside the ROI cylinder of `radius_mm` about the axis, from the table up to `height_mm`."""
+    return cloud.select(cylinder_roi_mask(cloud.positions, radius_mm, height_mm))
+
+
+def statistical_outlier_mask(positions: np.ndarray, k: int = 16, std_ratio: float = 2.0,
+                             workers: int = -1) -> np.ndarray:
+    """(N,) bool, True for inliers: points whose mean distance to their k nearest neighbours is at most
+    mean + std_ratio * std of that distance over the cloud (PCL's StatisticalOutlierRemoval).
+
+    positions: (N,3) mm, any frame. Clouds with k or fewer points are returned all-inlier.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if len(p) <= k:
+        return np.ones(len(p), dtype=bool)
+    tree = cKDTree(p)
+    mean_d = np.empty(len(p))
+    for s in range(0, len(p), _CHUNK):
+        d, _ = tree.query(p[s:s + _CHUNK], k=k + 1, workers=workers)
+        mean_d[s:s + _CHUNK] = d[:, 1:].mean(axis=1)  # column 0 is the point itself
+    return mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+
+
+def remove_statistical_outliers(cloud: PointCloud, k: int = 16, std_ratio: float = 2.0) -> PointCloud:
+    """The cloud without statistical outliers (see :func:`statistical_outlier_mask`)."""
+    return cloud.select(statistical_outlier_mask(cloud.positions, k, std_ratio))
+
+
+def filter_scan(cloud: PointCloud, *, lower_limit_mm: float = 0.5, roi_radius_mm: float | None = None,
+                roi_height_mm: float | None = None, outlier_k: int = 16,
+                outlier_std_ratio: float | None = 2.0) -> PointCloud:
+    """The usual clean-up of a turntable scan: lower limit, ROI cylinder, then statistical outliers.
+
+    The ROI is applied when `roi_radius_mm` is given (height defaults to unlimited); outlier removal is
+    skipped when `outlier_std_ratio` is None. Raises FabScanError when nothing is left.
+    """
+    keep = lower_limit_mask(cloud.positions, lower_limit_mm)
+    if roi_radius_mm is not None:
+        keep &= cylinder_roi_mask(cloud.positions, roi_radius_mm, roi_height_mm or np.inf)
+    out = cloud.select(keep)
+    if outlier_std_ratio is not None and len(out):
+        out = out.select(statistical_outlier_mask(out.positions, outlier_k, outlier_std_ratio))
+    if len(out) == 0:
+        raise FabScanError("no points left after filtering — nothing to mesh")
+    return out
+
+
+# ---------------------------------------------------------------- normals
+
+
+def median_spacing(positions: np.ndarray, sample: int = 20_000, seed: int = 0) -> float:
+    """Median distance (mm) from a point to its nearest neighbour, estimated on a random subset."""
+    p = np.asarray(positions, dtype=np.float64)
+    if len(p) < 2:
+        raise FabScanError("need at least two points to measure the point spacing")
+    tree = cKDTree(p)
+    idx = np.random.default_rng(seed).choice(len(p), size=min(sample, len(p)), replace=False)
+    d, _ = tree.query(p[idx], k=2)
+    return float(np.median(d[:, 1]))
+
+
+def _knn(positions: np.ndarray, k: int, workers: int) -> np.ndarray:
+    tree = cKDTree(positions)
+    idx = np.empty((len(positions), k), dtype=np.int64)
+    for s in range(0, len(positions), _CHUNK):
+        _, idx[s:s + _CHUNK] = tree.query(positions[s:s + _CHUNK], k=k, workers=workers)
+    return idx
+
+
+def pca_normals(positions: np.ndarray, k: int = 16, workers: int = -1,
+                neighbours: np.ndarray | None = None) -> np.ndarray:
+    """(N,3) unit normals by local PCA: the smallest-eigenvalue eigenvector of each point's k-NN covariance.
+
+    positions: (N,3) mm. The sign of each normal is arbitrary (see :func:`orient_normals_turntable`).
+    `neighbours` (N,k) int may pass a precomputed k-NN index (the point itself included).
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    if len(p) < 3:
+        raise FabScanError("need at least three points to estimate normals")
+    k = int(min(k, len(p)))
+    idx = _knn(p, k, workers) if neighbours is None else neighbours
+    normals = np.empty_like(p)
+    for s in range(0, len(p), _CHUNK):
+        nb = p[idx[s:s + _CHUNK]]                       # (c, k, 3)
+        nb = nb - nb.mean(axis=1, keepdims=True)
+        cov = np.einsum("cki,ckj->cij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)                   # ascending eigenvalues
+        normals[s:s + _CHUNK] = vecs[:, :, 0]
+    return normals
+
+
+def orient_normals_turntable(positions: np.ndarray, normals: np.ndarray, *, axis_radius_mm: float = 2.0,
+                             min_radial_cos: float = 0.25, neighbours: np.ndarray | None = None,
+                             vote_rounds: int = 3) -> np.ndarray:
+    """(N,3) normals flipped to point out of the object, for a scan in the turntable frame (mm).
+
+    A turntable scanner sees every surface from outside, roughly horizontally, so a normal is flipped to
+    point away from the rotation axis (z) along the horizontal radial direction. Where that is ambiguous
+    (points within `axis_radius_mm` of the axis, or normals nearly perpendicular to the radial direction,
+    |cos| < `min_radial_cos`, as on tops and undersides) the direction from the cloud's centroid decides,
+    then `vote_rounds` rounds of a vote among the k nearest neighbours (if `neighbours` (N,k) is given)
+    make those agree with their surroundings.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    n = np.array(normals, dtype=np.float64, copy=True)
+    radial = np.c_[p[:, 0], p[:, 1], np.zeros(len(p))]
+    r = np.linalg.norm(radial, axis=1)
+    cos_radial = np.einsum("ij,ij->i", n, radial) / np.maximum(r, 1e-12)
+    confident = (r > axis_radius_mm) & (np.abs(cos_radial) >= min_radial_cos)
+    flip = np.where(confident, cos_radial < 0, np.einsum("ij,ij->i", n, p - p.mean(axis=0)) < 0)
+    n[flip] *= -1.0
+    ambiguous = np.flatnonzero(~confident)
+    if neighbours is not None and len(ambiguous):
+        nb = neighbours[ambiguous]
+        for _ in range(vote_rounds):
+            votes = np.einsum("ij,ikj->i", n[ambiguous], n[nb])  # sum of cosines with the neighbours
+            wrong = votes < 0
+            if not wrong.any():
+                break
+            n[ambiguous[wrong]] *= -1.0
+    return n
+
+
+def estimate_normals(cloud: PointCloud, k: int = 16, *, axis_radius_mm: float = 2.0,
+                     workers: int = -1) -> PointCloud:
+    """The cloud with normals from local PCA over k neighbours, oriented outward for a turntable scan
+    (away from the z axis; see :func:`orient_normals_turntable`). Positions in the turntable frame, mm."""
+    p = cloud.positions
+    if len(p) < 3:
+        raise FabScanError("no points left after filtering — nothing to mesh")
+    k = int(min(k, len(p)))
+    idx = _knn(p, k, workers)
+    n = pca_normals(p, k, workers, neighbours=idx)
+    n = orient_normals_turntable(p, n, axis_radius_mm=axis_radius_mm, neighbours=idx)
+    return cloud.with_normals(n)

@@ -1,0 +1,127 @@
+"""Point-cloud filtering and normals against synthetic truth (turntable frame, mm)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calib.errors import FabScanError
+from reconstruct.pointcloud import (
+    PointCloud, crop_cylinder, estimate_normals, filter_scan, merge_clouds, orient_normals_turntable,
+    pca_normals, remove_below, statistical_outlier_mask)
+
+R, H, SIGMA = 30.0, 70.0, 0.05
+
+
+def cylinder_side(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Noisy points on the side of a cylinder (radius R, height H) standing at the origin, true normals."""
+    th = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(0, H, n)
+    nrm = np.c_[np.cos(th), np.sin(th), np.zeros(n)]
+    return np.c_[R * nrm[:, :2], z] + rng.normal(0, SIGMA, (n, 1)) * nrm, nrm
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(5)
+    obj, nrm = cylinder_side(60_000, rng)
+    table = np.c_[rng.uniform(-100, 100, (8000, 2)), rng.normal(0, SIGMA, 8000)]     # the plate, z ≈ 0
+    below = np.c_[rng.uniform(-100, 100, (500, 2)), rng.uniform(-30, -1, 500)]       # floor, plate edge
+    stray = rng.uniform([-60, -60, 5], [60, 60, 90], (400, 3))                       # specular glints
+    stray = stray[np.abs(np.hypot(stray[:, 0], stray[:, 1]) - R) > 3]                # truly off the object
+    pts = np.r_[obj, table, below, stray]
+    label = np.r_[np.zeros(len(obj)), np.ones(len(table)), np.full(len(below), 2), np.full(len(stray), 3)]
+    colors = (rng.random((len(pts), 3)) * 255).astype(np.uint8)
+    cloud = PointCloud(pts, colors=colors, sigma=np.full(len(pts), SIGMA), frame=np.arange(len(pts)) % 800,
+                       laser=np.arange(len(pts)) % 2, pixel=rng.random((len(pts), 2)) * 1000)
+    return cloud, label, nrm
+
+
+def test_lower_limit_drops_table_and_below(scene):
+    cloud, label, _ = scene
+    out = remove_below(cloud, 0.5)
+    kept = label[np.flatnonzero(cloud.positions[:, 2] >= 0.5)]
+    assert np.all(out.positions[:, 2] >= 0.5)
+    assert not np.any(np.isin(kept, (1, 2)))                      # no table or floor point survives
+    obj_kept = (kept == 0).sum() / (label == 0).sum()
+    assert obj_kept == pytest.approx(1 - 0.5 / H, abs=0.005)        # only the object's lowest 0.5 mm goes
+
+
+def test_filter_scan_counts_against_truth(scene):
+    cloud, label, _ = scene
+    keep_idx = np.arange(len(cloud))
+    tagged = PointCloud(cloud.positions, frame=keep_idx)             # carry the index through the filter
+    out = filter_scan(tagged, lower_limit_mm=0.5, roi_radius_mm=80, roi_height_mm=100)
+    lab = label[out.frame]
+    n_obj_above = ((label == 0) & (cloud.positions[:, 2] >= 0.5)).sum()
+    assert (lab == 1).sum() == 0 and (lab == 2).sum() == 0
+    assert (lab == 3).sum() <= 0.05 * (label == 3).sum()             # >= 95 % of the strays removed
+    assert (lab == 0).sum() >= 0.98 * n_obj_above                    # >= 98 % of the object kept
+
+
+def test_statistical_outliers_flags_isolated_points():
+    rng = np.random.default_rng(1)
+    obj, _ = cylinder_side(20_000, rng)
+    far = rng.uniform(-200, 200, (50, 3)) + [0, 0, 300]
+    inl = statistical_outlier_mask(np.r_[obj, far], k=16, std_ratio=2.0)
+    assert not inl[len(obj):].any()
+    assert inl[:len(obj)].mean() > 0.97
+
+
+def test_roi_cylinder(scene):
+    cloud, _, _ = scene
+    out = crop_cylinder(cloud, 50.0, 60.0)
+    r = np.hypot(out.positions[:, 0], out.positions[:, 1])
+    assert r.max() <= 50.0 and out.positions[:, 2].max() <= 60.0
+    inside = (np.hypot(cloud.positions[:, 0], cloud.positions[:, 1]) <= 50) & (cloud.positions[:, 2] <= 60)
+    assert len(out) == inside.sum()
+    with pytest.raises(FabScanError):
+        crop_cylinder(cloud, -1.0, 60.0)
+
+
+def test_attributes_follow_selection(scene):
+    cloud, _, _ = scene
+    out = remove_below(cloud, 0.5)
+    idx = np.flatnonzero(cloud.positions[:, 2] >= 0.5)
+    np.testing.assert_array_equal(out.colors, cloud.colors[idx])
+    np.testing.assert_array_equal(out.pixel, cloud.pixel[idx])
+    np.testing.assert_array_equal(out.laser, cloud.laser[idx])
+
+
+def test_normals_pca_and_outward_orientation():
+    rng = np.random.default_rng(2)
+    pts, true_n = cylinder_side(40_000, rng)
+    # a flat top disc (normals +z) and points near the axis, where the radial direction says nothing
+    r = np.sqrt(rng.random(8000)) * (R - 1)
+    a = rng.uniform(0, 2 * np.pi, 8000)
+    top = np.c_[r * np.cos(a), r * np.sin(a), np.full(8000, H) + rng.normal(0, SIGMA, 8000)]
+    cloud = PointCloud(np.r_[pts, top])
+    out = estimate_normals(cloud, k=16)
+    truth = np.r_[true_n, np.tile([0, 0, 1.0], (8000, 1))]
+    cos = np.einsum("ij,ij->i", out.normals, truth)
+    assert np.allclose(np.linalg.norm(out.normals, axis=1), 1.0)
+    assert (cos > 0).mean() > 0.995                       # oriented outward, tops included
+    assert np.median(np.degrees(np.arccos(np.clip(cos, -1, 1)))) < 5.0
+    # unoriented PCA normals are right up to sign; orientation then fixes the sign
+    raw = pca_normals(cloud.positions, k=16)
+    assert np.median(np.abs(np.einsum("ij,ij->i", raw, truth))) > 0.99
+    flipped = orient_normals_turntable(cloud.positions, -raw)
+    assert (np.einsum("ij,ij->i", flipped, truth)[: len(pts)] > 0).mean() > 0.999
+
+
+def test_merge_keeps_common_attributes(scene):
+    cloud, _, _ = scene
+    a = cloud.select(np.arange(100))
+    b = PointCloud(cloud.positions[100:150], colors=cloud.colors[100:150])
+    m = merge_clouds([a, b])
+    assert len(m) == 150 and m.colors is not None and m.sigma is None
+    np.testing.assert_array_equal(m.positions, cloud.positions[:150])
+
+
+def test_user_errors_are_one_line():
+    with pytest.raises(FabScanError, match="nothing to mesh"):
+        filter_scan(PointCloud(np.zeros((10, 3))), lower_limit_mm=0.5)
+    with pytest.raises(FabScanError, match="shape"):
+        PointCloud(np.zeros((10, 2)))
+    with pytest.raises(FabScanError, match="sigma"):
+        PointCloud(np.zeros((10, 3)), sigma=np.zeros(9))
