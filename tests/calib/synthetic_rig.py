@@ -12,6 +12,7 @@ from calib.boards import parse_board
 from calib.rig import Laser, LaserAxis, Turntable, rotation_about_axis
 
 BOARD = parse_board("chessboard:9x6:12mm")
+LARGE_BOARD = parse_board("chessboard:15x10:12mm")
 SIZE = (1280, 960)
 INTRINSICS = np.array([1400.0, 1398.0, 641.0, 478.0, 0.05, -0.2, 0.0005, -0.0003, 0.3])
 
@@ -26,20 +27,20 @@ def turntable(tilt_deg=4.0):
     return Turntable(point=np.array([3.0, 60.0, 300.0]), axis=a, steps_per_revolution=3200, direction=1)
 
 
-def board_on_table(base_mm=10.0):
+def board_on_table(base_mm=10.0, toward_camera_mm=5.0, board=BOARD):
     """rt_table_board: the board upright on the table, its points facing the camera at step 0,
-    its lowest row ``base_mm`` above the table, its origin (first row) at the top."""
+    its lowest row ``base_mm`` above the table, its origin (first row) at the top, its face
+    ``toward_camera_mm`` in front of the axis (off-axis boards sweep the laser plane)."""
     # board x along table x, board y pointing down (−z table), board z towards −y table (away)...
     R = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
-    rows = BOARD.rows
-    top = base_mm + (rows - 1) * BOARD.square_mm
-    t = np.array([-(BOARD.cols - 1) * BOARD.square_mm / 2, -5.0, top])
+    top = base_mm + (board.rows - 1) * board.square_mm
+    t = np.array([-(board.cols - 1) * board.square_mm / 2, -toward_camera_mm, top])
     return np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
 
 
-def board_points_cam(tt: Turntable, rt_table_board: np.ndarray, step: int) -> np.ndarray:
+def board_points_cam(tt: Turntable, rt_table_board: np.ndarray, step: int, board=BOARD) -> np.ndarray:
     R = cv2.Rodrigues(rt_table_board[:3])[0]
-    X_table = BOARD.object_points() @ R.T + rt_table_board[3:]
+    X_table = board.object_points() @ R.T + rt_table_board[3:]
     return tt.object_to_camera(X_table, step)
 
 

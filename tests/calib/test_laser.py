@@ -1,0 +1,215 @@
+"""Laser plane(s) and the stepper axis against synthetic truth; real Ciclop laser data."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import mrcal
+import numpy as np
+import pytest
+
+from calib.errors import FabScanError
+from calib.laser import LaserView, Stripe, calibrate_laser, fit_plane, stripe_points
+from calib.pose import board_plane
+
+from synthetic_rig import BOARD, LARGE_BOARD, board_on_table, board_points_cam, camera, fixed_laser, stepper_laser, turntable
+
+
+def stripe_on_board(model, tt, rt_tb, step, plane, n=200, board=BOARD):
+    """Pixels of the laser line on the board (within its point grid) at turntable ``step``."""
+    X = board_points_cam(tt, rt_tb, step, board)
+    origin, ex, ey = X[0], X[1] - X[0], X[board.cols] - X[0]
+    ex /= np.linalg.norm(ex); ey /= np.linalg.norm(ey)
+    w, h = (board.cols - 1) * board.square_mm, (board.rows - 1) * board.square_mm
+    # points origin + s ex + t ey on the plane: n·(o + s ex + t ey) = d → solve s for each t
+    ts = np.linspace(0, h, n)
+    ne, nf = plane[:3] @ ex, plane[:3] @ ey
+    s = (plane[3] - plane[:3] @ origin - ts * nf) / ne
+    ok = (s >= 0) & (s <= w)
+    P = origin + s[ok, None] * ex + ts[ok, None] * ey
+    return mrcal.project(P, *model.intrinsics()), X
+
+
+def observations(seed, laser, laser_steps=(0,), tt_steps=np.arange(-622, 623, 44), corner_noise=0.2, laser_noise=0.1,
+                 stripe_points=200, board=BOARD):
+    """One LaserView per turntable step: the board's corners and a stripe per laser step."""
+    model, tt, rt_tb = camera(), turntable(), board_on_table(10.0, board=board)
+    rng = np.random.default_rng(seed)
+    views = []
+    for s in tt_steps:
+        X = board_points_cam(tt, rt_tb, int(s), board)
+        q_c = mrcal.project(X, *model.intrinsics())
+        stripes = []
+        for ls in laser_steps:
+            q_l, _ = stripe_on_board(model, tt, rt_tb, int(s), laser.plane_at_step(ls), stripe_points, board)
+            if len(q_l) >= 10:
+                stripes.append(Stripe(int(ls), q_l + rng.normal(0, laser_noise, q_l.shape)))
+        if stripes:
+            views.append(LaserView(q_c + rng.normal(0, corner_noise, q_c.shape), np.arange(board.n_points), stripes, int(s)))
+    return model, views
+
+
+def aligned(plane, ref):
+    """``plane`` with its sign flipped if needed so that its normal agrees with ``ref``'s."""
+    return plane if plane[:3] @ ref[:3] >= 0 else -plane
+
+
+def normal_angle_deg(a, b):
+    return math.degrees(math.acos(np.clip(abs(a[:3] @ b[:3]), -1, 1)))
+
+
+def offset_error_at(plane, truth, point):
+    """How far the fitted plane is from the true one at ``point`` (mm, along the normal)."""
+    return abs((plane[:3] @ point - plane[3]) - (truth[:3] @ point - truth[3]))
+
+
+def test_fixed_laser_plane_within_targets():
+    truth = fixed_laser()
+    model, obs = observations(1, truth)
+    assert len(obs) >= 20
+    cal = calibrate_laser(model, BOARD.object_points(), obs)
+    p = cal.laser.plane
+    assert normal_angle_deg(p, truth.plane) < 0.05
+    # the plane's position where the object is (the turntable centre); d itself, measured at the
+    # camera 300 mm away, carries the normal's error times that lever arm
+    assert offset_error_at(p, truth.plane, turntable().point) < 0.05
+    assert normal_angle_deg(p, truth.plane) < 3 * cal.normal_sigma_deg
+    assert abs(p[3] - truth.plane[3]) < 3 * cal.distance_sigma_mm
+    assert cal.plane_rms_mm < 0.05
+    # only the stripe's component across the line is observable: its noise is the 0.1 px put in
+    assert abs(cal.laser_rms_px - 0.1) < 0.01
+    assert abs(cal.corner_rms_px - 0.2 * math.sqrt(2)) < 0.02
+
+
+def test_fixed_laser_spread_matches_prediction():
+    """Over 40 seeds the plane errors scatter as the reported covariance says (within 25%; the
+    sampling error of an RMS over 40 draws is about 11%)."""
+    truth = fixed_laser()
+    errs, preds = [], []
+    for seed in range(40):
+        model, obs = observations(500 + seed, truth, tt_steps=np.arange(-622, 623, 88))
+        cal = calibrate_laser(model, BOARD.object_points(), obs)
+        p = cal.laser.plane
+        errs.append(aligned(p, truth.plane) - truth.plane)
+        preds.append(np.diag(cal.covariance["plane"]))
+    errs, preds = np.array(errs), np.array(preds)
+    # the distance d and the best-determined normal components
+    for i in (0, 2, 3):
+        ratio = np.sqrt(np.mean(errs[:, i] ** 2)) / np.sqrt(np.mean(preds[:, i]))
+        assert 0.75 < ratio < 1.25, (i, ratio)
+
+
+def test_stepper_laser_axis_and_plane():
+    """A laser sweeping ±17° about an axis 280 mm from the board; a 180x120 mm board (a small one
+    leaves the axis' tilt within the plane uncertain to about 0.3°, and the solve says so)."""
+    truth = stepper_laser()
+    model, obs = observations(2, truth, laser_steps=(-150, -75, 0, 75, 150), tt_steps=np.arange(-622, 623, 88),
+                              stripe_points=100, board=LARGE_BOARD)
+    cal = calibrate_laser(model, LARGE_BOARD.object_points(), obs, stepper=True, steps_per_revolution=3200)
+    assert normal_angle_deg(cal.laser.plane, truth.plane) < 0.05
+    assert offset_error_at(aligned(cal.laser.plane, truth.plane), truth.plane, turntable().point) < 0.05
+    ax = cal.laser.axis
+    axis_err = math.degrees(math.acos(abs(ax.direction @ truth.axis.direction)))
+    assert axis_err < 0.1 and axis_err < 3 * cal.axis_sigma_deg
+    # the axis line passes through the true axis point (distance perpendicular to the axis)
+    d = ax.point - truth.axis.point
+    assert np.linalg.norm(d - (d @ truth.axis.direction) * truth.axis.direction) < 0.5
+    # planes at other steps follow
+    for s in (-60, 60):
+        assert normal_angle_deg(cal.laser.plane_at_step(s), truth.plane_at_step(s)) < 0.05
+
+
+def test_stepper_laser_wrong_microstepping_warns():
+    truth = stepper_laser()
+    truth.steps_per_revolution = 1600  # the laser motor really turns twice as far per step
+    model, obs = observations(3, truth, laser_steps=(-40, 0, 40), tt_steps=np.arange(-622, 623, 88), stripe_points=100,
+                              board=LARGE_BOARD)
+    cal = calibrate_laser(model, LARGE_BOARD.object_points(), obs, stepper=True, steps_per_revolution=3200,
+                          fit_step_scale=True)
+    assert abs(cal.step_scale - 2.0) < 0.02
+    assert any("1600 steps per revolution" in w for w in cal.warnings)
+
+
+def test_bad_input():
+    truth = fixed_laser()
+    model, obs = observations(4, truth)
+    with pytest.raises(FabScanError, match="only 2 usable board poses"):
+        calibrate_laser(model, BOARD.object_points(), obs[:2])
+    # laser absent: no stripe pixels anywhere
+    empty = [LaserView(o.board_pixels, o.board_ids, [Stripe(0, np.zeros((0, 2)))]) for o in obs]
+    with pytest.raises(FabScanError, match="with a laser stripe on them"):
+        calibrate_laser(model, BOARD.object_points(), empty)
+    # all poses parallel: the same board pose repeated
+    same = [obs[3]] * 5
+    with pytest.raises(FabScanError, match="nearly parallel"):
+        calibrate_laser(model, BOARD.object_points(), same)
+    with pytest.raises(FabScanError, match="2 or more laser steps"):
+        calibrate_laser(model, BOARD.object_points(), obs, stepper=True)
+
+
+def test_ciclop_laser_point_cloud_plane(shared_data):
+    """A robust plane fit of Ciclop's laser-pc.ply reproduces the published right-laser plane."""
+    import trimesh
+
+    path = shared_data("ciclop", "laser-pc.ply")
+    ref = json.loads((path.parent / "reference" / "published_values.json").read_text())["laser_plane_from_laser-pc.ply_notebook_4.4"]
+    pts = np.asarray(trimesh.load(path, process=False).vertices, float)
+    n_ref = np.array(ref["svd_fit"]["normal"])
+    # robust: 5% gross outliers (a reflection: a patch of points 3 mm off the plane) do not move it
+    rng = np.random.default_rng(0)
+    patch = pts[pts[:, 1] > np.percentile(pts[:, 1], 90)]
+    bad = patch[rng.choice(len(patch), len(pts) // 20)] + 3.0 * n_ref + rng.normal(0, 0.3, (len(pts) // 20, 3))
+    for cloud in (pts, np.vstack([pts, bad])):
+        plane, inl = fit_plane(cloud)
+        assert normal_angle_deg(plane, n_ref) < 0.1
+        assert abs(plane[3] - ref["svd_fit"]["distance_mm"]) < 0.2
+    # and the test can fail: a plain SVD fit of the polluted cloud is off by more than 0.1°
+    c = np.vstack([pts, bad])
+    n_plain = np.linalg.svd(c - c.mean(axis=0))[2][2]
+    assert normal_angle_deg(n_plain, n_ref) > 0.1
+
+
+def test_ciclop_laser_in_pattern_lies_on_plane(shared_data):
+    """The right laser on the board of pattern.png, triangulated on the board plane, lies within 1 mm
+    of the published plane (both in the as-stored portrait camera frame)."""
+    from calib.boards import parse_board
+    from calib.camera_model import pinhole_model
+    from calib.detect import DetectorOptions, detect_board
+    from calib.pose import board_pose
+    from reconstruct.laser_line import extract_laser_line
+
+    folder = shared_data("ciclop", "laser_in_pattern")
+    ref = json.loads((folder.parent / "reference" / "published_values.json").read_text())
+    cam = ref["camera_calibration_notebook_4.2"]
+    # the published intrinsics are for the landscape frame; turn them back to the stored portrait frame:
+    # landscape (u', v') = (H-1-v, u) for stored (u, v), H = 1280 rows stored
+    K = np.array(cam["camera_matrix"])
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    k1, k2, p1, p2, k3 = cam["dist_coeffs_k1_k2_p1_p2_k3"]
+    model = pinhole_model(fy, fx, cy, 1279 - cx, (960, 1280), [k1, k2, -p2, p1, k3])
+    board = parse_board("chessboard:11x6:13mm")
+    grey = cv2.imread(str(folder / "pattern.png"), cv2.IMREAD_GRAYSCALE)
+    det = detect_board(grey, board, DetectorOptions())
+    assert det.found
+    rt, rms = board_pose(model, board.object_points()[det.ids], det.points)
+    assert rms < 1.0
+    laser = cv2.imread(str(folder / "laser-0-255-255-8-x.png"))
+    bg = cv2.imread(str(folder / "laser-background-0-255-255-8-x.png"))
+    hull = cv2.convexHull(det.points.astype(np.float32)).reshape(-1, 2)
+    mask = np.zeros(grey.shape, np.uint8)
+    cv2.fillConvexPoly(mask, hull.astype(np.int32), 1)
+    # both lasers are on in this frame; the right-hand laser's stripe is the one in the image's right half
+    mask[:, : grey.shape[1] // 2] = 0
+    line = extract_laser_line(laser, bg, mask=mask.astype(bool))
+    q = np.column_stack([line.cols, line.rows.astype(float)])
+    assert len(q) > 100
+    P = stripe_points(model, rt, q)
+    pl = ref["laser_plane_from_laser-pc.ply_notebook_4.4"]["svd_fit"]
+    n = np.array(pl["normal"])
+    dist = P @ n - pl["distance_mm"]
+    # the stripe in this image is the right laser: its points are near the published plane
+    print(f"Ciclop right laser on the board: median |distance| from the published plane {np.median(np.abs(dist)):.3f} mm over {len(dist)} points")
+    assert np.median(np.abs(dist)) < 1.0, np.median(np.abs(dist))
+    assert np.mean(np.abs(dist) < 1.0) > 0.9
