@@ -36,6 +36,7 @@ __all__ = [
     "poisson_reconstruct",
     "largest_body",
     "clip_to_height",
+    "scanned_top_mm",
     "mesh_turntable_scan",
 ]
 
@@ -251,6 +252,21 @@ def clip_to_height(vertices: np.ndarray, faces: np.ndarray, z_bottom_mm: float |
     return np.array(mesh.vert_properties[:, :3], dtype=np.float64), np.array(mesh.tri_verts, dtype=np.int64)
 
 
+def scanned_top_mm(z: np.ndarray, window_mm: float = 0.25) -> float:
+    """Height (mm) where the scan's points end at the top, robust to noise: the highest z at which the
+    density of points along z is still half its value 1.5-3 mm below the top (the middle of the noisy step).
+    The highest point alone sits ~3 noise sigmas above the true rim. z: (N,) mm."""
+    z = np.sort(np.asarray(z, dtype=np.float64))
+    z_max = z[-1]
+    plateau = np.count_nonzero((z > z_max - 3.0) & (z <= z_max - 1.5)) / 1.5      # points per mm
+    band = z[z > z_max - 3.0]
+    if plateau * 2 * window_mm < 20:   # too few points to see a density: keep the highest point
+        return float(z_max)
+    counts = np.searchsorted(band, band + window_mm) - np.searchsorted(band, band - window_mm)
+    dense = np.flatnonzero(counts >= 0.5 * plateau * 2 * window_mm)
+    return float(band[dense[-1]]) if len(dense) else float(z_max)
+
+
 # ---------------------------------------------------------------- the whole step
 
 
@@ -278,7 +294,8 @@ def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None, screenin
     depth: Poisson octree depth; None picks it from the point spacing (:func:`poisson_depth_for`).
     The bottom is cut at the table plane `table_z_mm` when the lowest point is within `stand_tolerance_mm`
     of it (the object stands on the plate), else at the lowest point; the top is cut at the highest point
-    (`clip_top`), which closes an unseen top with a flat cap and leaves a scanned top as it was.
+    (`clip_top`, at :func:`scanned_top_mm`, robust to noise), which closes an unseen top with a flat cap and
+    leaves a scanned top as it was.
     Returns a :class:`ScanMesh`; its `check` says whether the mesh is fit to write (it does not raise on a
     failed check, the writer refuses). Raises FabScanError for an empty or too small cloud.
     """
@@ -303,9 +320,9 @@ def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None, screenin
         raise FabScanError("the surface reconstruction returned no surface — are the normals oriented?")
     t = time.perf_counter()
     v, f = largest_body(v, f)
-    z_lo, z_hi = float(p[:, 2].min()), float(p[:, 2].max())
+    z_lo = float(p[:, 2].min())
     z_bottom = (table_z_mm if z_lo - table_z_mm <= stand_tolerance_mm else z_lo) if clip_bottom else None
-    z_top = z_hi if clip_top else None
+    z_top = scanned_top_mm(p[:, 2]) if clip_top else None
     if z_bottom is not None or z_top is not None:
         v, f = clip_to_height(v, f, z_bottom, z_top)
     seconds["clip"] = time.perf_counter() - t

@@ -167,3 +167,25 @@ def test_user_errors():
         mesh_turntable_scan(PointCloud(np.zeros((0, 3))))
     with pytest.raises(FabScanError, match="too few"):
         mesh_turntable_scan(PointCloud(np.random.default_rng(0).random((20, 3))))
+
+
+@pytest.mark.slow
+def test_450k_points_mesh_in_under_30_s():
+    import time
+
+    rng = np.random.default_rng(21)
+    cloud = scan(cone_side(450_000, 0.1, rng), rng, 0.1)
+    t = time.perf_counter()
+    m = mesh_turntable_scan(cloud)
+    assert time.perf_counter() - t < 30.0
+    assert m.check.ok and m.check.volume_mm3 == pytest.approx(CONE_VOLUME, rel=0.005)
+    assert surface_error(m, CONE_PROFILE).mean() < 0.05
+
+
+def test_scanned_top_is_robust_to_noise():
+    from reconstruct.mesh import scanned_top_mm
+
+    rng = np.random.default_rng(8)
+    z = rng.uniform(0, 60, 100_000) + rng.normal(0, 0.3, 100_000)
+    assert z.max() > 60.8                              # the highest point is ~3 sigma too high
+    assert scanned_top_mm(z) == pytest.approx(60.0, abs=0.1)
