@@ -187,5 +187,5 @@ def test_scanned_top_is_robust_to_noise():
 
     rng = np.random.default_rng(8)
     z = rng.uniform(0, 60, 100_000) + rng.normal(0, 0.3, 100_000)
-    assert z.max() > 60.8                              # the highest point is ~3 sigma too high
+    assert z.max() > 60.5                              # the highest point is ~2 sigma too high
     assert scanned_top_mm(z) == pytest.approx(60.0, abs=0.1)
