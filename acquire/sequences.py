@@ -10,10 +10,13 @@ capture resumes by re-planning and skipping the frames already recorded.
 Kinds (``capture.json`` roles in brackets):
 
 - ``scan``: per turntable position, per laser step, one background (laser off) and one laser
-  frame per laser; then optionally one texture frame (light on).
+  frame per laser; then optionally one texture frame (light on). A stepper laser sweeps its
+  steps forward at one turntable position and back at the next (``alternate_laser_sweep``), as
+  the FabScan does, so it never runs back to its start between positions.
 - ``camera-calibration``: board frames, the board held in a new pose each time.
 - ``laser-calibration``: the board on the turntable; per turntable position and laser step a
-  board frame (light on), a background and one laser frame per laser (light low).
+  board frame (light on), a background and one laser frame per laser (light low); the laser
+  sweep alternates as in ``scan``.
 - ``turntable-calibration``: the board on the turntable, board frames over ``turntable_degrees``
   centred on the start position (the board faces the camera at step 0).
 """
@@ -53,6 +56,7 @@ class SequenceOptions:
     scan_light: int = 0  # LED level for background and laser frames
     texture_light: int = 200
     board_light: int = 200
+    alternate_laser_sweep: bool = True  # stepper lasers: sweep back at every other turntable position
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -73,6 +77,28 @@ PRESETS: dict[str, dict[str, Any]] = {
         "turntable_positions": 37,
     },
 }
+
+
+# The FabScan thesis's scan resolutions: degrees the turntable turns between positions.
+RESOLUTIONS: dict[str, float] = {
+    "lowest": 18.0,
+    "low": 9.0,
+    "normal": 4.5,
+    "high": 2.25,
+    "higher": 1.125,
+    "overkill": 0.1125,
+}
+
+
+def resolution_positions(resolution: str) -> int:
+    """Turntable positions per revolution of a named resolution (lowest 20 ... overkill 3200).
+
+    With 3200 microsteps per revolution that is a turntable step of 160 (lowest), 80, 40, 20, 10
+    or 1 (overkill) microsteps.
+    """
+    if resolution not in RESOLUTIONS:
+        raise FabScanError(f"resolution '{resolution}' is not one of {', '.join(RESOLUTIONS)}")
+    return int(round(360.0 / RESOLUTIONS[resolution]))
 
 
 def preset_options(preset: str, **overrides: Any) -> SequenceOptions:
@@ -129,8 +155,12 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
     def at(s: int) -> tuple[tuple[int, int], ...]:
         return tuple((lid, s) for lid in movable)
 
+    def sweep(steps: list[int], k: int) -> list[int]:
+        steps = steps if movable else [0]
+        return steps[::-1] if opts.alternate_laser_sweep and k % 2 else steps
+
     def laser_block(tt: int, steps: list[int], light: int, board: Any, with_board_frame: bool) -> None:
-        for i, s in enumerate(steps if movable else [0]):
+        for i, s in enumerate(steps):
             if with_board_frame and i == 0:
                 shots.append(Shot("board", tt, at(s), None, opts.board_light, board))
             shots.append(Shot("background", tt, at(s), None, light, board))
@@ -142,16 +172,16 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
         count = max(1, int(round(n * opts.scan_degrees / 360.0)))
         for k in range(count):
             tt = int(round(k * turntable_spr / n))
-            laser_block(tt, list(opts.laser_steps), opts.scan_light, None, False)
+            steps = sweep(list(opts.laser_steps), k)
+            laser_block(tt, steps, opts.scan_light, None, False)
             if opts.texture:
-                last = list(opts.laser_steps)[-1] if movable else 0
-                shots.append(Shot("texture", tt, at(last), None, opts.texture_light, None))
+                shots.append(Shot("texture", tt, at(steps[-1]), None, opts.texture_light, None))
     elif kind == "camera-calibration":
         n = _positive(opts.board_poses, "board poses")
         shots += [Shot("board", 0, at(0), None, opts.board_light, i) for i in range(n)]
     elif kind == "laser-calibration":
-        for deg in opts.laser_calibration_degrees:
-            laser_block(_degrees_to_steps(deg, turntable_spr), list(opts.laser_calibration_laser_steps),
+        for k, deg in enumerate(opts.laser_calibration_degrees):
+            laser_block(_degrees_to_steps(deg, turntable_spr), sweep(list(opts.laser_calibration_laser_steps), k),
                         opts.scan_light, TURNTABLE, True)
     else:
         n = _positive(opts.turntable_positions, "turntable positions")
@@ -213,14 +243,19 @@ def run_capture(
         stored = cap.extra.get("sequence")
         if not isinstance(stored, dict):
             raise FabScanError(f"{out}: capture.json has no 'sequence' options to resume with")
-        options = SequenceOptions.from_dict(stored)
+        # captures planned before the sweep alternated keep their plan
+        options = SequenceOptions.from_dict({"alternate_laser_sweep": False, **stored})
         writer = CaptureWriter.resume(out)
     else:
         options = options or SequenceOptions()
+        board_entry = None if board is None or kind == "scan" else board.to_dict()
+        base = getattr(device, "board_base_mm", None)
+        if board_entry is not None and kind in ("laser-calibration", "turntable-calibration") and base is not None:
+            board_entry["base_mm"] = base  # the board's lowest row of points above the table surface
         writer = CaptureWriter.create(
             out, kind, device.image_size, device.turntable_steps_per_revolution,
             lasers=[las.to_dict() for las in device.lasers],
-            board=None if board is None or kind == "scan" else board.to_dict(),
+            board=board_entry,
             device=device.info(), overwrite=overwrite, sequence=options.to_dict(),
         )
     plan = plan_capture(kind, device.lasers, device.turntable_steps_per_revolution, options)
@@ -239,6 +274,16 @@ def run_capture(
         device.restore_state(tt_pos, dict(laser_pos))
     else:
         tt_pos, laser_pos = 0, {lid: 0 for lid in movable}
+    # one entry per run: where it started (capture steps) and on what, so a resumed capture
+    # says which frames came from which session of the device
+    sessions = list(cap.extra.get("sessions") or []) if resume else []
+    if sessions and sessions[-1].get("first_frame") == len(done):
+        sessions.pop()  # that run recorded no frame
+    if len(done) < len(plan) or not sessions:
+        sessions.append({"first_frame": len(done), "turntable_step": tt_pos,
+                         "laser_steps": {str(k): v for k, v in laser_pos.items()},
+                         "device": device.info() if done else {"name": device.info().get("name")}})
+        writer.set("sessions", sessions)
     lit: dict[int, bool] = {}
     light: int | None = None
     board_state: Any = None  # assume no board at the start; on resume the hook is called again

@@ -79,10 +79,81 @@ class _progress:
             self.bar.__exit__(*exc)
 
 
+def _add_laser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "laser",
+        help="laser plane(s) and the laser's stepper axis from a laser-calibration capture",
+        description="Solve every laser's plane (and a stepper laser's axis) by least squares and write rig.json.",
+    )
+    p.add_argument("capture", type=Path, help="a laser-calibration capture directory")
+    p.add_argument("--camera", type=Path, required=True, help="camera model (.cameramodel) from `calibrate camera`")
+    p.add_argument("-o", "--output", type=Path, required=True, help="rig file to write or update (rig.json)")
+    p.add_argument("--fit-step-scale", action="store_true",
+                   help="also fit the laser motor's step angle (detects a wrong microstepping setting)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run_laser)
+
+
+def _run_laser(args: argparse.Namespace) -> int:
+    from calib.rig_files import calibrate_laser_capture
+
+    run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale)
+    for lid, c in sorted(run.calibrations.items()):
+        n, d = c.laser.plane[:3], c.laser.plane[3]
+        print(f"laser {lid}: plane n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}) ± {c.normal_sigma_deg:.4f}°, "
+              f"d = {d:.3f} ± {c.distance_sigma_mm:.3f} mm")
+        if c.laser.axis is not None:
+            a, pt = c.laser.axis.direction, c.laser.axis.point
+            print(f"  axis through ({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) mm, direction ({a[0]:.5f}, {a[1]:.5f}, "
+                  f"{a[2]:.5f}) ± {c.axis_sigma_deg:.4f}°, step scale {c.step_scale:.4f}")
+        print(f"  residuals: stripe {c.laser_rms_px:.3f} px across the line, corners {c.corner_rms_px:.3f} px, "
+              f"points {c.plane_rms_mm:.4f} mm from the plane; {len(c.per_observation)} board poses")
+        for w in c.warnings:
+            print(f"  warning: {w}")
+    print("wrote: " + ", ".join(str(p) for p in run.written))
+    return 0
+
+
+def _add_turntable(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "turntable",
+        help="the turntable's axis from a turntable-calibration capture",
+        description="Solve the turntable axis, the board's pose on it and the rotation sign from all corners "
+                    "of all frames, and write them into rig.json.",
+    )
+    p.add_argument("capture", type=Path, help="a turntable-calibration capture directory")
+    p.add_argument("--camera", type=Path, required=True, help="camera model (.cameramodel)")
+    p.add_argument("--rig", type=Path, required=True, help="rig file to update (created if absent)")
+    p.add_argument("--board-base-mm", type=float,
+                   help="height of the board's lowest row of corners above the table (default: from the capture)")
+    p.add_argument("--no-step-scale", action="store_true", help="do not fit the step angle (no microstepping check)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run_turntable)
+
+
+def _run_turntable(args: argparse.Namespace) -> int:
+    from calib.rig_files import calibrate_turntable_capture
+
+    run = calibrate_turntable_capture(args.capture, args.camera, args.rig, base_mm=args.board_base_mm,
+                                      fit_step_scale=not args.no_step_scale)
+    c = run.calibration
+    a, pt = c.turntable.axis, c.turntable.point
+    print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) ± {c.axis_sigma_deg:.4f}°, through "
+          f"({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) ± {c.point_sigma_mm:.3f} mm, direction {c.turntable.direction:+d}")
+    print(f"  step scale {c.step_scale:.5f} ± {c.step_scale_sigma:.5f}; reprojection RMS {c.rms_px:.3f} px over "
+          f"{len(c.frame_rms_px)} poses spanning {c.angle_span_deg:.0f}°")
+    for w in c.warnings:
+        print(f"  warning: {w}")
+    print("wrote: " + ", ".join(str(p) for p in run.written))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_camera(sub)
+    _add_laser(sub)
+    _add_turntable(sub)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

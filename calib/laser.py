@@ -22,6 +22,7 @@ from calib.pose import board_plane, board_pose, intersect_rays_plane, project_bo
 from calib.rig import Laser, LaserAxis, rotation_about_axis
 
 MIN_POSES = 3
+MIN_STRIPE_SPREAD_MM = 2.0  # stripe points must spread this far across their line (2nd principal std)
 
 
 @dataclass
@@ -191,6 +192,7 @@ def calibrate_laser(
     steps_per_revolution: int = 3200,
     fit_step_scale: bool = False,
     laser_id: int = 0,
+    axis_in_plane: bool = True,
 ) -> LaserCalibration:
     """Solve a laser's plane (and, with ``stepper``, its rotation axis) from stripes on a board.
 
@@ -200,6 +202,10 @@ def calibrate_laser(
     space (corners against their projections; stripe pixels against the image of the line where
     the laser plane cuts the board). Covariances come from the Jacobian at the optimum, each
     residual group weighted by its own fitted noise.
+
+    ``axis_in_plane`` (stepper lasers): the axis lies in the laser's plane, as when the line
+    generator sits on the motor shaft (FabScan). Off-plane offsets only change the plane to second
+    order in the sweep angle, so a sweep of a few degrees cannot measure them; ``False`` fits them.
     """
     obj = np.asarray(object_points, float)
     lens = model.intrinsics()
@@ -244,12 +250,29 @@ def calibrate_laser(
 
     plane_by_step = {}
     for ls, idx in by_step.items():
-        plane_by_step[ls], _ = fit_plane(np.concatenate([pts_of(i, poses[stripes[i][0]]) for i in idx]))
+        P = np.concatenate([pts_of(i, poses[stripes[i][0]]) for i in idx])
+        P = P[np.all(np.isfinite(P), axis=1)]
+        # stripes that all fall on one line (a laser through the axis the board turns about) leave
+        # the plane free to turn about that line: such a step cannot seed, only constrain
+        width = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)[1] / math.sqrt(len(P)) if len(P) > 3 else 0.0
+        if width < MIN_STRIPE_SPREAD_MM:
+            if not stepper:
+                raise FabScanError(
+                    f"the laser stripes on all board poses lie on one line (spread {width:.1f} mm): the plane is not "
+                    "determined — stand the board off the turntable axis or tilt it, so the stripe moves across it"
+                )
+            continue
+        plane_by_step[ls], _ = fit_plane(P)
         if stepper and len(idx) < 2:
             warnings.append(f"laser step {ls} has a stripe on one board pose only")
+    if stepper and len(plane_by_step) < 2:
+        raise FabScanError(
+            "the stripes determine a plane at fewer than 2 laser steps: the laser's axis cannot be found — "
+            "stand the board off the turntable axis or use more laser steps"
+        )
     if stepper:
         a0, c0, scale0 = initial_stepper_axis(plane_by_step, steps_per_revolution)
-        s_ref = min(by_step, key=abs)
+        s_ref = min(plane_by_step, key=abs)
         th = 2 * math.pi * s_ref / steps_per_revolution * scale0
         p0 = _plane_at(plane_by_step[s_ref][:3], plane_by_step[s_ref][3], a0, c0, -th)
         ea1, ea2 = _basis(a0)
@@ -261,10 +284,18 @@ def calibrate_laser(
     e1, e2 = _basis(n0)
 
     nview = len(views)
-    n_plane = 3 + (4 + int(fit_step_scale) if stepper else 0)
+    n_axis = (2 if axis_in_plane else 4) if stepper else 0
+    n_plane = 3 + n_axis + int(stepper and fit_step_scale)
+    i_scale = 3 + n_axis
+    if stepper and axis_in_plane:
+        # the seed's axis, moved into the step-0 plane
+        a0 = a0 - (a0 @ n0) * n0
+        a0 /= np.linalg.norm(a0)
+        c0 = c0 - (c0 @ n0 - p0[3]) * n0
+        e_in = np.cross(n0, a0)  # in the plane, across the axis
     x0 = [np.array([0.0, 0.0, p0[3]])]
     if stepper:
-        x0.append(np.zeros(4))
+        x0.append(np.zeros(n_axis))
         if fit_step_scale:
             x0.append([math.log(scale0)])
     x0 = np.concatenate(x0 + [np.asarray(p, float) for p in poses])
@@ -273,10 +304,18 @@ def calibrate_laser(
         plane0 = _plane_from_params(n0, e1, e2, x[:3])
         if not stepper:
             return plane0, None, None, 1.0
-        a = a0 + x[3] * ea1 + x[4] * ea2
-        a /= np.linalg.norm(a)
-        c = c0 + x[5] * ea1 + x[6] * ea2
-        sc = math.exp(x[7]) if fit_step_scale else 1.0
+        if axis_in_plane:
+            n, d = plane0[:3], plane0[3]
+            a = a0 + x[3] * e_in
+            a = a - (a @ n) * n
+            a /= np.linalg.norm(a)
+            c = c0 + x[4] * e_in
+            c = c - (c @ n - d) * n
+        else:
+            a = a0 + x[3] * ea1 + x[4] * ea2
+            a /= np.linalg.norm(a)
+            c = c0 + x[5] * ea1 + x[6] * ea2
+        sc = math.exp(x[i_scale]) if fit_step_scale else 1.0
         return plane0, a, c, sc
 
     def planes_for(x):
@@ -359,14 +398,23 @@ def calibrate_laser(
     axis = None
     axis_sigma = None
     if stepper:
-        araw = a0 + x[3] * ea1 + x[4] * ea2
-        Ja = (np.eye(3) - np.outer(a, a)) / np.linalg.norm(araw) @ np.column_stack([ea1, ea2])
-        covariance["axis_direction"] = Ja @ cov[3:5, 3:5] @ Ja.T
-        Jc = np.column_stack([ea1, ea2])
-        covariance["axis_point"] = Jc @ cov[5:7, 5:7] @ Jc.T
+        # axis covariances through the parametrisation (numerical Jacobian of (a, c) in x)
+        Jac = np.zeros((6, n_plane))
+        for i in range(n_plane):
+            h = 1e-7 * max(1.0, abs(x[i]))
+            xp = x.copy()
+            xp[i] += h
+            _, ap, cp, _ = unpack(xp)
+            Jac[:3, i], Jac[3:, i] = (ap - a) / h, (cp - c) / h
+        cov_ac = Jac @ cov[:n_plane, :n_plane] @ Jac.T
+        covariance["axis_direction"] = cov_ac[:3, :3]
+        # the point's slide along the axis is meaningless: keep the part across it
+        Pa = np.eye(3) - np.outer(a, a)
+        covariance["axis_point"] = Pa @ cov_ac[3:, 3:] @ Pa
         if fit_step_scale:
-            covariance["step_scale"] = np.array([[sc**2 * cov[7, 7]]])
-            if abs(sc - 1) > max(5 * sc * math.sqrt(cov[7, 7]), 0.01):
+            var_s = cov[i_scale, i_scale]
+            covariance["step_scale"] = np.array([[sc**2 * var_s]])
+            if abs(sc - 1) > max(5 * sc * math.sqrt(var_s), 0.01):
                 warnings.append(
                     f"the laser turned {sc:.4f} times the expected angle per step: the data fit "
                     f"{steps_per_revolution / sc:.0f} steps per revolution better than {steps_per_revolution}"

@@ -141,7 +141,7 @@ class Rig:
     """The calibrated scanner: camera model path, turntable and lasers (camera frame, mm)."""
 
     camera: Path
-    turntable: Turntable
+    turntable: Turntable | None
     lasers: list[Laser]
     uncertainty: dict[str, Any] = field(default_factory=dict)
     provenance: dict[str, Any] = field(default_factory=dict)
@@ -154,6 +154,12 @@ class Rig:
         raise FormatError(
             f"the rig has no laser {laser_id} (it has {[las.id for las in self.lasers]})"
         )
+
+    def require_turntable(self) -> Turntable:
+        """The turntable, or a :class:`FormatError` saying how to calibrate it."""
+        if self.turntable is None:
+            raise FormatError("the rig has no turntable calibration yet — run `calibrate turntable` first")
+        return self.turntable
 
     def load_camera(self):  # -> mrcal.cameramodel
         """The mrcal camera model the rig names."""
@@ -199,7 +205,9 @@ def rig_to_dict(rig: Rig, rig_path: Path | str) -> dict[str, Any]:
     return {
         "format": f"{RIG_FORMAT}/{RIG_MAJOR}",
         "camera": cam_rel,
-        "turntable": {
+        "turntable": None
+        if rig.turntable is None
+        else {
             "point": rig.turntable.point.tolist(),
             "axis": rig.turntable.axis.tolist(),
             "steps_per_revolution": rig.turntable.steps_per_revolution,
@@ -234,14 +242,16 @@ def read_rig(path: Path | str) -> Rig:
     if "camera" not in doc:
         raise FormatError(f"{path}: has no 'camera'")
     tt = doc.get("turntable")
-    if not isinstance(tt, dict):
-        raise FormatError(f"{path}: has no 'turntable'")
-    turntable = Turntable(
-        point=_vec(tt, "point", 3, path, "turntable"),
-        axis=_vec(tt, "axis", 3, path, "turntable"),
-        steps_per_revolution=int(tt.get("steps_per_revolution", 3200)),
-        direction=int(tt.get("direction", 1)),
-    )
+    turntable = None
+    if tt is not None:
+        if not isinstance(tt, dict):
+            raise FormatError(f"{path}: 'turntable' must be an object or null")
+        turntable = Turntable(
+            point=_vec(tt, "point", 3, path, "turntable"),
+            axis=_vec(tt, "axis", 3, path, "turntable"),
+            steps_per_revolution=int(tt.get("steps_per_revolution", 3200)),
+            direction=int(tt.get("direction", 1)),
+        )
     lasers = []
     for i, ld in enumerate(doc.get("lasers", [])):
         where = f"lasers[{i}]"

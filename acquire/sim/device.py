@@ -47,6 +47,12 @@ class SimScanner:
         self._hand_poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
+    def board_base_mm(self) -> float:
+        """Height (mm) of the board's lowest row of points above the table, standing on the turntable."""
+        R, t = self.scene.board.T_table_board
+        return float(np.min((self.scene.board.spec.object_points() @ np.asarray(R).T + t)[:, 2]))
+
+    @property
     def board_spec(self) -> BoardSpec:
         """The board the scene's user holds."""
         return self.scene.board.spec

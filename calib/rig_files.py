@@ -1,0 +1,322 @@
+"""``calibrate laser`` and ``calibrate turntable`` as library calls: captures on disk → ``rig.json``.
+
+Reads a capture directory (``fabscan.capture/1``), detects the board in its board frames, finds
+the laser stripes on the board in its laser/background pairs, runs the solvers of
+:mod:`calib.laser` and :mod:`calib.turntable`, and writes or updates the rig file with the
+results, their covariances and a report (JSON and PNG).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import mrcal
+import numpy as np
+
+from acquire.capture import Capture, read_capture
+from calib.boards import BoardSpec, board_from_dict
+from calib.camera_model import check_image_size, read_cameramodel
+from calib.detect import DetectorOptions, detect_board
+from calib.errors import FabScanError
+from calib.fileformat import write_json_atomic
+from calib.laser import LaserCalibration, LaserView, Stripe, calibrate_laser
+from calib.pose import board_pose
+from calib.rig import Rig, read_rig, write_rig
+from calib.turntable import BoardObservation, TurntableCalibration, calibrate_turntable
+
+
+@dataclass
+class BoardFrame:
+    """A detected board in one capture frame."""
+
+    turntable_step: int
+    laser_step: int
+    file: str
+    pixels: np.ndarray
+    ids: np.ndarray
+
+
+def _open(capture_dir: Path | str, kind: str, camera: Path | str) -> tuple[Capture, mrcal.cameramodel, BoardSpec]:
+    cap = read_capture(capture_dir)
+    if cap.kind != kind:
+        raise FabScanError(f"{cap.path}: is a {cap.kind} capture; `calibrate {kind.split('-')[0]}` needs a {kind} capture")
+    model = read_cameramodel(camera)
+    check_image_size(model, cap.image_size, str(cap.path))
+    if cap.board is None:
+        raise FabScanError(f"{cap.path}: capture.json has no 'board' entry")
+    return cap, model, board_from_dict(cap.board)
+
+
+def detect_board_frames(
+    cap: Capture, board: BoardSpec, detector: DetectorOptions | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[list[BoardFrame], list[str]]:
+    """Board detections in the capture's ``board`` frames; and the files where none was found."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    frames = cap.frames_with_role("board")
+    if not frames:
+        raise FabScanError(f"{cap.path}: capture has no board frames")
+    opt = detector or DetectorOptions(detector="classic", subpix_window=5)
+
+    def work(f):
+        img = cap.image(f)
+        grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return detect_board(grey, board, opt, f.file)
+
+    found, missing = [], []
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for i, (f, d) in enumerate(zip(frames, pool.map(work, frames))):
+            if d.found:
+                found.append(BoardFrame(f.turntable_step, f.laser_step, f.file, d.points, d.ids))
+            else:
+                missing.append(f.file)
+            if progress:
+                progress(i + 1, len(frames))
+    return found, missing
+
+
+def off_edge(albedo: np.ndarray, rows: np.ndarray, cols: np.ndarray, width: np.ndarray, max_contrast: float = 0.35) -> np.ndarray:
+    """Bool (M,): stripe points whose profile lies on one shade of the board.
+
+    ``albedo`` (H,W) is the board frame (lit, laser off). A stripe centre measured across a
+    black/white square edge is pulled towards the white side (by up to its width); points whose
+    window ``col ± 2.5·width`` spans an albedo contrast ``(max − min)/max`` above ``max_contrast``
+    are dropped.
+    """
+    a = cv2.GaussianBlur(albedo.astype(np.float32), (0, 0), 0.7)
+    h, w = a.shape
+    half = np.clip(np.ceil(2.5 * np.nan_to_num(width, nan=2.0)), 2, 15).astype(int)
+    keep = np.zeros(len(rows), bool)
+    for i, (r, c, hw) in enumerate(zip(rows, cols, half)):
+        c0, c1 = max(int(round(c)) - hw, 0), min(int(round(c)) + hw + 1, w)
+        seg = a[int(r), c0:c1]
+        if seg.size:
+            keep[i] = (seg.max() - seg.min()) <= max_contrast * max(seg.max(), 1e-6)
+    return keep
+
+
+def board_region_mask(model: mrcal.cameramodel, rt_cam_board: np.ndarray, board: BoardSpec,
+                      size: tuple[int, int], border_squares: float = 0.7) -> np.ndarray:
+    """Bool mask (H,W) of the board's image: its point grid grown by ``border_squares`` squares."""
+    wn, hn = board.grid_size
+    s = board.square_mm
+    b = border_squares * s
+    outline = np.array([[-b, -b, 0], [(wn - 1) * s + b, -b, 0], [(wn - 1) * s + b, (hn - 1) * s + b, 0], [-b, (hn - 1) * s + b, 0]])
+    # sample the edges so the mask follows the lens distortion
+    edge = np.concatenate([np.linspace(outline[i], outline[(i + 1) % 4], 20, endpoint=False) for i in range(4)])
+    q = mrcal.project(mrcal.transform_point_rt(rt_cam_board, edge), *model.intrinsics())
+    mask = np.zeros((size[1], size[0]), np.uint8)
+    cv2.fillPoly(mask, [np.round(q).astype(np.int32)], 1)
+    return mask.astype(bool)
+
+
+@dataclass
+class LaserRun:
+    rig: Rig
+    calibrations: dict[int, LaserCalibration]
+    report: dict[str, Any]
+    written: list[Path] = field(default_factory=list)
+
+
+def calibrate_laser_capture(
+    capture_dir: Path | str,
+    camera: Path | str,
+    output: Path | str,
+    fit_step_scale: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> LaserRun:
+    """Solve every laser of a ``laser-calibration`` capture and write ``output`` (``fabscan.rig/1``).
+
+    A laser whose frames span more than one laser step (or that the capture marks ``movable``) is
+    solved as a stepper laser (plane at step 0 and its axis); otherwise as a fixed plane. If
+    ``output`` exists, its lasers are replaced and its turntable kept.
+    """
+    from reconstruct.laser_line import extract_laser_line
+
+    cap, model, board = _open(capture_dir, "laser-calibration", camera)
+    boards, missing = detect_board_frames(cap, board)
+    obj = board.object_points()
+    poses = {}
+    board_file = {}
+    for bf in boards:
+        rt, rms = board_pose(model, obj[bf.ids], bf.pixels)
+        poses[bf.turntable_step] = (bf, rt)
+        board_file[bf.turntable_step] = bf.file
+    if not poses:
+        raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames")
+    lasers_meta = {int(l_["id"]): l_ for l_ in cap.lasers} or {0: {"id": 0, "steps_per_revolution": 3200}}
+    stripes: dict[int, dict[int, list[Stripe]]] = {}
+    pairs = list(cap.laser_pairs())
+    if not pairs:
+        raise FabScanError(f"{cap.path}: capture has no laser/background frame pairs")
+    for i, (lf, bg) in enumerate(pairs):
+        if lf.turntable_step not in poses:
+            continue
+        bf, rt = poses[lf.turntable_step]
+        mask = board_region_mask(model, rt, board, cap.image_size)
+        line = extract_laser_line(cap.image(lf), cap.image(bg), mask=mask)
+        if len(line.rows) == 0:
+            continue
+        shade = cv2.imread(str(cap.path / board_file[lf.turntable_step]), cv2.IMREAD_GRAYSCALE)
+        keep = off_edge(shade, line.rows, line.cols, line.width)
+        if keep.sum() < 5:
+            continue
+        q = np.column_stack([line.cols[keep], line.rows[keep].astype(float)])
+        stripes.setdefault(int(lf.laser), {}).setdefault(lf.turntable_step, []).append(Stripe(int(lf.laser_step), q))
+        if progress:
+            progress(i + 1, len(pairs))
+    if not stripes:
+        raise FabScanError(f"{cap.path}: no laser stripe found on the board in any laser frame — is the laser on and aimed at the board?")
+    cals: dict[int, LaserCalibration] = {}
+    for lid, by_tt in sorted(stripes.items()):
+        meta = lasers_meta.get(lid, {"steps_per_revolution": 3200})
+        views = [LaserView(poses[tt][0].pixels, poses[tt][0].ids, st, tt, poses[tt][0].file) for tt, st in sorted(by_tt.items())]
+        n_steps = len({s.laser_step for v in views for s in v.stripes})
+        stepper = n_steps > 1  # a laser seen at one step only is solved as a fixed plane
+        cals[lid] = calibrate_laser(model, obj, views, stepper=stepper,
+                                    steps_per_revolution=int(meta.get("steps_per_revolution", 3200)),
+                                    fit_step_scale=fit_step_scale and stepper, laser_id=lid)
+    output = Path(output)
+    if output.exists():
+        rig = read_rig(output)
+        rig.camera = Path(camera).resolve()
+    else:
+        rig = Rig(camera=Path(camera).resolve(), turntable=None, lasers=[])
+    rig.lasers = [c.laser for _, c in sorted(cals.items())]
+    unc = dict(rig.uncertainty)
+    unc["lasers"] = {
+        str(lid): {
+            "plane_cov": c.covariance["plane"],
+            "axis_direction_cov": c.covariance.get("axis_direction"),
+            "axis_point_cov": c.covariance.get("axis_point"),
+            "normal_sigma_deg": c.normal_sigma_deg,
+            "distance_sigma_mm": c.distance_sigma_mm,
+            "axis_sigma_deg": c.axis_sigma_deg,
+            "stripe_sigma_px": c.laser_rms_px,
+        }
+        for lid, c in cals.items()
+    }
+    rig.uncertainty = unc
+    prov = dict(rig.provenance)
+    prov.setdefault("tool", "fabscan calibrate")
+    prov["laser"] = {"capture": str(Path(capture_dir).resolve()), "board_frames_without_board": missing}
+    rig.provenance = prov
+    report = {
+        "format": "fabscan.laser-report/1",
+        "lasers": {
+            str(lid): {
+                "plane": c.laser.plane, "axis": None if c.laser.axis is None else
+                {"point": c.laser.axis.point, "direction": c.laser.axis.direction},
+                "normal_sigma_deg": c.normal_sigma_deg, "distance_sigma_mm": c.distance_sigma_mm,
+                "axis_sigma_deg": c.axis_sigma_deg, "step_scale": c.step_scale,
+                "plane_rms_mm": c.plane_rms_mm, "laser_rms_px": c.laser_rms_px, "corner_rms_px": c.corner_rms_px,
+                "per_view": c.per_observation, "warnings": c.warnings,
+            }
+            for lid, c in cals.items()
+        },
+        "board_frames_without_board": missing,
+    }
+    write_rig(output, rig)
+    rpath = output.with_name("laser-report.json")
+    write_json_atomic(rpath, _jsonable(report))
+    written = [output, rpath, _plot_laser(cals, output.with_name("laser-report.png"))]
+    return LaserRun(rig, cals, report, written)
+
+
+@dataclass
+class TurntableRun:
+    rig: Rig
+    calibration: TurntableCalibration
+    report: dict[str, Any]
+    written: list[Path] = field(default_factory=list)
+
+
+def calibrate_turntable_capture(
+    capture_dir: Path | str,
+    camera: Path | str,
+    rig_path: Path | str,
+    base_mm: float | None = None,
+    fit_step_scale: bool = True,
+) -> TurntableRun:
+    """Solve the turntable axis from a ``turntable-calibration`` capture and write it into ``rig_path``.
+
+    ``base_mm`` (default: the capture's ``board.base_mm``) is the height of the board's lowest row
+    of points above the table surface. If ``rig_path`` does not exist, a rig without lasers is written.
+    """
+    cap, model, board = _open(capture_dir, "turntable-calibration", camera)
+    boards, missing = detect_board_frames(cap, board)
+    if base_mm is None:
+        base_mm = (cap.board or {}).get("base_mm")
+    obs = [BoardObservation(b.turntable_step, b.pixels, b.ids, b.file) for b in boards]
+    cal = calibrate_turntable(model, board.object_points(), obs, cap.turntable_steps_per_revolution,
+                              base_mm=base_mm, fit_step_scale=fit_step_scale)
+    rig_path = Path(rig_path)
+    rig = read_rig(rig_path) if rig_path.exists() else Rig(camera=Path(camera).resolve(), turntable=None, lasers=[])
+    rig.turntable = cal.turntable
+    unc = dict(rig.uncertainty)
+    unc["turntable"] = {
+        "axis_cov": cal.covariance["axis"], "point_cov": cal.covariance["point"],
+        "step_scale_sigma": cal.step_scale_sigma, "axis_sigma_deg": cal.axis_sigma_deg,
+        "point_sigma_mm": cal.point_sigma_mm, "pixel_sigma_px": cal.pixel_sigma,
+    }
+    rig.uncertainty = unc
+    prov = dict(rig.provenance)
+    prov.setdefault("tool", "fabscan calibrate")
+    prov["turntable"] = {"capture": str(Path(capture_dir).resolve()), "board_frames_without_board": missing,
+                         "rms_px": cal.rms_px, "step_scale": cal.step_scale}
+    rig.provenance = prov
+    write_rig(rig_path, rig)
+    report = {
+        "format": "fabscan.turntable-report/1",
+        "axis": cal.turntable.axis, "point": cal.turntable.point, "direction": cal.turntable.direction,
+        "axis_sigma_deg": cal.axis_sigma_deg, "point_sigma_mm": cal.point_sigma_mm,
+        "step_scale": cal.step_scale, "step_scale_sigma": cal.step_scale_sigma,
+        "rms_px": cal.rms_px, "pixel_sigma_px": cal.pixel_sigma, "angle_span_deg": cal.angle_span_deg,
+        "frames": [{"file": o.name, "turntable_step": o.turntable_step, "rms_px": float(r)} for o, r in zip(obs, cal.frame_rms_px)],
+        "board_frames_without_board": missing, "warnings": cal.warnings,
+    }
+    rpath = rig_path.with_name("turntable-report.json")
+    write_json_atomic(rpath, _jsonable(report))
+    return TurntableRun(rig, cal, report, [rig_path, rpath])
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _plot_laser(cals: dict[int, LaserCalibration], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for lid, c in cals.items():
+        P = np.concatenate(c.points_cam)
+        axes[0].scatter(P[:, 0], P[:, 2], s=1, label=f"laser {lid}")
+        res = [v["plane_rms_mm"] for v in c.per_observation]
+        axes[1].plot(res, "o-", label=f"laser {lid}")
+    axes[0].set_xlabel("x (mm, camera)")
+    axes[0].set_ylabel("z (mm, camera)")
+    axes[0].set_title("laser points on the boards (top view)")
+    axes[0].legend()
+    axes[1].set_xlabel("board pose")
+    axes[1].set_ylabel("RMS distance from the plane (mm)")
+    axes[1].set_title("plane-fit residuals per board pose")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
