@@ -1,0 +1,150 @@
+"""The whole pipeline on the simulated FabScan: captures, calibrations, scan, reconstruction.
+
+Every stage is the same library call its command makes, and every result is scored against the
+simulator's truth as it goes, so the demo shows both how to run the toolkit and how far each
+stage is from the truth.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.rig import Rig, read_rig
+
+
+@dataclass
+class StageResult:
+    """One stage: its name, seconds, the files it wrote, and figures to print (name → text)."""
+
+    name: str
+    seconds: float
+    outputs: list[Path]
+    figures: dict[str, str] = field(default_factory=dict)
+
+
+def rig_errors(est: Rig, truth: Rig) -> dict[str, float]:
+    """Errors of an estimated rig against the truth (degrees and mm, camera frame).
+
+    Laser planes: normal angle and the plane's offset where the object stands (at the true
+    turntable point); stepper axes: direction angle; turntable: axis angle, and the axis point's
+    distance from the true axis (across it) and along it (the table surface height).
+    """
+    out: dict[str, float] = {}
+    c = truth.turntable.point if truth.turntable is not None else np.zeros(3)
+    for las in est.lasers:
+        t = truth.laser(las.id)
+        q = t.plane if t.plane[:3] @ las.plane[:3] > 0 else -t.plane
+        out[f"laser{las.id}_normal_deg"] = math.degrees(math.acos(min(1.0, abs(las.plane[:3] @ q[:3]))))
+        out[f"laser{las.id}_offset_mm"] = abs((las.plane[:3] @ c - las.plane[3]) - (q[:3] @ c - q[3]))
+        if las.axis is not None and t.axis is not None:
+            out[f"laser{las.id}_axis_deg"] = math.degrees(math.acos(min(1.0, abs(las.axis.direction @ t.axis.direction))))
+    if est.turntable is not None and truth.turntable is not None:
+        a, ta = est.turntable.axis, truth.turntable.axis
+        out["turntable_axis_deg"] = math.degrees(math.acos(min(1.0, a @ ta)))
+        d = est.turntable.point - truth.turntable.point
+        out["turntable_point_across_mm"] = float(np.linalg.norm(d - (d @ ta) * ta))
+        out["turntable_point_along_mm"] = float(abs(d @ ta))
+    return out
+
+
+def run_demo(
+    out_dir: Path | str,
+    quick: bool = False,
+    scene: Path | str | None = None,
+    seed: int = 0,
+    report: Callable[[StageResult], None] | None = None,
+) -> list[StageResult]:
+    """Run every stage on the built-in simulated scanner into ``out_dir``; returns the stages.
+
+    ``quick`` uses the simulator's small preset (640x480, short sequences); the default is the
+    full 1280x960 scanner. ``report`` is called after each stage (e.g. to print it).
+    """
+    from acquire.sim import simulate_capture
+    from calib.camera_files import calibrate_camera_files
+    from calib.rig_files import calibrate_laser_capture, calibrate_turntable_capture
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    preset = "small" if quick else "full"
+    cap_dir, cal_dir = out / "captures", out / "calibration"
+    stages: list[StageResult] = []
+
+    def stage(name: str, fn: Callable[[], tuple[list[Path], dict[str, str]]]) -> None:
+        t0 = time.perf_counter()
+        outputs, figures = fn()
+        st = StageResult(name, time.perf_counter() - t0, outputs, figures)
+        stages.append(st)
+        if report:
+            report(st)
+
+    def capture(kind: str, name: str, **opts: Any):
+        def fn():
+            s = simulate_capture(kind, cap_dir / name, scene=scene, preset=preset, seed=seed, overwrite=True, **opts)
+            return [cap_dir / name], {"frames": str(getattr(s, "frames_total", "")) or "done"}
+        return fn
+
+    stage("acquire camera-calibration (simulated)", capture("camera-calibration", "camera"))
+
+    camera_path = cal_dir / "camera.cameramodel"
+
+    def camera():
+        run = calibrate_camera_files([cap_dir / "camera"], None, camera_path)
+        truth = read_rig(cap_dir / "camera" / "truth" / "rig.json").load_camera()
+        est, tr = run.calibration.intrinsics, truth.intrinsics()[1]
+        sig = run.calibration.intrinsics_sigma
+        figs = {
+            "RMS": f"{run.calibration.rms_per_point:.3f} px per point",
+            "fx, fy, cx, cy error": ", ".join(f"{e - t:+.2f}" for e, t in zip(est[:4], tr[:4])) + " px",
+            "within 2 sigma": f"{int(np.sum(np.abs(est - tr) < 2 * sig))} of {len(est)} intrinsics",
+        }
+        return run.written[:3], figs
+
+    stage("calibrate camera", camera)
+    stage("acquire laser-calibration (simulated)", capture("laser-calibration", "laser"))
+    rig_path = cal_dir / "rig.json"
+
+    def laser():
+        run = calibrate_laser_capture(cap_dir / "laser", camera_path, rig_path)
+        errs = rig_errors(run.rig, read_rig(cap_dir / "laser" / "truth" / "rig.json"))
+        figs = {}
+        for lid, c in run.calibrations.items():
+            figs[f"laser {lid} normal"] = f"error {errs[f'laser{lid}_normal_deg']:.4f}° (1σ {c.normal_sigma_deg:.4f}°)"
+            figs[f"laser {lid} plane at the object"] = f"error {errs[f'laser{lid}_offset_mm']:.4f} mm"
+            if f"laser{lid}_axis_deg" in errs:
+                figs[f"laser {lid} axis"] = f"error {errs[f'laser{lid}_axis_deg']:.3f}° (1σ {c.axis_sigma_deg:.3f}°)"
+        return run.written, figs
+
+    stage("calibrate laser", laser)
+    stage("acquire turntable-calibration (simulated)", capture("turntable-calibration", "turntable"))
+
+    def turntable():
+        run = calibrate_turntable_capture(cap_dir / "turntable", camera_path, rig_path)
+        errs = rig_errors(run.rig, read_rig(cap_dir / "turntable" / "truth" / "rig.json"))
+        c = run.calibration
+        figs = {
+            "axis": f"error {errs['turntable_axis_deg']:.4f}° (1σ {c.axis_sigma_deg:.4f}°)",
+            "axis point": f"error {errs['turntable_point_across_mm']:.3f} mm across, "
+                          f"{errs['turntable_point_along_mm']:.3f} mm along (1σ {c.point_sigma_mm:.3f} mm)",
+            "steps per revolution": f"fits {c.turntable.steps_per_revolution / c.step_scale:.1f}",
+        }
+        return run.written, figs
+
+    stage("calibrate turntable", turntable)
+    stage("acquire scan (simulated cone)", capture("scan", "scan"))
+    return stages
+
+
+def format_stage(st: StageResult) -> str:
+    """A stage as printed: name and time, its figures, where its outputs are."""
+    lines = [f"== {st.name} ({st.seconds:.1f} s)"]
+    lines += [f"   {k}: {v}" for k, v in st.figures.items()]
+    if st.outputs:
+        lines.append("   wrote: " + ", ".join(str(p) for p in st.outputs))
+    return "\n".join(lines)
