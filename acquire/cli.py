@@ -1,19 +1,24 @@
-"""``acquire``: take a scan or a calibration capture with the simulated (or, later, the real) scanner.
+"""``acquire``: take a scan or a calibration capture with the simulated or the real scanner.
 
     acquire scan --device sim --scene datasets/scenes/cone.toml -o CAPTURE
+    acquire scan --device serial:/dev/ttyACM0 --camera 0 --resolution normal -o CAPTURE
+    acquire scan --device serial -o CAPTURE          # the first FabScan found
     acquire camera-calibration --preset small -o CAPTURE
     acquire laser-calibration | turntable-calibration ... -o CAPTURE
-    acquire scan -o CAPTURE --resume        # continue an interrupted capture
+    acquire scan -o CAPTURE --resume        # continue an interrupted capture (same device)
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
+from pathlib import Path
 
 from calib.errors import FabScanError
 
 KINDS = ("scan", "camera-calibration", "laser-calibration", "turntable-calibration")
+RESOLUTION_NAMES = ("lowest", "low", "normal", "high", "higher", "overkill")
 
 
 def _int_list(text: str) -> list[int]:
@@ -23,24 +28,63 @@ def _int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{text}'") from None
 
 
+def _device(text: str) -> str:
+    if text in ("sim", "serial") or text.startswith("serial:"):
+        return text
+    raise argparse.ArgumentTypeError(f"expected sim, serial or serial:PORT, got '{text}'")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        return w, h
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 1280x960, got '{text}'") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="acquire", description="Take FabScan captures (scan or calibration).")
     sub = p.add_subparsers(dest="kind", required=True, metavar="KIND")
     for kind in KINDS:
         s = sub.add_parser(kind, help=f"take a {kind} capture")
         s.add_argument("-o", "--output", required=True, help="capture directory to write")
-        s.add_argument("--device", default="sim", choices=("sim", "serial"), help="scanner (default: sim)")
-        s.add_argument("--scene", default=None, help="simulated scene file (default: datasets/scenes/cone.toml)")
-        s.add_argument("--preset", default="full", choices=("full", "small"),
-                       help="full: scene resolution and full sequences; small: half resolution, short sequences")
-        s.add_argument("--seed", type=int, default=0, help="noise seed of the simulator (default 0)")
+        s.add_argument("--device", default=None, type=_device, metavar="sim|serial[:PORT]",
+                       help="scanner: sim (default), serial (the first FabScan found) or serial:PORT; "
+                            "on --resume the capture's own kind of device")
         s.add_argument("--resume", action="store_true", help="continue an interrupted capture in --output")
         s.add_argument("--overwrite", action="store_true", help="replace a capture already in --output")
+        g = s.add_argument_group("simulator (--device sim)")
+        g.add_argument("--scene", default=None, help="simulated scene file (default: datasets/scenes/cone.toml)")
+        g.add_argument("--preset", default="full", choices=("full", "small"),
+                       help="full: scene resolution and full sequences; small: half resolution, short sequences")
+        g.add_argument("--seed", type=int, default=0, help="noise seed of the simulator (default 0)")
+        h = s.add_argument_group("real scanner (--device serial)")
+        h.add_argument("--camera", default=None, metavar="N|PATH",
+                       help="camera index or device path (/dev/video2) or video file (default 0)")
+        h.add_argument("--size", type=_size, default=None, metavar="WxH",
+                       help="camera resolution to ask for (default 1280x960; on resume the capture's)")
+        h.add_argument("--exposure", type=float, default=None,
+                       help="fixed exposure in the driver's units (V4L2: 100 us); default: the automatic "
+                            "exposure's value once settled, then locked")
+        h.add_argument("--focus", type=float, default=None, help="fixed focus (driver units); autofocus is off")
+        h.add_argument("--step-rate", type=int, default=2000, help="top step rate, microsteps/s (default 2000)")
+        h.add_argument("--acceleration", type=int, default=10000,
+                       help="acceleration, microsteps/s^2, 0 for none (default 10000)")
+        h.add_argument("--fixed-laser", action="store_true", help="the laser has no stepper")
+        h.add_argument("--board", default=None,
+                       help="calibration board, e.g. chessboard:9x6:15mm (calibration kinds)")
         if kind == "scan":
-            s.add_argument("--steps", type=int, default=None,
+            r = s.add_mutually_exclusive_group()
+            r.add_argument("--resolution", choices=RESOLUTION_NAMES, default=None,
+                           help="turntable step: lowest 18, low 9, normal 4.5, high 2.25, higher 1.125, "
+                                "overkill 0.1125 degrees")
+            r.add_argument("--steps", type=int, default=None,
                            help="turntable positions per revolution (full: 400, small: 60)")
+            s.add_argument("--degrees", type=float, default=None,
+                           help="scan only this many degrees of the revolution (default 360)")
             s.add_argument("--laser-steps", type=_int_list, default=None,
-                           help="positions of a movable laser while scanning, e.g. -100,0,100 (default 0)")
+                           help="positions of a movable laser while scanning, e.g. -100,0,100 (default 0); "
+                                "swept forward and back at alternate turntable positions")
             s.add_argument("--no-texture", action="store_true", help="take no texture frames")
         elif kind == "camera-calibration":
             s.add_argument("--poses", type=int, default=None, help="board poses (full: 30, small: 24)")
@@ -50,42 +94,143 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Progress:
+    """A one-line progress bar on a terminal: frames, the turntable's angle, frames/s and time left."""
+
+    def __init__(self, kind: str, stream=None, width: int = 24) -> None:
+        self.kind = kind
+        self.stream = stream if stream is not None else sys.stderr
+        self.width = width
+        self.angle: float | None = None
+        self.t0 = time.monotonic()
+        self.first: int | None = None
+        self.shown = False
+
+    def frame(self, turntable_step: int, steps_per_revolution: int) -> None:
+        self.angle = 360.0 * turntable_step / steps_per_revolution
+
+    def line(self, done: int, total: int, now: float | None = None) -> str:
+        now = time.monotonic() if now is None else now
+        if self.first is None:
+            self.first = done - 1  # frames already there when this run began
+        taken, elapsed = done - self.first, now - self.t0
+        filled = int(self.width * done / total) if total else self.width
+        text = f"{self.kind} [{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} frames"
+        if self.angle is not None:
+            text += f"  {self.angle:7.2f} deg"
+        if taken > 0 and elapsed > 0:
+            left = (total - done) * elapsed / taken
+            text += f"  {taken / elapsed:.1f} fr/s  left {int(left) // 60}:{int(left) % 60:02d}"
+        return text
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.stream.isatty():
+            print("\r" + self.line(done, total), end="", file=self.stream, flush=True)
+            self.shown = True
+
+    def end(self) -> None:
+        if self.shown:
+            print(file=self.stream)
+            self.shown = False
+
+
+def _sequence_options(args: argparse.Namespace) -> dict:
+    if args.kind == "scan":
+        from acquire.sequences import resolution_positions
+
+        positions = resolution_positions(args.resolution) if args.resolution else args.steps
+        return {"scan_positions": positions, "scan_degrees": args.degrees, "laser_steps": args.laser_steps,
+                "texture": False if args.no_texture else None}
+    if args.kind == "camera-calibration":
+        return {"board_poses": args.poses}
+    if args.kind == "turntable-calibration":
+        return {"turntable_positions": args.steps}
+    return {}
+
+
+def _which_device(args: argparse.Namespace) -> str:
+    """The device to use: as given; on resume by default the one the capture was taken with."""
+    stored = None
+    if args.resume and (Path(args.output) / "capture.json").is_file():
+        from acquire.capture import read_capture
+
+        stored = read_capture(args.output).device.get("name")
+    if args.device is None:
+        return "serial" if stored == "fabscan-serial" else "sim"
+    if stored is not None and (stored == "fabscan-sim") != (args.device == "sim"):
+        raise FabScanError(f"{args.output}: was taken with {stored}; resume it with the same kind of device")
+    return args.device
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    options = {}
-    if args.kind == "scan":
-        options = {"scan_positions": args.steps, "laser_steps": args.laser_steps,
-                   "texture": False if args.no_texture else None}
-    elif args.kind == "camera-calibration":
-        options = {"board_poses": args.poses}
-    elif args.kind == "turntable-calibration":
-        options = {"turntable_positions": args.steps}
+    options = _sequence_options(args)
+    progress = Progress(args.kind)
+    device = "sim"
+    # a capture already there and not ours to continue is not this run's to offer resuming
+    args.writes = args.resume or args.overwrite or not (Path(args.output) / "capture.json").exists()
     try:
-        if args.device != "sim":
-            raise FabScanError("the serial scanner is not supported by acquire yet; use --device sim")
-        from acquire.sim import simulate_capture
+        device = _which_device(args)
+        if device == "sim":
+            from acquire.sim import simulate_capture
 
-        def progress(done: int, total: int) -> None:
-            if sys.stderr.isatty():
-                print(f"\r{args.kind}: frame {done}/{total}", end="", file=sys.stderr, flush=True)
-
-        summary = simulate_capture(
-            args.kind, args.output, scene=args.scene, preset=args.preset, seed=args.seed,
-            resume=args.resume, overwrite=args.overwrite, progress=progress, **options,
-        )
+            summary = simulate_capture(
+                args.kind, args.output, scene=args.scene, preset=args.preset, seed=args.seed,
+                resume=args.resume, overwrite=args.overwrite, progress=progress, **options,
+            )
+        else:
+            summary = _hardware(args, device, options, progress)
     except FabScanError as e:
-        print(f"acquire: error: {e}", file=sys.stderr)
+        progress.end()
+        print(f"acquire: error: {e}{_kept(args)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\nacquire: interrupted; continue with: acquire {args.kind} -o {args.output} --resume",
-              file=sys.stderr)
+        progress.end()
+        print(f"acquire: interrupted{_kept(args) or '; nothing was written'}", file=sys.stderr)
         return 130
-    if sys.stderr.isatty():
-        print(file=sys.stderr)
+    progress.end()
     resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
+    truth = f"; ground truth in {summary.path / 'truth'}" if device == "sim" else ""
     print(f"{summary.kind}: {summary.frames_taken} frames taken{resumed}, {summary.frames_total} in "
-          f"{summary.path} ({summary.seconds:.1f} s); ground truth in {summary.path / 'truth'}")
+          f"{summary.path} ({summary.seconds:.1f} s){truth}")
     return 0
+
+
+def _kept(args: argparse.Namespace) -> str:
+    """The resume hint after an error, if this run left a capture with frames on disk."""
+    if not args.writes:
+        return ""
+    try:
+        from acquire.capture import read_capture
+
+        n = len(read_capture(args.output).frames)
+    except (FabScanError, OSError):
+        return ""
+    if not n:
+        return ""
+    return f"; the {n} frames so far are kept: continue with acquire {args.kind} -o {args.output} --resume"
+
+
+def _hardware(args: argparse.Namespace, device: str, options: dict, progress: Progress):
+    from acquire.hardware import hardware_capture
+    from acquire.sequences import preset_options
+    from calib.boards import parse_board
+
+    port = device.partition(":")[2] or None
+    if args.kind != "scan" and args.board is None and not args.resume:
+        raise FabScanError(f"a {args.kind} capture needs the board: give --board, e.g. chessboard:9x6:15mm")
+    board = parse_board(args.board) if args.board else None
+    opts = preset_options(args.preset, **options)
+
+    def on_frame(frame, shot) -> None:
+        progress.frame(frame.turntable_step, 3200)
+
+    scanner_options = {"exposure": args.exposure, "focus": args.focus, "step_rate": args.step_rate,
+                       "acceleration": args.acceleration or None, "laser_movable": not args.fixed_laser}
+    if args.size is not None:
+        scanner_options["size"] = args.size
+    return hardware_capture(args.kind, args.output, port, args.camera, opts, board=board, resume=args.resume,
+                            overwrite=args.overwrite, progress=progress, on_frame=on_frame, **scanner_options)
 
 
 if __name__ == "__main__":
