@@ -1,0 +1,223 @@
+"""Ray-plane triangulation of laser-line pixels, into the turntable frame, with per-point uncertainty.
+
+A stripe pixel ``(u, v)`` is back-projected through the full lens model (mrcal ``unproject``) to a unit
+ray ``r`` in the camera frame; the 3D point is where that ray meets the laser plane ``n·x = d`` of the
+frame's laser step::
+
+    X = r · d / (n·r)                                    (camera frame, mm)
+
+then it is taken into the turntable frame at step 0 by undoing the frame's turntable rotation
+(:meth:`calib.rig.Turntable.camera_to_object`), so every point lands on the object where it was seen.
+Rays within ``asin(min_cos)`` of parallel to the plane (``|n·r| < min_cos``), or meeting it behind the
+camera, are dropped, never turned into far-away points.
+
+Uncertainty (first order, camera frame; the rotation into the turntable frame keeps its size):
+
+- the laser plane: ``J_n = -X rᵀ / (n·r)``, ``J_d = r / (n·r)`` against the plane's 4x4 covariance over
+  ``(nx, ny, nz, d)`` (``uncertainty.lasers[id].plane_cov``); for a laser on a stepper the covariance is
+  carried to the frame's laser step through :meth:`calib.rig.Laser.plane_at_step` (numerically), with
+  the axis direction and point covariances when the rig has them;
+- the stripe centre: ``stripe_sigma_px`` across the stripe, taken as noise of the column ``u``;
+  ``dX/du = (d/(n·r)) (I - r nᵀ/(n·r)) · dr/du`` with ``dr/du`` by central differences through mrcal.
+
+Each point's ``sigma`` is the **worst-direction** standard deviation, ``sqrt(λ_max(C))`` of its 3x3
+covariance ``C`` (mm). Not included: the camera's own projection uncertainty and the turntable axis'.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.camera_model import unproject
+from calib.errors import FormatError
+from calib.pose import intersect_rays_plane
+from calib.rig import Laser, LaserAxis, Rig
+
+__all__ = [
+    "DEFAULT_MIN_COS",
+    "pixel_rays",
+    "ray_column_derivative",
+    "triangulate_rays",
+    "plane_covariance_at_step",
+    "point_covariance",
+    "worst_sigma",
+    "TriangulatedPoints",
+    "Triangulator",
+]
+
+DEFAULT_MIN_COS = 0.05
+"""Smallest ``|n·r|`` kept: a ray within ~2.9° of the laser plane gives a point too sensitive to trust."""
+
+_DU_PX = 0.05  # column step of the numerical ray derivative, px
+
+
+def pixel_rays(model, pixels: np.ndarray) -> np.ndarray:
+    """Unit rays (N,3) in the camera frame for stripe pixels (N,2) ``(u, v)`` px, lens distortion undone."""
+    return unproject(model, np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
+
+
+def ray_column_derivative(model, pixels: np.ndarray, du_px: float = _DU_PX) -> np.ndarray:
+    """``dr/du`` (N,3), per px: how the unit ray of pixels (N,2) turns when the column ``u`` moves."""
+    p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    step = np.array([du_px, 0.0])
+    return (pixel_rays(model, p + step) - pixel_rays(model, p - step)) / (2.0 * du_px)
+
+
+def triangulate_rays(rays: np.ndarray, plane: np.ndarray,
+                     min_cos: float = DEFAULT_MIN_COS) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N,3) mm where camera rays (N,3) meet ``plane`` (4,) ``(n, d)``; and the valid mask (N,).
+
+    Rays nearly parallel to the plane (``|n·r| <= min_cos |r|``) or meeting it behind the camera are
+    invalid; their points are NaN.
+    """
+    return intersect_rays_plane(np.asarray(rays, dtype=np.float64).reshape(-1, 3),
+                                np.asarray(plane, dtype=np.float64), min_cos)
+
+
+def _plane_of(params: np.ndarray, steps_per_revolution: int, step: int) -> np.ndarray:
+    """The plane at ``step`` of a stepper laser given as 10 numbers: plane (4), axis point (3), direction (3)."""
+    las = Laser(0, params[:4], LaserAxis(params[4:7], params[7:10]), steps_per_revolution)
+    return las.plane_at_step(step)
+
+
+def plane_covariance_at_step(laser: Laser, uncertainty: dict | None, step: int) -> np.ndarray | None:
+    """Covariance (4,4) of ``laser.plane_at_step(step)`` over ``(nx, ny, nz, d)``, camera frame (mm).
+
+    ``uncertainty`` is the rig's ``uncertainty.lasers[id]`` block (or None). Its ``plane_cov`` is the
+    step-0 plane's; for a stepper laser it is carried to ``step`` through the rotation about the axis
+    (Jacobian by central differences), adding ``axis_direction_cov`` and ``axis_point_cov`` if present.
+    Returns None when the rig has no plane covariance for this laser.
+    """
+    if not uncertainty or uncertainty.get("plane_cov") is None:
+        return None
+    try:
+        P = np.asarray(uncertainty["plane_cov"], dtype=np.float64).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise FormatError(f"laser {laser.id}: uncertainty plane_cov must be a 4x4 matrix") from None
+    if laser.axis is None or step == 0:
+        return P
+    x0 = np.concatenate([laser.plane, laser.axis.point, laser.axis.direction])
+    C = np.zeros((10, 10))
+    C[:4, :4] = P
+    for key, sl in (("axis_point_cov", slice(4, 7)), ("axis_direction_cov", slice(7, 10))):
+        if uncertainty.get(key) is not None:
+            C[sl, sl] = np.asarray(uncertainty[key], dtype=np.float64).reshape(3, 3)
+    J = np.empty((4, 10))
+    for i in range(10):
+        h = 1e-6 * max(1.0, abs(x0[i]))
+        xp, xm = x0.copy(), x0.copy()
+        xp[i] += h
+        xm[i] -= h
+        J[:, i] = (_plane_of(xp, laser.steps_per_revolution, step)
+                   - _plane_of(xm, laser.steps_per_revolution, step)) / (2.0 * h)
+    return J @ C @ J.T
+
+
+def point_covariance(rays: np.ndarray, points_cam: np.ndarray, plane: np.ndarray,
+                     plane_cov: np.ndarray | None, ray_du: np.ndarray | None,
+                     column_sigma_px: float | None) -> np.ndarray:
+    """First-order covariance (N,3,3), mm², of ray-plane points from the plane's and the column's noise.
+
+    rays (N,3) unit camera rays, points_cam (N,3) their points ``X = r d/(n·r)`` (camera frame, mm),
+    plane (4,) ``(n, d)``, plane_cov (4,4) or None, ray_du (N,3) ``dr/du`` per px or None,
+    column_sigma_px the stripe centre's noise across the stripe (px) or None.
+    """
+    r = np.asarray(rays, dtype=np.float64)
+    X = np.asarray(points_cam, dtype=np.float64)
+    n, d = plane[:3], float(plane[3])
+    nr = r @ n                                           # (N,)
+    C = np.zeros((len(r), 3, 3))
+    if plane_cov is not None:
+        J = np.empty((len(r), 3, 4))
+        J[:, :, :3] = -X[:, :, None] * r[:, None, :] / nr[:, None, None]
+        J[:, :, 3] = r / nr[:, None]
+        C += J @ plane_cov @ J.transpose(0, 2, 1)
+    if ray_du is not None and column_sigma_px:
+        dr = np.asarray(ray_du, dtype=np.float64)
+        # (d/(n·r)) (dr - r (n·dr)/(n·r)): the ray's own scale drops out
+        dX = (d / nr)[:, None] * (dr - r * ((dr @ n) / nr)[:, None])
+        C += (column_sigma_px ** 2) * dX[:, :, None] * dX[:, None, :]
+    return C
+
+
+def worst_sigma(cov: np.ndarray) -> np.ndarray:
+    """Worst-direction standard deviation (N,) = sqrt of the largest eigenvalue of covariances (N,3,3)."""
+    w = np.linalg.eigvalsh(np.asarray(cov, dtype=np.float64))
+    return np.sqrt(np.maximum(w[:, -1], 0.0))
+
+
+@dataclass(frozen=True)
+class TriangulatedPoints:
+    """The points of one laser frame that survived triangulation.
+
+    positions: (M,3) float64 mm, turntable frame at step 0 (the object's frame).
+    points_cam: (M,3) float64 mm, camera frame at the frame's turntable step.
+    pixel: (M,2) float64 ``(u, v)`` px of the stripe samples (pixel-centre convention).
+    sigma: (M,) float64 mm worst-direction standard deviation, or None without uncertainty.
+    kept: (N,) bool over the input pixels: which ones gave a point.
+    """
+
+    positions: np.ndarray
+    points_cam: np.ndarray
+    pixel: np.ndarray
+    sigma: np.ndarray | None
+    kept: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+
+class Triangulator:
+    """Stripe pixels → turntable-frame points for one rig (camera model loaded once).
+
+    ``rig`` a :class:`calib.rig.Rig`; ``model`` its mrcal camera model (loaded from the rig if None);
+    ``min_cos`` the smallest ``|n·r|`` kept; ``with_sigma`` False skips the uncertainty even where the rig
+    has it. The plane and its covariance are computed once per (laser, laser step).
+    """
+
+    def __init__(self, rig: Rig, model=None, *, min_cos: float = DEFAULT_MIN_COS, with_sigma: bool = True):
+        self.rig = rig
+        self.model = model if model is not None else rig.load_camera()
+        self.min_cos = float(min_cos)
+        self.with_sigma = bool(with_sigma)
+        self._planes: dict[tuple[int, int], tuple[np.ndarray, np.ndarray | None, float | None]] = {}
+
+    def laser_uncertainty(self, laser_id: int) -> dict | None:
+        """The rig's ``uncertainty.lasers[id]`` block, or None."""
+        lasers = (self.rig.uncertainty or {}).get("lasers") or {}
+        return lasers.get(str(laser_id)) or lasers.get(laser_id)
+
+    def has_sigma(self, laser_id: int) -> bool:
+        """Whether points of this laser get a sigma (the rig has its plane covariance or stripe noise)."""
+        u = self.laser_uncertainty(laser_id)
+        return self.with_sigma and bool(u) and (u.get("plane_cov") is not None
+                                                or bool(u.get("stripe_sigma_px")))
+
+    def plane(self, laser_id: int, laser_step: int) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+        """``(plane (4,), plane covariance (4,4) or None, stripe sigma px or None)`` at a laser step."""
+        key = (int(laser_id), int(laser_step))
+        if key not in self._planes:
+            laser = self.rig.laser(laser_id)
+            unc = self.laser_uncertainty(laser_id) if self.with_sigma else None
+            cov = plane_covariance_at_step(laser, unc, laser_step) if unc else None
+            s_px = float(unc["stripe_sigma_px"]) if unc and unc.get("stripe_sigma_px") else None
+            self._planes[key] = (laser.plane_at_step(laser_step), cov, s_px)
+        return self._planes[key]
+
+    def triangulate(self, pixels: np.ndarray, laser_id: int, laser_step: int,
+                    turntable_step: int) -> TriangulatedPoints:
+        """Points of stripe pixels (N,2) ``(u, v)`` seen with laser ``laser_id`` at ``laser_step`` and the
+        table at ``turntable_step``: turntable frame at step 0, mm (see :class:`TriangulatedPoints`)."""
+        px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        plane, cov, s_px = self.plane(laser_id, laser_step)
+        rays = pixel_rays(self.model, px)
+        pts, valid = triangulate_rays(rays, plane, self.min_cos)
+        pts, rays, pxk = pts[valid], rays[valid], px[valid]
+        sigma = None
+        if cov is not None or s_px:
+            du = ray_column_derivative(self.model, pxk) if s_px else None
+            sigma = worst_sigma(point_covariance(rays, pts, plane, cov, du, s_px))
+        obj = self.rig.turntable.camera_to_object(pts, turntable_step)
+        return TriangulatedPoints(obj, pts, pxk, sigma, valid)
