@@ -102,9 +102,11 @@ def detect_chessboard(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions) 
     """Inner corners (N,2) of a ``cols`` x ``rows`` chessboard, or None; and the method used."""
     size = (board.cols, board.rows)
     if opt.detector in ("auto", "sb"):
-        ok, pts = cv2.findChessboardCornersSB(
-            grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
-        )
+        # histogram normalisation helps low-contrast views but loses dark ones: try both
+        for flags in (cv2.CALIB_CB_ACCURACY, cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE):
+            ok, pts = cv2.findChessboardCornersSB(grey, size, flags=flags)
+            if ok:
+                break
         if ok:
             if opt.refine:
                 return _subpix(grey, pts, opt).reshape(-1, 2), "sb+subpix"
