@@ -1,0 +1,117 @@
+"""``reconstruct``: a scan capture and a rig → points, mesh and a report (thin: parse, call, print).
+
+``reconstruct CAPTURE --rig rig.json -o OUT/`` runs :func:`reconstruct.scan.reconstruct_capture`;
+``reconstruct accuracy ...`` hands over to :mod:`reconstruct.accuracy_cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from calib.errors import FabScanError
+
+PROG = "reconstruct"
+
+
+def _parser() -> argparse.ArgumentParser:
+    from reconstruct.scan import MESH_FORMATS, POINT_FORMATS
+
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Reconstruct a turntable laser scan: points (turntable frame, mm), a watertight mesh and "
+                    "reconstruct-report.json. `reconstruct accuracy ...` compares a result with a reference.",
+    )
+    p.add_argument("capture", type=Path, help="scan capture directory (fabscan.capture/1, kind scan)")
+    p.add_argument("--rig", type=Path, required=True, help="rig file (fabscan.rig/1)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    p.add_argument("--format", choices=tuple(POINT_FORMATS), default="ply",
+                   help="point cloud format (default: binary PLY with normals, colours and sigma)")
+    p.add_argument("--mesh", action=argparse.BooleanOptionalAction, default=True, help="mesh the points (default on)")
+    p.add_argument("--mesh-format", choices=tuple(MESH_FORMATS), default="stl", help="mesh format (default binary STL)")
+    p.add_argument("--mesh-depth", type=int, default=None, help="Poisson octree depth (default: from the point spacing)")
+    p.add_argument("--positive-octant", action="store_true", help="move the mesh to x, y, z >= 1 mm (STL rule)")
+    p.add_argument("--lower-limit", type=float, default=0.5, metavar="MM",
+                   help="drop points lower than this above the table (default 0.5 mm)")
+    p.add_argument("--roi-radius", type=float, default=None, metavar="MM",
+                   help="region-of-interest cylinder radius about the axis (default 100 mm)")
+    p.add_argument("--roi-height", type=float, default=None, metavar="MM", help="ROI height (default unlimited)")
+    p.add_argument("--no-outliers", action="store_true", help="skip statistical outlier removal")
+    p.add_argument("--outlier-std", type=float, default=2.0, help="outlier threshold in std devs (default 2)")
+    p.add_argument("--no-colour", action="store_true", help="do not colour points from texture frames")
+    p.add_argument("--no-sigma", action="store_true", help="no per-point standard deviation")
+    p.add_argument("--workers", type=int, default=None, metavar="N", help="parallel workers (default: CPU count)")
+    p.add_argument("--parallel", choices=("thread", "process"), default="thread", help="worker kind (default thread)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _accuracy(argv: list[str]) -> int:
+    try:
+        from reconstruct import accuracy_cli
+    except ModuleNotFoundError as e:
+        if e.name != "reconstruct.accuracy_cli":
+            raise
+        print(f"{PROG} accuracy: error: the accuracy report is not available (reconstruct/accuracy_cli.py is missing)",
+              file=sys.stderr)
+        return 2
+    return int(accuracy_cli.main(argv) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "accuracy":
+        return _accuracy(argv[1:])
+    args = _parser().parse_args(argv)
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+    options = ReconstructOptions(
+        point_format=args.format, mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
+        positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
+        roi_height_mm=args.roi_height, outlier_std_ratio=None if args.no_outliers else args.outlier_std,
+        colour=not args.no_colour, sigma=not args.no_sigma, workers=args.workers, parallel=args.parallel,
+        progress=False if args.quiet else None,
+    )
+    try:
+        result = reconstruct_capture(args.capture, args.rig, args.output, options)
+    except FabScanError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted (nothing written)", file=sys.stderr)
+        return 130
+    print(summary(result))
+    if not result.mesh_ok:
+        print(f"{PROG}: error: the mesh failed its check and was not written: "
+              + "; ".join(result.mesh.check.problems()), file=sys.stderr)
+        return 1
+    return 0
+
+
+def summary(result) -> str:
+    """A few lines on what was written (for the terminal)."""
+    r = result.report
+    c = r["counts"]
+    s = r["seconds"]
+    lines = [
+        f"points: {result.points_path} — {r['points']['count']:,} points from {c['laser_frames']} laser frames "
+        f"({c['triangulated']:,} triangulated, {c['below_lower_limit']:,} below the lower limit, "
+        f"{c['outside_roi']:,} outside the ROI, {c['outliers']:,} outliers; "
+        f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
+    ]
+    if r["sigma"]:
+        lines.append(f"sigma: median {r['sigma']['median']:.3f} mm, 95% {r['sigma']['p95']:.3f} mm (worst direction)")
+    m = r["mesh"]
+    if m.get("requested"):
+        where = f"{result.mesh_path}" if result.mesh_path else "not written"
+        lines.append(f"mesh: {where} — {m['summary']}")
+        if m.get("bottom_closed_on_table"):
+            lines.append("mesh: bottom closed on the table plane (z = 0)")
+    lines.append(f"report: {result.report_path} — {s['total']:.1f} s (triangulate {s['triangulate_wall']:.1f} s"
+                 + (f", mesh {s['mesh']:.1f} s" if "mesh" in s else "") + ")")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

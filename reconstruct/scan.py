@@ -1,0 +1,625 @@
+"""The reconstruction of a scan capture: frames → stripe → points → filtered cloud → mesh → files.
+
+:func:`reconstruct_capture` is what the ``reconstruct`` command runs; :func:`triangulate_capture` is the
+streaming stage alone (a library user can stop there and get a :class:`PointCloud`).
+
+Streaming: the capture is split into one work unit per turntable step (its laser/background pairs, and
+the texture frame nearest that step). Workers (a thread pool by default: cv2's PNG decoder and the
+extractor's numpy work release the GIL; ``parallel="process"`` uses a process pool) decode a unit's
+frames, extract the stripe, triangulate and colour it, and return only the points; no image outlives its
+unit, so memory stays at a few frames per worker whatever the length of the scan.
+
+All points are in the turntable frame at step 0, mm (origin where the axis meets the table, z up).
+Output files go into a temporary folder inside ``out_dir`` and are renamed into place at the end, the
+report last; on any failure the temporary folder is removed, so nothing half-written is left behind.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquire.capture import Capture, Frame, read_capture
+from calib.camera_model import check_image_size, project
+from calib.errors import FabScanError, FormatError
+from calib.fileformat import write_json_atomic
+from calib.rig import Rig, read_rig
+from reconstruct.laser_line import extract_laser_line
+from reconstruct.pointcloud import (PointCloud, cylinder_roi_mask, estimate_normals, lower_limit_mask,
+                                    merge_clouds, statistical_outlier_mask)
+from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator
+
+__all__ = [
+    "POINT_FORMATS",
+    "MESH_FORMATS",
+    "REPORT_FORMAT",
+    "ReconstructOptions",
+    "ReconstructResult",
+    "ScanInput",
+    "open_scan",
+    "triangulate_capture",
+    "filter_cloud",
+    "reconstruct_capture",
+]
+
+REPORT_FORMAT = "fabscan.reconstruct-report/1"
+POINT_FORMATS = {"ply": ("points.ply", False), "ply-ascii": ("points.ply", True),
+                 "pcd": ("points.pcd", False), "pts": ("points.pts", False)}
+MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False)}
+DEFAULT_ROI_RADIUS_MM = 100.0  # the FabScan turntable's radius
+
+
+@dataclass
+class ReconstructOptions:
+    """What :func:`reconstruct_capture` does; the defaults are the ``reconstruct`` command's.
+
+    point_format: ``ply`` (binary), ``ply-ascii``, ``pcd`` or ``pts``; mesh / mesh_format: ``stl``,
+    ``stl-ascii`` or ``obj``; positive_octant: move the mesh to x, y, z >= 1 mm (STL's rule).
+    lower_limit_mm: points below this height above the table are dropped (the table itself);
+    roi_radius_mm / roi_height_mm: the region-of-interest cylinder about the axis (radius: the rig's
+    turntable radius if it states one, else 100 mm; height: unlimited); outlier_k / outlier_std_ratio:
+    statistical outlier removal (None: off). workers: parallel workers (default: CPU count);
+    parallel: ``thread`` or ``process``. colour: sample the nearest texture frame. sigma: per-point
+    standard deviation where the rig has uncertainty. min_cos: rays with ``|n·r|`` below it are dropped.
+    extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line`.
+    progress: a rich progress bar on stderr (None: only when stderr is a terminal).
+    """
+
+    point_format: str = "ply"
+    mesh: bool = True
+    mesh_format: str = "stl"
+    positive_octant: bool = False
+    lower_limit_mm: float = 0.5
+    roi_radius_mm: float | None = None
+    roi_height_mm: float | None = None
+    outlier_k: int = 16
+    outlier_std_ratio: float | None = 2.0
+    workers: int | None = None
+    parallel: str = "thread"
+    colour: bool = True
+    sigma: bool = True
+    min_cos: float = DEFAULT_MIN_COS
+    mesh_depth: int | None = None
+    extract: dict[str, Any] = field(default_factory=dict)
+    progress: bool | None = None
+
+    def check(self) -> None:
+        """Refuse options that make no sense, in one line."""
+        if self.point_format not in POINT_FORMATS:
+            raise FabScanError(f"point format '{self.point_format}' is not one of {', '.join(POINT_FORMATS)}")
+        if self.mesh_format not in MESH_FORMATS:
+            raise FabScanError(f"mesh format '{self.mesh_format}' is not one of {', '.join(MESH_FORMATS)}")
+        if self.parallel not in ("thread", "process"):
+            raise FabScanError(f"parallel must be 'thread' or 'process', not '{self.parallel}'")
+        if self.workers is not None and self.workers < 1:
+            raise FabScanError(f"workers must be at least 1, got {self.workers}")
+        if self.roi_radius_mm is not None and not self.roi_radius_mm > 0:
+            raise FabScanError(f"the ROI radius must be positive, got {self.roi_radius_mm} mm")
+        if self.roi_height_mm is not None and not self.roi_height_mm > 0:
+            raise FabScanError(f"the ROI height must be positive, got {self.roi_height_mm} mm")
+        if not math.isfinite(self.lower_limit_mm):
+            raise FabScanError("the lower limit must be a finite height in mm")
+
+
+@dataclass
+class ReconstructResult:
+    """What :func:`reconstruct_capture` produced: the files (final paths), the clouds and the report."""
+
+    points_path: Path
+    mesh_path: Path | None
+    report_path: Path
+    cloud: PointCloud
+    mesh: Any | None  # reconstruct.mesh.ScanMesh
+    report: dict[str, Any]
+
+    @property
+    def mesh_ok(self) -> bool:
+        return self.mesh is None or self.mesh.check.ok
+
+
+# ---------------------------------------------------------------- inputs
+
+
+@dataclass
+class ScanInput:
+    """A scan capture and the rig to reconstruct it with, checked against each other."""
+
+    capture: Capture
+    rig: Rig
+    rig_path: Path
+    pairs: list[tuple[Frame, Frame]]
+    textures: list[Frame]
+    frame_index: dict[str, int]
+
+
+def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
+    """Read and cross-check a scan capture and a rig; every problem is a one-line FabScanError.
+
+    Refused: a missing or unreadable capture or rig, a capture that is not a scan (a calibration
+    capture), laser frames without background frames, no laser frames at all, a rig without one of the
+    capture's lasers, a camera model for another image size than the capture's.
+    """
+    capture = read_capture(capture_dir)
+    if capture.kind != "scan":
+        raise FormatError(f"{capture.path}: is a {capture.kind} capture, not a scan (use `calibrate` for it)")
+    rig_path = Path(rig_path)
+    if not rig_path.is_file():
+        raise FormatError(f"{rig_path}: no such rig file")
+    rig = read_rig(rig_path)
+    pairs = list(capture.laser_pairs())
+    if not pairs:
+        raise FormatError(f"{capture.path}: has no laser frames — nothing to reconstruct")
+    for lid in sorted({f.laser for f, _ in pairs if f.laser is not None}):
+        try:
+            rig.laser(lid)
+        except FormatError as e:
+            raise FormatError(f"{rig_path}: {e} but {capture.path} was scanned with laser {lid}") from None
+    if any(f.laser is None for f, _ in pairs):
+        raise FormatError(f"{capture.path}: a laser frame does not say which laser was on")
+    model = rig.load_camera()
+    check_image_size(model, capture.image_size, f"{capture.path}")
+    index = {f.file: i for i, f in enumerate(capture.frames)}
+    return ScanInput(capture, rig, rig_path, pairs, capture.frames_with_role("texture"), index)
+
+
+# ---------------------------------------------------------------- streaming triangulation
+
+
+@dataclass(frozen=True)
+class _Unit:
+    turntable_step: int
+    pairs: tuple[tuple[Frame, Frame], ...]
+    texture: Frame | None
+
+
+@dataclass
+class _UnitResult:
+    turntable_step: int
+    frames: int
+    stripe_pixels: int
+    dropped_degenerate: int
+    positions: np.ndarray
+    pixel: np.ndarray
+    sigma: np.ndarray | None
+    frame: np.ndarray
+    laser: np.ndarray
+    colors: np.ndarray | None
+    seconds: dict[str, float]
+
+
+def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
+    """One unit per turntable step (in capture order), with the texture frame nearest that step."""
+    spr = scan.rig.turntable.steps_per_revolution
+    by_step: dict[int, list[tuple[Frame, Frame]]] = {}
+    for lf, bf in scan.pairs:
+        by_step.setdefault(lf.turntable_step, []).append((lf, bf))
+    tex_steps = np.array([t.turntable_step for t in scan.textures], dtype=np.int64)
+    units = []
+    for step, pairs in by_step.items():
+        tex = None
+        if colour and len(tex_steps):
+            gap = np.abs(tex_steps - step) % spr
+            gap = np.minimum(gap, spr - gap)  # steps a full turn apart see the same side
+            tex = scan.textures[int(np.argmin(gap))]
+        units.append(_Unit(step, tuple(pairs), tex))
+    return units
+
+
+def _sample_rgb(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear RGB (N,3) uint8 of a BGR or grey image at pixels (N,2) ``(u, v)``; and the in-image mask."""
+    h, w = image.shape[:2]
+    u, v = uv[:, 0], uv[:, 1]
+    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    u = np.clip(np.nan_to_num(u), 0, w - 1)
+    v = np.clip(np.nan_to_num(v), 0, h - 1)
+    u0 = np.minimum(np.floor(u).astype(np.intp), w - 2)
+    v0 = np.minimum(np.floor(v).astype(np.intp), h - 2)
+    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+    img = image if image.ndim == 3 else image[:, :, None]
+    img = img[:, :, :3]
+    c = ((1 - fu) * (1 - fv) * img[v0, u0] + fu * (1 - fv) * img[v0, u0 + 1]
+         + (1 - fu) * fv * img[v0 + 1, u0] + fu * fv * img[v0 + 1, u0 + 1])
+    c = np.clip(np.round(c), 0, 255).astype(np.uint8)
+    if c.shape[1] == 1:
+        c = np.repeat(c, 3, axis=1)
+    else:
+        c = c[:, ::-1]  # BGR → RGB
+    return c, inside
+
+
+class _Worker:
+    """Processes work units; one per process (process pool) or shared by threads."""
+
+    def __init__(self, capture: Capture, rig: Rig, frame_index: dict[str, int], options: ReconstructOptions):
+        self.capture = capture
+        self.triangulator = Triangulator(rig, min_cos=options.min_cos, with_sigma=options.sigma)
+        self.frame_index = frame_index
+        self.extract = dict(options.extract)
+
+    def __call__(self, unit: _Unit) -> _UnitResult:
+        sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
+        tri = self.triangulator
+        backgrounds: dict[str, np.ndarray] = {}
+        pos, pix, sig, frm, las = [], [], [], [], []
+        pixels_in = dropped = 0
+        for lf, bf in unit.pairs:
+            t0 = time.perf_counter()
+            if bf.file not in backgrounds:
+                backgrounds[bf.file] = self.capture.image(bf)
+            laser_img = self.capture.image(lf)
+            t1 = time.perf_counter()
+            line = extract_laser_line(laser_img, backgrounds[bf.file], **self.extract)
+            del laser_img
+            t2 = time.perf_counter()
+            px = np.c_[line.cols, line.rows.astype(np.float64)]
+            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step)
+            t3 = time.perf_counter()
+            sec["decode"] += t1 - t0
+            sec["extract"] += t2 - t1
+            sec["triangulate"] += t3 - t2
+            pixels_in += len(px)
+            dropped += len(px) - len(tp)
+            pos.append(tp.positions)
+            pix.append(tp.pixel)
+            sig.append(tp.sigma)
+            frm.append(np.full(len(tp), self.frame_index[lf.file], dtype=np.int64))
+            las.append(np.full(len(tp), lf.laser, dtype=np.int64))
+        backgrounds.clear()
+        positions = np.concatenate(pos) if pos else np.empty((0, 3))
+        pixel = np.concatenate(pix) if pix else np.empty((0, 2))
+        sigma = np.concatenate(sig) if sig and all(s is not None for s in sig) else None
+        colors = None
+        if unit.texture is not None and len(positions):
+            t0 = time.perf_counter()
+            tex = self.capture.image(unit.texture)
+            if unit.texture.turntable_step == unit.turntable_step:
+                uv = pixel  # the same table position: the same pixel sees the same point
+            else:
+                cam = tri.rig.turntable.object_to_camera(positions, unit.texture.turntable_step)
+                uv = project(tri.model, cam)
+            colors, _ = _sample_rgb(tex, uv)
+            sec["decode"] += time.perf_counter() - t0
+        return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel, sigma,
+                           np.concatenate(frm) if frm else np.empty(0, np.int64),
+                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec)
+
+
+_PROCESS_WORKER: _Worker | None = None
+
+
+def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], options: ReconstructOptions) -> None:
+    global _PROCESS_WORKER
+    _PROCESS_WORKER = _Worker(read_capture(capture_dir), read_rig(rig_path), frame_index, options)
+
+
+def _process_unit(unit: _Unit) -> _UnitResult:
+    assert _PROCESS_WORKER is not None
+    return _PROCESS_WORKER(unit)
+
+
+def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions) -> Iterator[_UnitResult]:
+    workers = options.workers or os.cpu_count() or 1
+    if workers == 1:
+        worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
+        yield from map(worker, units)
+        return
+    if options.parallel == "process":
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+        with ctx.Pool(workers, initializer=_process_init,
+                      initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options)) as pool:
+            yield from pool.imap(_process_unit, units, chunksize=1)
+        return
+    from multiprocessing.pool import ThreadPool
+
+    worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
+    with ThreadPool(workers) as pool:
+        yield from pool.imap(worker, units, chunksize=1)
+
+
+class _Progress:
+    """A rich progress bar on stderr (frames, points so far, time left), or nothing."""
+
+    def __init__(self, enabled: bool | None):
+        self.enabled = sys.stderr.isatty() if enabled is None else bool(enabled)
+        self._p = None
+
+    def __enter__(self) -> "_Progress":
+        if self.enabled:
+            from rich.console import Console
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
+
+            self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TextColumn("left"),
+                               TimeRemainingColumn(), console=Console(stderr=True), transient=False)
+            self._p.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._p is not None:
+            self._p.__exit__(*exc)
+
+    def task(self, description: str, total: float | None, info: str = "") -> Any:
+        return None if self._p is None else self._p.add_task(description, total=total, info=info)
+
+    def update(self, task: Any, advance: float = 0, info: str | None = None, **kw: Any) -> None:
+        if self._p is not None and task is not None:
+            fields = {} if info is None else {"info": info}
+            self._p.update(task, advance=advance, **fields, **kw)
+
+
+def triangulate_capture(scan: ScanInput, options: ReconstructOptions | None = None,
+                        progress: _Progress | None = None) -> tuple[PointCloud, dict[str, Any]]:
+    """All points of a scan, unfiltered: turntable frame at step 0, mm, with frame, laser, pixel, sigma
+    (where the rig has uncertainty) and colours (where there are texture frames).
+
+    Frames are decoded, extracted and dropped one work unit (turntable step) at a time, in parallel.
+    Returns the cloud and the stage's counts and times. Raises FabScanError when no laser line was found.
+    """
+    options = options or ReconstructOptions()
+    units = _units(scan, options.colour)
+    n_frames = len(scan.pairs)
+    chunks: list[_UnitResult] = []
+    counts = {"laser_frames": n_frames, "turntable_steps": len(units), "stripe_pixels": 0,
+              "dropped_degenerate": 0, "triangulated": 0}
+    seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
+    t0 = time.perf_counter()
+    own = progress is None
+    progress = progress or _Progress(options.progress)
+    with progress if own else _nullcontext():
+        task = progress.task("triangulate", n_frames, "0 points")
+        for res in _map_units(scan, units, options):
+            chunks.append(res)
+            counts["stripe_pixels"] += res.stripe_pixels
+            counts["dropped_degenerate"] += res.dropped_degenerate
+            counts["triangulated"] += len(res.positions)
+            for k in seconds:
+                seconds[k] += res.seconds.get(k, 0.0)
+            progress.update(task, advance=res.frames, info=f"{counts['triangulated']:,} points")
+    wall = time.perf_counter() - t0
+    if counts["triangulated"] == 0:
+        raise FabScanError(f"{scan.capture.path}: no laser line found in any of its {n_frames} laser frames "
+                           "(laser off, wrong colour channel, or nothing on the table?)")
+    chunks = [c for c in chunks if len(c.positions)]
+    colours = all(c.colors is not None for c in chunks)
+    cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None, sigma=c.sigma,
+                                     frame=c.frame, laser=c.laser, pixel=c.pixel) for c in chunks])
+    per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
+    stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
+                        "texture_frames": len(scan.textures)},
+             "seconds": {"triangulate_wall": wall, **{f"{k}_cpu": v for k, v in seconds.items()}}}
+    return cloud, stats
+
+
+class _nullcontext:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+
+# ---------------------------------------------------------------- filtering
+
+
+def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None = None
+                 ) -> tuple[PointCloud, dict[str, Any]]:
+    """Lower limit, ROI cylinder, statistical outliers (in that order), with how many each dropped.
+
+    Uses :mod:`reconstruct.pointcloud`'s masks; positions in the turntable frame, mm. Raises FabScanError
+    when nothing is left.
+    """
+    radius = options.roi_radius_mm
+    if radius is None:
+        radius = float((getattr(rig, "provenance", None) or {}).get("turntable_radius_mm", DEFAULT_ROI_RADIUS_MM))
+    height = options.roi_height_mm
+    keep = lower_limit_mask(cloud.positions, options.lower_limit_mm)
+    n_low = int((~keep).sum())
+    roi = cylinder_roi_mask(cloud.positions, radius, height or np.inf)
+    n_roi = int((keep & ~roi).sum())
+    out = cloud.select(keep & roi)
+    n_out = 0
+    if options.outlier_std_ratio is not None and len(out):
+        inl = statistical_outlier_mask(out.positions, options.outlier_k, options.outlier_std_ratio)
+        n_out = int((~inl).sum())
+        out = out.select(inl)
+    filters = {"lower_limit_mm": options.lower_limit_mm, "roi_radius_mm": radius, "roi_height_mm": height,
+               "outlier_k": options.outlier_k if options.outlier_std_ratio is not None else None,
+               "outlier_std_ratio": options.outlier_std_ratio}
+    counts = {"below_lower_limit": n_low, "outside_roi": n_roi, "outliers": n_out, "kept": len(out)}
+    if len(out) == 0:
+        raise FabScanError(f"no points left after filtering ({n_low} below the lower limit of "
+                           f"{options.lower_limit_mm} mm, {n_roi} outside the ROI of radius {radius} mm)")
+    return out, {"filters": filters, "counts": counts}
+
+
+# ---------------------------------------------------------------- the whole run
+
+
+def _summary_stats(x: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(x)), "mean": float(np.mean(x)), "p95": float(np.percentile(x, 95)),
+            "max": float(np.max(x))}
+
+
+def stripe_gap_mm(cloud: PointCloud, scan: ScanInput) -> float | None:
+    """Typical distance (mm) between the stripes of neighbouring turntable steps: the step angle times the
+    median distance of the points from the axis. None for a scan at a single turntable step."""
+    steps = np.unique([f.turntable_step for f, _ in scan.pairs])
+    if len(steps) < 2 or len(cloud) == 0:
+        return None
+    angle = 2.0 * math.pi * float(np.median(np.diff(steps))) / scan.rig.turntable.steps_per_revolution
+    return angle * float(np.median(np.hypot(cloud.positions[:, 0], cloud.positions[:, 1])))
+
+
+def normal_neighbours(cloud: PointCloud, scan: ScanInput) -> int:
+    """Neighbours for PCA normals on a stripe scan: enough to reach the stripes on both sides.
+
+    A turntable scan is dense along each stripe and sparse across (one stripe per step); 16 nearest
+    neighbours on a coarse scan all lie on one stripe, a line, whose PCA normal is arbitrary. A ball
+    reaching the neighbouring stripes holds ~3 stripes x 2·gap/spacing points.
+    """
+    from reconstruct.pointcloud import median_spacing
+
+    gap = stripe_gap_mm(cloud, scan)
+    if gap is None or len(cloud) < 3:
+        return 16
+    along = median_spacing(cloud.positions)
+    return int(np.clip(np.ceil(6.0 * gap / max(along, 1e-6)) + 4, 16, 64))
+
+
+def _mesh_depths(cloud: PointCloud, options: ReconstructOptions) -> list[int]:
+    """Poisson depths to try in turn: the user's, or the mesh module's choice from the point spacing and
+    then one and two coarser (a coarser octree closes handles that noise or gaps open)."""
+    from reconstruct.mesh import poisson_depth_for
+
+    if options.mesh_depth is not None:
+        return [int(options.mesh_depth)]
+    sigma = float(np.median(cloud.sigma)) if cloud.sigma is not None else None
+    depth = poisson_depth_for(cloud.positions, sigma)
+    return [d for d in (depth, depth - 1, depth - 2) if d >= 5] or [5]
+
+
+def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: Path | str,
+                        options: ReconstructOptions | None = None) -> ReconstructResult:
+    """Reconstruct a scan capture with a rig into ``out_dir``: points, mesh and ``reconstruct-report.json``.
+
+    Files (mm, turntable frame; see :data:`POINT_FORMATS`, :data:`MESH_FORMATS`): ``points.ply`` (or
+    ``.pcd``/``.pts``), ``mesh.stl`` (or ``.obj``; moved into the positive octant if asked, the offset is
+    in the report) and the report. The mesh is written only when its check passes; otherwise the points
+    and the report are written, the report says why, and ``result.mesh_ok`` is False.
+    Raises FabScanError (one line) on bad input or an empty result, leaving no partial files.
+    """
+    options = options or ReconstructOptions()
+    options.check()
+    t_start = time.perf_counter()
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    scan = open_scan(capture_dir, rig_path)
+    seconds["open"] = time.perf_counter() - t
+    out_dir = Path(out_dir)
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise FabScanError(f"cannot create the output folder {out_dir}: {e.strerror or e}") from None
+    tmp = Path(tempfile.mkdtemp(prefix=".reconstruct-", suffix=".part", dir=out_dir))
+    try:
+        result = _run(scan, out_dir, tmp, options, seconds, t_start)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if created:
+            try:
+                out_dir.rmdir()  # only if still empty
+            except OSError:
+                pass
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+    return result
+
+
+def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
+         t_start: float) -> ReconstructResult:
+    from reconstruct.export import write_mesh, write_point_cloud
+    from reconstruct.mesh import mesh_turntable_scan
+
+    with _Progress(options.progress) as progress:
+        raw, stats = triangulate_capture(scan, options, progress)
+        seconds.update(stats["seconds"])
+        counts = dict(stats["counts"])
+
+        t = time.perf_counter()
+        task = progress.task("filter", None, f"{len(raw):,} points")
+        cloud, fstats = filter_cloud(raw, options, scan.rig)
+        del raw
+        counts.update(fstats["counts"])
+        seconds["filter"] = time.perf_counter() - t
+        progress.update(task, total=1, completed=1)
+
+        t = time.perf_counter()
+        task = progress.task("normals", None, f"{len(cloud):,} points")
+        k_normals = normal_neighbours(cloud, scan)
+        cloud = estimate_normals(cloud, k=k_normals)
+        seconds["normals"] = time.perf_counter() - t
+        progress.update(task, total=1, completed=1)
+
+        fmt_name, ascii_pts = POINT_FORMATS[options.point_format]
+        t = time.perf_counter()
+        write_point_cloud(tmp / fmt_name, cloud, ascii=ascii_pts)
+        seconds["write_points"] = time.perf_counter() - t
+
+        mesh = None
+        mesh_info: dict[str, Any] = {"requested": options.mesh}
+        mesh_name = None
+        if options.mesh:
+            t = time.perf_counter()
+            task = progress.task("mesh", None, "screened Poisson")
+            attempts = []
+            for depth in _mesh_depths(cloud, options):
+                mesh = mesh_turntable_scan(cloud, depth=depth)
+                attempts.append({"depth": mesh.depth, "ok": mesh.check.ok, "problems": mesh.check.problems()})
+                if mesh.check.ok:
+                    break
+            mesh_info["attempts"] = attempts
+            seconds["mesh"] = time.perf_counter() - t
+            progress.update(task, total=1, completed=1)
+            check = mesh.check
+            mesh_info.update({"check": asdict(check), "ok": check.ok, "problems": check.problems(),
+                              "summary": check.summary(), "depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm,
+                              "z_top_mm": mesh.z_top_mm, "bottom_closed_on_table": mesh.z_bottom_mm == 0.0,
+                              "seconds": mesh.seconds, "written": False})
+            if check.ok:
+                mesh_name, ascii_mesh = MESH_FORMATS[options.mesh_format]
+                t = time.perf_counter()
+                w = write_mesh(tmp / mesh_name, mesh.vertices, mesh.faces, ascii=ascii_mesh,
+                               positive_octant=options.positive_octant)
+                seconds["write_mesh"] = time.perf_counter() - t
+                mesh_info.update({"written": True, "file": mesh_name, "format": options.mesh_format,
+                                  "offset_mm": w.offset_mm.tolist(),
+                                  "frame": "turntable frame + offset_mm" if options.positive_octant
+                                  else "turntable frame"})
+
+    seconds["total"] = time.perf_counter() - t_start
+    report = {
+        "format": REPORT_FORMAT,
+        "capture": str(scan.capture.path.resolve()),
+        "rig": str(scan.rig_path.resolve()),
+        "frame": "turntable frame at step 0, mm (origin on the table on the axis, z up)",
+        "points": {"file": fmt_name, "format": options.point_format, "count": len(cloud),
+                   "colours": cloud.colors is not None, "sigma": cloud.sigma is not None},
+        "counts": counts,
+        "filters": fstats["filters"],
+        "normals": {"method": "PCA, oriented away from the turntable axis", "neighbours": k_normals},
+        "sigma": None if cloud.sigma is None else {
+            "kind": "worst-direction 1-sigma, mm (sqrt of the largest eigenvalue of the point covariance; "
+                    "laser plane covariance and stripe pixel noise, first order)",
+            **_summary_stats(cloud.sigma)},
+        "mesh": mesh_info,
+        "workers": options.workers or os.cpu_count() or 1,
+        "parallel": options.parallel,
+        "seconds": seconds,
+    }
+    write_json_atomic(tmp / "reconstruct-report.json", report)
+    points_path = out_dir / fmt_name
+    os.replace(tmp / fmt_name, points_path)
+    mesh_path = None
+    if mesh_name is not None:
+        mesh_path = out_dir / mesh_name
+        os.replace(tmp / mesh_name, mesh_path)
+    elif options.mesh:  # a mesh of an earlier run must not pass for this run's
+        (out_dir / MESH_FORMATS[options.mesh_format][0]).unlink(missing_ok=True)
+    report_path = out_dir / "reconstruct-report.json"
+    os.replace(tmp / "reconstruct-report.json", report_path)
+    return ReconstructResult(points_path, mesh_path, report_path, cloud, mesh, report)
+

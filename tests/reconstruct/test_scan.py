@@ -1,0 +1,253 @@
+"""The reconstruction of a simulated scan: accuracy against the true cone, outputs, bad inputs.
+
+One small simulated cone scan (60 steps, 640x480, with texture) is made once per session.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from acquire.sim import simulate_capture
+from acquire.sim.objects import load_object, surface_distance
+from calib.camera_model import pinhole_model
+from calib.rig import read_rig, write_rig
+from reconstruct import cli
+from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+
+@pytest.fixture(scope="session")
+def cone_capture(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("scan") / "cone"
+    simulate_capture("scan", out, preset="small", seed=3, scan_positions=60)
+    return out
+
+
+@pytest.fixture(scope="session")
+def rig_with_uncertainty(cone_capture) -> Path:
+    """The true rig plus an uncertainty block (plane covariance, stripe noise)."""
+    rig = read_rig(cone_capture / "truth" / "rig.json")
+    n = rig.lasers[0].plane[:3]
+    T = np.linalg.svd(np.eye(3) - np.outer(n, n))[0][:, :2]
+    B = np.zeros((4, 3))
+    B[:3, :2] = T * 2e-4
+    B[3, 2] = 0.03
+    rig.uncertainty = {"lasers": {"0": {"plane_cov": (B @ B.T).tolist(), "axis_direction_cov": None,
+                                        "axis_point_cov": (np.eye(3) * 0.05**2).tolist(),
+                                        "stripe_sigma_px": 0.1}}}
+    path = cone_capture / "truth" / "rig-uncertain.json"
+    write_rig(path, rig)
+    return path
+
+
+@pytest.fixture(scope="session")
+def cone_result(cone_capture, rig_with_uncertainty, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out") / "cone"
+    return reconstruct_capture(cone_capture, rig_with_uncertainty, out, ReconstructOptions(workers=2))
+
+
+def _truth(capture: Path):
+    doc = json.loads((capture / "truth" / "object.json").read_text())
+    obj = load_object(doc["object"]["source"])
+    R, t = np.array(doc["R_table_object"]), np.array(doc["t_table_object"])
+    return obj, R, t
+
+
+def test_points_on_the_true_cone(cone_capture, cone_result):
+    obj, R, t = _truth(cone_capture)
+    pts = trimesh.load(cone_result.points_path)  # independent reader
+    p = np.asarray(pts.vertices, dtype=float)
+    d = surface_distance(obj, (p - t) @ R)
+    rms = float(np.sqrt(np.mean(d**2)))
+    assert len(p) > 5000
+    assert rms < 0.05, rms
+    assert p[:, 2].min() >= 0.5 - 1e-4  # nothing below the lower limit
+    assert np.hypot(p[:, 0], p[:, 1]).max() <= 100.0
+    raw = pts.metadata["_ply_raw"]["vertex"]["data"]
+    colours = np.c_[raw["red"], raw["green"], raw["blue"]]
+    assert colours.std() > 0 and colours.mean() > 30  # sampled from the texture frames, not a constant
+    sigma = np.asarray(raw["sigma"])
+    assert np.all(np.isfinite(sigma)) and np.all(sigma > 0) and np.median(sigma) < 0.2
+    normals = np.c_[raw["nx"], raw["ny"], raw["nz"]]
+    radial = np.c_[p[:, :2], np.zeros(len(p))]
+    assert np.mean(np.einsum("ij,ij->i", normals, radial) > 0) > 0.98  # outward
+    rep = json.loads(cone_result.report_path.read_text())
+    assert rep["format"] == "fabscan.reconstruct-report/1"
+    assert rep["points"]["count"] == len(p) and rep["counts"]["below_lower_limit"] > 0
+    assert {"triangulate_wall", "filter", "normals", "mesh", "total"} <= set(rep["seconds"])
+
+
+def test_sigma_absent_without_uncertainty(cone_capture, tmp_path):
+    res = reconstruct_capture(cone_capture, cone_capture / "truth" / "rig.json", tmp_path / "o",
+                              ReconstructOptions(mesh=False, workers=2, colour=False))
+    assert res.cloud.sigma is None and res.cloud.colors is None
+    assert res.report["sigma"] is None and res.mesh_path is None
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["points.ply", "reconstruct-report.json"]
+
+
+def test_watertight_mesh_of_the_right_volume(cone_capture, cone_result):
+    obj, R, t = _truth(cone_capture)
+    m = trimesh.load(cone_result.mesh_path)
+    assert m.is_watertight and m.is_winding_consistent and m.volume > 0
+    rb, rt, h = 40.0, 20.0, 80.0
+    true_volume = np.pi * h / 3.0 * (rb * rb + rb * rt + rt * rt)
+    assert abs(m.volume / true_volume - 1.0) < 0.04, m.volume / true_volume
+    assert abs(m.bounds[0, 2]) < 1e-6  # the bottom closed on the table plane
+    s, _ = trimesh.sample.sample_surface(m, 20000, seed=0)
+    side = s[:, 2] > 3.0  # the bottom cap is the table plane, not the cone's tilted base
+    assert np.mean(surface_distance(obj, (s[side] - t) @ R)) < 0.5  # 6 degrees between stripes
+    assert cone_result.report["mesh"]["ok"] and cone_result.report["mesh"]["bottom_closed_on_table"]
+
+
+@pytest.mark.parametrize("fmt", ["ply-ascii", "pcd", "pts"])
+def test_point_formats_round_trip(cone_capture, cone_result, tmp_path, fmt):
+    rc = cli.main([str(cone_capture), "--rig", str(cone_capture / "truth" / "rig-uncertain.json"),
+                   "-o", str(tmp_path), "--format", fmt, "--no-mesh", "--quiet", "--workers", "2"])
+    assert rc == 0
+    ref = cone_result.cloud
+    name = {"ply-ascii": "points.ply", "pcd": "points.pcd", "pts": "points.pts"}[fmt]
+    path = tmp_path / name
+    if fmt == "ply-ascii":
+        assert path.read_bytes().startswith(b"ply\nformat ascii")
+        p = np.asarray(trimesh.load(path).vertices)
+    elif fmt == "pcd":
+        text = path.read_bytes()
+        head, _, body = text.partition(b"DATA binary\n")
+        fields = dict(line.split(" ", 1) for line in head.decode().strip().splitlines() if not line.startswith("#"))
+        names, sizes = fields["FIELDS"].split(), [int(x) for x in fields["SIZE"].split()]
+        types_ = fields["TYPE"].split()
+        dt = np.dtype([(nm, {"F": "<f", "I": "<i", "U": "<u"}[ty] + str(sz)) for nm, sz, ty in zip(names, sizes, types_)])
+        rec = np.frombuffer(body, dtype=dt, count=int(fields["POINTS"]))
+        p = np.c_[rec["x"], rec["y"], rec["z"]].astype(float)
+        np.testing.assert_allclose(rec["sigma"], ref.sigma, rtol=1e-6)
+    else:
+        lines = path.read_text().splitlines()
+        assert int(lines[0]) == len(lines) - 1
+        table = np.loadtxt(lines[1:])
+        p = table[:, :3]
+        np.testing.assert_array_equal(table[:, 3:6].astype(np.uint8), ref.colors)
+    np.testing.assert_allclose(p, ref.positions, atol=1e-4)
+
+
+@pytest.mark.parametrize("fmt", ["stl-ascii", "obj"])
+def test_mesh_formats_round_trip(cone_capture, cone_result, tmp_path, fmt):
+    rc = cli.main([str(cone_capture), "--rig", str(cone_capture / "truth" / "rig.json"), "-o", str(tmp_path),
+                   "--mesh-format", fmt, "--positive-octant", "--quiet", "--no-colour"])
+    assert rc == 0
+    path = tmp_path / ("mesh.stl" if fmt == "stl-ascii" else "mesh.obj")
+    if fmt == "stl-ascii":
+        assert path.read_bytes().lstrip().startswith(b"solid")
+    m = trimesh.load(path, process=True)
+    assert m.is_watertight and m.volume > 0
+    assert m.bounds[0].min() > 0.5  # moved into the positive octant
+    rep = json.loads((tmp_path / "reconstruct-report.json").read_text())
+    np.testing.assert_allclose(m.bounds[0], 1.0, atol=1e-4)
+    assert np.all(np.asarray(rep["mesh"]["offset_mm"]) > 0)
+
+
+# ---------------------------------------------------------------- bad input
+
+
+def _copy_capture(src: Path, dst: Path, edit) -> Path:
+    """A capture sharing ``src``'s frames (symlinked) with an edited capture.json."""
+    dst.mkdir(parents=True)
+    (dst / "frames").symlink_to(src / "frames")
+    doc = json.loads((src / "capture.json").read_text())
+    edit(doc)
+    (dst / "capture.json").write_text(json.dumps(doc))
+    return dst
+
+
+def _run_bad(capsys, capture: Path, rig: Path, out: Path) -> str:
+    rc = cli.main([str(capture), "--rig", str(rig), "-o", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and err.startswith("reconstruct: error: "), err
+    assert not out.exists() or not any(out.iterdir()), list(out.iterdir())
+    return err
+
+
+def test_bad_no_background(cone_capture, tmp_path, capsys):
+    def drop(doc):
+        doc["frames"] = [f for f in doc["frames"] if f["role"] != "background"]
+    cap = _copy_capture(cone_capture, tmp_path / "cap", drop)
+    assert "no background frame" in _run_bad(capsys, cap, cone_capture / "truth" / "rig.json", tmp_path / "out")
+
+
+def test_bad_camera_size(cone_capture, tmp_path, capsys):
+    rig = read_rig(cone_capture / "truth" / "rig.json")
+    pinhole_model(500.0, 500.0, 160.0, 120.0, (320, 240)).write(str(tmp_path / "small.cameramodel"))
+    rig.camera = tmp_path / "small.cameramodel"
+    write_rig(tmp_path / "rig.json", rig)
+    err = _run_bad(capsys, cone_capture, tmp_path / "rig.json", tmp_path / "out")
+    assert "640x480" in err and "320x240" in err
+
+
+def test_bad_no_laser_found(cone_capture, tmp_path, capsys):
+    def blank(doc):
+        bg = {(f["turntable_step"], f["laser_step"]): f["file"] for f in doc["frames"] if f["role"] == "background"}
+        for f in doc["frames"]:
+            if f["role"] == "laser":
+                f["file"] = bg[(f["turntable_step"], f["laser_step"])]
+    cap = _copy_capture(cone_capture, tmp_path / "cap", blank)
+    # the output folder already exists with a file of its own: it must survive, and nothing be added
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    rc = cli.main([str(cap), "--rig", str(cone_capture / "truth" / "rig.json"), "-o", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "no laser line found" in err and len(err.splitlines()) == 1
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+def test_bad_calibration_capture(cone_capture, tmp_path, capsys):
+    cap = _copy_capture(cone_capture, tmp_path / "cap", lambda d: d.update(kind="laser-calibration"))
+    assert "not a scan" in _run_bad(capsys, cap, cone_capture / "truth" / "rig.json", tmp_path / "out")
+
+
+def test_bad_missing_rig(cone_capture, tmp_path, capsys):
+    assert "no such rig file" in _run_bad(capsys, cone_capture, tmp_path / "nope.json", tmp_path / "out")
+
+
+def test_bad_rig_without_the_laser(cone_capture, tmp_path, capsys):
+    rig = read_rig(cone_capture / "truth" / "rig.json")
+    rig.lasers[0].id = 5
+    write_rig(tmp_path / "rig.json", rig)
+    err = _run_bad(capsys, cone_capture, tmp_path / "rig.json", tmp_path / "out")
+    assert "no laser 0" in err
+
+
+def test_accuracy_dispatch(monkeypatch, capsys):
+    fake = types.ModuleType("reconstruct.accuracy_cli")
+    fake.main = lambda argv: 7 if argv == ["x", "--y"] else 0
+    monkeypatch.setitem(sys.modules, "reconstruct.accuracy_cli", fake)
+    assert cli.main(["accuracy", "x", "--y"]) == 7
+
+
+def test_accuracy_missing_module(monkeypatch, capsys):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_accuracy(name, globals=None, locals=None, fromlist=(), level=0):
+        if name == "reconstruct" and fromlist and "accuracy_cli" in fromlist:
+            raise ModuleNotFoundError("No module named 'reconstruct.accuracy_cli'", name="reconstruct.accuracy_cli")
+        return real_import(name, globals, locals, fromlist, level)
+
+    monkeypatch.delitem(sys.modules, "reconstruct.accuracy_cli", raising=False)
+    monkeypatch.setattr(builtins, "__import__", no_accuracy)
+    assert cli.main(["accuracy"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("reconstruct accuracy: error:")
+
+
+def test_no_temporaries_left(cone_result):
+    assert not [p for p in cone_result.points_path.parent.iterdir() if p.name.startswith(".")]
+    shutil.rmtree(cone_result.points_path.parent / "nothing", ignore_errors=True)
