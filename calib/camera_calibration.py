@@ -164,39 +164,58 @@ def _residuals(oi: dict, dets: Sequence[Detection], board: BoardSpec) -> np.ndar
     return np.concatenate(res, axis=0)
 
 
-def _intrinsics_sigma(oi: dict) -> tuple[np.ndarray, float]:
-    """1-sigma of the intrinsics from the solve's Jacobian, and the inferred pixel noise (px)."""
+def _intrinsics_cov(oi: dict) -> tuple[np.ndarray, float]:
+    """Covariance (Nintr,Nintr) of the intrinsics from the solve's Jacobian, and the pixel noise (px).
+
+    The marginal over the board poses: the intrinsics block of σ²(JᵀJ)⁻¹ of the whole state,
+    with σ inferred from the residuals of the points used. NaN where not computable (rows and
+    columns of intrinsics the solve held fixed are zero).
+    """
     n_intr = mrcal.lensmodel_num_params(oi["lensmodel"])
+    nan = np.full((n_intr, n_intr), np.nan)
     try:
         _, x, J, _ = mrcal.optimizer_callback(**oi, no_factorization=True)
     except Exception:  # pragma: no cover - mrcal refuses a degenerate problem
-        return np.full(n_intr, np.nan), float("nan")
+        return nan, float("nan")
     n_board = mrcal.num_measurements_boards(**oi)
     xb = x[:n_board]
     w = oi["observations_board"][..., 2].ravel()
     used = np.repeat(w > 0, 2)
-    n_used = int(used.sum())
     Jd = J.toarray()
     n_state = Jd.shape[1]
-    dof = max(n_used - n_state, 1)
+    dof = max(int(used.sum()) - n_state, 1)
     sigma = float(np.sqrt(np.sum(xb[used] ** 2) / dof))
-    JtJ = Jd.T @ Jd
     try:
-        cov_packed = np.linalg.inv(JtJ) * sigma**2
+        cov_packed = np.linalg.inv(Jd.T @ Jd) * sigma**2
     except np.linalg.LinAlgError:
-        return np.full(n_intr, np.nan), sigma
+        return nan, sigma
     scale = np.ones(n_state)
     mrcal.unpack_state(scale, **oi)
     cov = cov_packed * np.outer(scale, scale)
     i0 = mrcal.state_index_intrinsics(0, **oi)
-    out = np.full(n_intr, np.nan)
     if i0 is None or i0 < 0:
-        return out, sigma
+        return nan, sigma
     nstate_intr = mrcal.num_states_intrinsics(**oi)
-    # the optimized intrinsics are the last nstate_intr of the vector when the core is fixed
-    first = n_intr - nstate_intr
-    out[first:] = np.sqrt(np.clip(np.diag(cov)[i0 : i0 + nstate_intr], 0, None))
+    first = n_intr - nstate_intr  # the optimized intrinsics are the last ones when the core is fixed
+    out = np.zeros((n_intr, n_intr))
+    out[first:, first:] = cov[i0 : i0 + nstate_intr, i0 : i0 + nstate_intr]
     return out, sigma
+
+
+def _intrinsics_sigma(oi: dict) -> tuple[np.ndarray, float]:
+    """1-sigma of the intrinsics from the solve's Jacobian, and the inferred pixel noise (px)."""
+    cov, sigma = _intrinsics_cov(oi)
+    return np.sqrt(np.clip(np.diag(cov), 0, None)), sigma
+
+
+def intrinsics_covariance(model: mrcal.cameramodel) -> np.ndarray | None:
+    """Covariance (Nintr,Nintr) of a calibrated model's intrinsics (mrcal's order), from the
+    optimization inputs it keeps; None for a model without them (e.g. one typed in by hand)."""
+    oi = model.optimization_inputs()
+    if oi is None:
+        return None
+    cov, _ = _intrinsics_cov(oi)
+    return None if not np.all(np.isfinite(cov)) else cov
 
 
 def _result(oi: dict, dets, board, solver: str, notes: list[str]) -> CameraCalibration:

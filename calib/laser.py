@@ -193,6 +193,7 @@ def calibrate_laser(
     fit_step_scale: bool = False,
     laser_id: int = 0,
     axis_in_plane: bool = True,
+    camera_uncertainty: bool = True,
 ) -> LaserCalibration:
     """Solve a laser's plane (and, with ``stepper``, its rotation axis) from stripes on a board.
 
@@ -204,8 +205,12 @@ def calibrate_laser(
     residual group weighted by its own fitted noise.
 
     ``axis_in_plane`` (stepper lasers): the axis lies in the laser's plane, as when the line
-    generator sits on the motor shaft (FabScan). Off-plane offsets only change the plane to second
-    order in the sweep angle, so a sweep of a few degrees cannot measure them; ``False`` fits them.
+    generator sits on the motor shaft (FabScan). The axis' tilt and offset out of the plane change
+    the plane at step s only to second order in the sweep angle, so a sweep of a few degrees cannot
+    measure them (nor do they matter there); ``False`` fits them anyway. With the constraint, the
+    axis covariance describes the axis within the plane.
+    With ``camera_uncertainty`` the covariances include what the camera calibration's own
+    uncertainty adds (when the model keeps its optimization inputs).
     """
     obj = np.asarray(object_points, float)
     lens = model.intrinsics()
@@ -331,15 +336,19 @@ def calibrate_laser(
     m = int(row_start[-1])
     w = {"corner": 1.0, "laser": 1.0}
 
-    def resid(x):
+    def resid(x, mdl=None):
+        """Weighted residuals; ``mdl``: another camera model (the stripes' rays recomputed with it)."""
+        mdl = model if mdl is None else mdl
         planes = planes_for(x)
         out = []
         for k, v in enumerate(views):
             rt = x[n_plane + 6 * k : n_plane + 6 * k + 6]
-            out.append(w["corner"] * (project_board(model, rt, obj[v.board_ids]) - v.board_pixels).ravel())
+            out.append(w["corner"] * (project_board(mdl, rt, obj[v.board_ids]) - v.board_pixels).ravel())
             for i in stripes_of[k]:
                 _, ls, rays, q = stripes[i]
-                out.append(w["laser"] * _line_residual(model, planes[ls], rt, rays, q))
+                if mdl is not model:
+                    rays = mrcal.unproject(q, *mdl.intrinsics(), normalize=True)
+                out.append(w["laser"] * _line_residual(mdl, planes[ls], rt, rays, q))
         return np.concatenate(out)
 
     def jac(x):
@@ -387,6 +396,19 @@ def calibrate_laser(
         cov = np.linalg.inv(J.T @ J) * s2
     except np.linalg.LinAlgError:
         raise FabScanError("the laser solve is degenerate: the stripes do not constrain the plane") from None
+    if camera_uncertainty:
+        from calib.camera_calibration import intrinsics_covariance
+        from calib.uncertainty import camera_covariance_contribution
+
+        C = intrinsics_covariance(model)
+        if C is not None:
+            lm = lens[0]
+            size = model.imagersize()
+
+            def resid_intr(th):
+                return resid(x, mrcal.cameramodel(intrinsics=(lm, th), imagersize=size))
+
+            cov = cov + camera_covariance_contribution(J, resid_intr, lens[1], C)
 
     plane0, a, c, sc = unpack(x)
     nraw = n0 + x[0] * e1 + x[1] * e2

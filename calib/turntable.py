@@ -122,6 +122,7 @@ def calibrate_turntable(
     base_mm: float | None = None,
     fit_step_scale: bool = True,
     up_hint: np.ndarray = np.array([0.0, -1.0, 0.0]),
+    camera_uncertainty: bool = True,
 ) -> TurntableCalibration:
     """Solve the turntable axis from a board standing on the table, seen at many steps.
 
@@ -129,7 +130,9 @@ def calibrate_turntable(
     board points it saw. ``base_mm`` is the distance from the board's lowest row of points down
     to the table surface (Horus' "pattern origin distance"); the axis point is put on the table
     surface with it (None: on the lowest row's height, with a warning). ``up_hint`` is the
-    camera-frame direction that is roughly up (default: −y, an upright camera).
+    camera-frame direction that is roughly up (default: −y, an upright camera). With
+    ``camera_uncertainty`` the covariances include what the camera calibration's own uncertainty
+    (from the model's optimization inputs, if it keeps them) adds.
     """
     obs = [o for o in observations if len(o.ids) >= 4]
     if len(obs) < MIN_POSES:
@@ -171,8 +174,9 @@ def calibrate_turntable(
             out.append((X @ Rz.T) @ R_ct.T + p)
         return np.concatenate(out)
 
-    def resid(x):
-        return (mrcal.project(points_cam(x), *lens) - q_all).ravel()
+    def resid(x, intrinsics=None):
+        lm, intr = lens if intrinsics is None else (lens[0], intrinsics)
+        return (mrcal.project(points_cam(x), lm, intr) - q_all).ravel()
 
     sol = least_squares(resid, x0, method="lm", x_scale="jac")
     x = sol.x
@@ -184,6 +188,14 @@ def calibrate_turntable(
         cov_x = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
         raise FabScanError("the turntable solve is degenerate: the board poses do not constrain the axis") from None
+    cov_data = cov_x.copy()
+    if camera_uncertainty:
+        from calib.camera_calibration import intrinsics_covariance
+        from calib.uncertainty import camera_covariance_contribution
+
+        C = intrinsics_covariance(model)
+        if C is not None:
+            cov_x = cov_x + camera_covariance_contribution(J, lambda th: resid(x, th), lens[1], C)
 
     R_ct, p, a = cam_table(x)
     E = np.column_stack([e1, e2])

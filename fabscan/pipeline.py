@@ -44,7 +44,11 @@ def rig_errors(est: Rig, truth: Rig) -> dict[str, float]:
         out[f"laser{las.id}_normal_deg"] = math.degrees(math.acos(min(1.0, abs(las.plane[:3] @ q[:3]))))
         out[f"laser{las.id}_offset_mm"] = abs((las.plane[:3] @ c - las.plane[3]) - (q[:3] @ c - q[3]))
         if las.axis is not None and t.axis is not None:
-            out[f"laser{las.id}_axis_deg"] = math.degrees(math.acos(min(1.0, abs(las.axis.direction @ t.axis.direction))))
+            # the axis within the laser plane (its tilt out of the plane is unobservable in a small sweep)
+            n = las.plane[:3]
+            ta = t.axis.direction - (t.axis.direction @ n) * n
+            out[f"laser{las.id}_axis_deg"] = math.degrees(
+                math.acos(min(1.0, abs(las.axis.direction @ ta) / np.linalg.norm(ta))))
     if est.turntable is not None and truth.turntable is not None:
         a, ta = est.turntable.axis, truth.turntable.axis
         out["turntable_axis_deg"] = math.degrees(math.acos(min(1.0, a @ ta)))
@@ -118,7 +122,7 @@ def run_demo(
             figs[f"laser {lid} normal"] = f"error {errs[f'laser{lid}_normal_deg']:.4f}° (1σ {c.normal_sigma_deg:.4f}°)"
             figs[f"laser {lid} plane at the object"] = f"error {errs[f'laser{lid}_offset_mm']:.4f} mm"
             if f"laser{lid}_axis_deg" in errs:
-                figs[f"laser {lid} axis"] = f"error {errs[f'laser{lid}_axis_deg']:.3f}° (1σ {c.axis_sigma_deg:.3f}°)"
+                figs[f"laser {lid} axis (in its plane)"] = f"error {errs[f'laser{lid}_axis_deg']:.4f}° (1σ {c.axis_sigma_deg:.4f}°)"
         return run.written, figs
 
     stage("calibrate laser", laser)

@@ -63,9 +63,14 @@ def test_laser_and_turntable_against_truth(sim_captures, tmp_path, capsys):
     c = tt_true.point
     assert abs((p[:3] @ c - p[3]) - (q[:3] @ c - q[3])) < 0.05
     assert las.axis is not None  # the default scene's laser is on a stepper
-    axis_dir_err = math.degrees(math.acos(min(1.0, abs(las.axis.direction @ las_true.axis.direction))))
-    # measured 0.18°: above the 0.1° with this capture's ±7.4° sweep over 4 board poses (see the note)
-    assert axis_dir_err < 0.3
+    # the axis within the laser plane; the scene tilts the true axis 0.18° out of the plane, which
+    # changes the planes of a ±7.4° sweep only to second order (0.002°): unobservable, and the solve
+    # holds the axis in the plane
+    n = las.plane[:3]
+    ta = las_true.axis.direction - (las_true.axis.direction @ n) * n
+    ta /= np.linalg.norm(ta)
+    axis_dir_err = math.degrees(math.acos(min(1.0, abs(las.axis.direction @ ta))))
+    assert axis_dir_err < 0.1 and axis_dir_err < 3 * unc["lasers"]["0"]["axis_sigma_deg"]
     for s in (-66, 66):
         ps, qs = las.plane_at_step(s), las_true.plane_at_step(s)
         assert math.degrees(math.acos(min(1.0, abs(ps[:3] @ qs[:3])))) < 0.06
