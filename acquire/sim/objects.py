@@ -12,6 +12,7 @@ File format (``format = "fabscan.object/1"``)::
     type = "sphere"           # radius_mm (resting on the table, centre at z = radius)
     type = "mesh"             # path (relative to the .toml), scale (mm per mesh unit), up ("+y", ...)
     albedo = [0.8, 0.75, 0.7] # diffuse reflectance, R G B in 0..1 (optional)
+    tolerance_mm = 0.2        # how far each dimension may be from nominal (optional; the accuracy report)
 """
 
 from __future__ import annotations
@@ -37,13 +38,15 @@ _SECTIONS = 1440
 
 @dataclass
 class ReferenceObject:
-    """A reference object: its ``type``, its size parameters (mm), albedo (R,G,B) and source file."""
+    """A reference object: its ``type``, its size parameters (mm), albedo (R,G,B), source file and
+    the tolerance (mm) its dimensions are made to (None: not stated)."""
 
     type: str
     params: dict[str, Any]
     albedo: np.ndarray = field(default_factory=lambda: np.array([0.8, 0.78, 0.72]))
     name: str = ""
     path: Path | None = None
+    tolerance_mm: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The definition as written to ``truth/object.json`` (paths absolute)."""
@@ -53,6 +56,8 @@ class ReferenceObject:
         d["albedo"] = self.albedo.tolist()
         if self.path is not None:
             d["source"] = str(self.path)
+        if self.tolerance_mm is not None:
+            d["tolerance_mm"] = self.tolerance_mm
         return d
 
 
@@ -66,7 +71,8 @@ def load_object(path: Path | str) -> ReferenceObject:
     t = f.string("type", choices=OBJECT_TYPES)
     name = f.string("name", path.stem)
     albedo = f.vector("albedo", 3, [0.8, 0.78, 0.72], lo=0.0)
-    return ReferenceObject(t, _object_params(f, t, path), albedo, name, path.resolve())
+    tolerance = f.number("tolerance_mm", lo=0.0) if f.has("tolerance_mm") else None
+    return ReferenceObject(t, _object_params(f, t, path), albedo, name, path.resolve(), tolerance)
 
 
 def _object_params(f: Fields, t: str, path: Path) -> dict[str, Any]:
