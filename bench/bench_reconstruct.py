@@ -1,0 +1,160 @@
+"""Reconstruction: speed and peak memory of a 400-step scan, and accuracy against the simulated truth.
+
+Run: uv run python bench/bench_reconstruct.py [--skip-accuracy] [--workers N]
+
+Captures are simulated once and cached under $FABSCAN_BENCH_CACHE (default /tmp/fabscan-bench), never in
+the repository: the cone at the full preset, 400 steps, no texture (800 PNG frames, 1280x960; minutes to
+make), and the bunny at 200 steps. Each reconstruction runs in its own process (``--child``); its peak
+memory is that process's maxrss plus its own children's (a process pool), from resource.getrusage.
+Points time = the streaming stage (decode + extract + triangulate, all frames); meshing = filter +
+normals + Poisson + clip + check. Accuracy: points' RMS distance to the true surface (analytic cone,
+the bunny's mesh), the mesh's mean distance (20k surface samples above 3 mm: the bottom cap is the
+table plane, where the tilted cone's base is not), watertightness, volume against the true volume.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+CACHE = Path(os.environ.get("FABSCAN_BENCH_CACHE", "/tmp/fabscan-bench"))
+CAPTURES = {
+    "cone-full-400": dict(scene=REPO / "datasets" / "scenes" / "cone.toml", scan_positions=400, texture=False),
+    "bunny-full-200": dict(scene=REPO / "datasets" / "scenes" / "bunny.toml", scan_positions=200, texture=False),
+}
+
+
+def capture(name: str) -> Path:
+    """The cached capture, simulated (or resumed) if missing or incomplete."""
+    from acquire.sim import simulate_capture
+
+    out = CACHE / name
+    done = out / ".complete"
+    if not done.exists():
+        opts = dict(CAPTURES[name])
+        print(f"simulating {name} into {out} (minutes) ...", flush=True)
+        t = time.perf_counter()
+        simulate_capture("scan", out, scene=opts.pop("scene"), preset="full", seed=0,
+                         resume=(out / "capture.json").exists(), **opts)
+        done.write_text(f"{time.perf_counter() - t:.0f} s\n")
+    return out
+
+
+def child(cap: str, rig: str, out: str, parallel: str, workers: int, mesh: bool) -> None:
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+    opts = ReconstructOptions(parallel=parallel, workers=workers, mesh=mesh, progress=False)
+    t = time.perf_counter()
+    res = reconstruct_capture(cap, rig, out, opts)
+    wall = time.perf_counter() - t
+    self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    print(json.dumps({"wall": wall, "seconds": res.report["seconds"], "counts": res.report["counts"],
+                      "mesh": res.report["mesh"], "maxrss_mb": (self_kb + kids_kb) / 1024.0,
+                      "points": str(res.points_path), "mesh_path": str(res.mesh_path)}))
+
+
+def run_child(cap: Path, rig: Path, out: Path, parallel: str, workers: int, mesh: bool = True) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(cap), str(rig), str(out), parallel, str(workers),
+           "1" if mesh else "0"]
+    t = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"child failed: {p.stderr.strip()[-2000:]}")
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    r["process_wall"] = time.perf_counter() - t
+    return r
+
+
+def accuracy(cap: Path, r: dict) -> dict:
+    import trimesh
+
+    from acquire.sim.objects import load_object, object_mesh, surface_distance
+
+    doc = json.loads((cap / "truth" / "object.json").read_text())
+    obj = load_object(doc["object"]["source"])
+    R, t = np.array(doc["R_table_object"]), np.array(doc["t_table_object"])
+    omesh = None if obj.type != "mesh" else object_mesh(obj)
+    p = np.asarray(trimesh.load(r["points"]).vertices, dtype=float)
+    d = surface_distance(obj, (p - t) @ R, omesh)
+    out = {"points": len(p), "rms": float(np.sqrt(np.mean(d**2))), "median": float(np.median(d)),
+           "p99": float(np.percentile(d, 99))}
+    if r["mesh_path"] not in (None, "None"):
+        m = trimesh.load(r["mesh_path"])
+        s, _ = trimesh.sample.sample_surface(m, 20000, seed=0)
+        s = s[s[:, 2] > 3.0]
+        dm = surface_distance(obj, (s - t) @ R, omesh)
+        true_vol = trimesh.load(cap / "truth" / "object.ply").volume
+        out.update({"mesh_mean": float(dm.mean()), "mesh_p95": float(np.percentile(dm, 95)),
+                    "watertight": bool(m.is_watertight), "volume_err": float(m.volume / true_vol - 1.0),
+                    "mesh_ok": r["mesh"].get("ok")})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--child", nargs=6, metavar=("CAP", "RIG", "OUT", "PARALLEL", "WORKERS", "MESH"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--skip-accuracy", action="store_true")
+    args = ap.parse_args()
+    if args.child:
+        c = args.child
+        child(c[0], c[1], c[2], c[3], int(c[4]), c[5] == "1")
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=150)
+    console.print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (shared)")
+    cone = capture("cone-full-400")
+    rig = cone / "truth" / "rig.json"
+    runs = {}
+    tab = Table(title="400-step 1280x960 scan (800 PNG frames), true rig")
+    for col in ("run", "points s", "frames/s", "decode+extract+tri CPU s", "meshing s", "total s",
+                "peak MB", "points"):
+        tab.add_column(col, justify="right")
+    for parallel, workers in (("thread", args.workers), ("process", args.workers), ("thread", 1)):
+        key = f"{parallel} x{workers}"
+        r = run_child(cone, rig, CACHE / "out" / key.replace(" ", ""), parallel, workers)
+        runs[key] = r
+        s = r["seconds"]
+        cpu = s["decode_cpu"] + s["extract_cpu"] + s["triangulate_cpu"]
+        meshing = s["filter"] + s["normals"] + s.get("mesh", 0.0)
+        tab.add_row(key, f"{s['triangulate_wall']:.1f}", f"{r['counts']['laser_frames'] * 2 / s['triangulate_wall']:.0f}",
+                    f"{cpu:.1f}", f"{meshing:.1f}", f"{s['total']:.1f}", f"{r['maxrss_mb']:.0f}",
+                    f"{r['counts']['kept']:,}")
+    console.print(tab)
+    console.print("frames/s counts every decoded PNG (a laser and a background frame per step); CPU s is the "
+                  "sum over workers of wall time inside decode/extract/triangulate (it includes waiting for a "
+                  "core on a shared machine).")
+    if args.skip_accuracy:
+        return
+    acc = Table(title="accuracy against the simulated truth (true rig)")
+    for col in ("scan", "points", "points RMS mm", "median", "p99", "mesh mean mm", "mesh p95", "watertight",
+                "mesh check", "volume err"):
+        acc.add_column(col, justify="right")
+    best = min(runs.values(), key=lambda r: r["seconds"]["triangulate_wall"])
+    rows = [("cone 400 steps", cone, best)]
+    bunny = capture("bunny-full-200")
+    rows.append(("bunny 200 steps", bunny, run_child(bunny, bunny / "truth" / "rig.json", CACHE / "out" / "bunny",
+                                                      "thread", args.workers)))
+    for name, cap, r in rows:
+        a = accuracy(cap, r)
+        acc.add_row(name, f"{a['points']:,}", f"{a['rms']:.4f}", f"{a['median']:.4f}", f"{a['p99']:.3f}",
+                    f"{a.get('mesh_mean', float('nan')):.4f}", f"{a.get('mesh_p95', float('nan')):.3f}",
+                    str(a.get("watertight")), "OK" if a.get("mesh_ok") else "FAILED", f"{a.get('volume_err', 0):+.2%}")
+    console.print(acc)
+
+
+if __name__ == "__main__":
+    main()
