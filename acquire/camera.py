@@ -54,22 +54,20 @@ def parse_camera_source(text: str) -> int | str:
 
 
 def frame_change(a: np.ndarray, b: np.ndarray, block: int = 16) -> float:
-    """How much two frames differ (DN): the largest absolute mean difference over ``block``-px blocks.
+    """How much two frames differ (DN): the largest change of a ``block``-px block's mean, any channel.
 
-    Averaging the signed difference over a block cancels sensor noise (by ``block`` times), while a
-    thin laser line switching on or a turning table still moves the mean of the blocks it crosses.
-    ``a``, ``b``: uint8 images of the same shape, grey or BGR (channels are averaged).
+    Averaging over a block cancels sensor noise (by ``block`` times), while a thin laser line
+    switching on or a turning table still moves the mean of the blocks it crosses. The block
+    means are rounded to whole DN (cheap on full frames), so the result is within 1 DN.
+    ``a``, ``b``: uint8 images of the same shape, grey (H,W) or BGR (H,W,3).
     """
     if a.shape != b.shape:
         return float("inf")
-    d = a.astype(np.float32) - b.astype(np.float32)
-    if d.ndim == 3:
-        d = d.mean(axis=2)
-    h, w = d.shape
-    bw, bh = max(1, w // block), max(1, h // block)
-    means = cv2.resize(d[: bh * block, : bw * block] if h >= block and w >= block else d, (bw, bh),
-                       interpolation=cv2.INTER_AREA)
-    return float(np.abs(means).max())
+    h, w = a.shape[:2]
+    size = (max(1, w // block), max(1, h // block))
+    ma = cv2.resize(a, size, interpolation=cv2.INTER_AREA).astype(np.int16)
+    mb = cv2.resize(b, size, interpolation=cv2.INTER_AREA).astype(np.int16)
+    return float(np.abs(ma - mb).max())
 
 
 # The properties set on open: name, OpenCV id. Values are read back; a different value is a refusal.

@@ -250,6 +250,7 @@ def run_capture(
         options = options or SequenceOptions()
         board_entry = None if board is None or kind == "scan" else board.to_dict()
         base = getattr(device, "board_base_mm", None)
+        base = base if isinstance(base, (int, float)) else None  # a device without it (or a test double)
         if board_entry is not None and kind in ("laser-calibration", "turntable-calibration") and base is not None:
             board_entry["base_mm"] = base  # the board's lowest row of points above the table surface
         writer = CaptureWriter.create(
