@@ -427,3 +427,43 @@ def test_progress_line():
     p(30, 110)
     p.end()
     assert p.stream.getvalue().startswith("\rscan [") and p.stream.getvalue().endswith("\n")
+
+
+def test_command_on_hardware_ctrl_c_keeps_the_capture_and_resumes(tmp_path, capsys, monkeypatch):
+    import acquire.hardware as hardware
+
+    scanner, dev, source, sim, _ = rig()
+    opened: list[dict] = []
+
+    def open_scanner(port, camera, **options):
+        opened.append({"port": port, "camera": camera, **options})
+        source.opened = True
+        cam = OpenCVCamera(camera, size=options.get("size"), warmup_frames=1, opener=lambda s: source)
+        return HardwareScanner(dev, cam)
+
+    monkeypatch.setattr(hardware, "open_scanner", open_scanner)
+    calls = {"n": 0}
+    real_turn = dev.turn_table
+
+    def turn_table(steps):  # the user presses Ctrl-C during the third move
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        real_turn(steps)
+
+    dev.turn_table = turn_table
+    out = tmp_path / "scan"
+    argv = ["scan", "--device", "serial:/dev/ttyACM7", "--camera", "/dev/video2", "--resolution", "lowest",
+            "--degrees", "90", "--no-texture", "-o", str(out)]
+    assert acquire_main(argv) == 130
+    err = capsys.readouterr().err
+    assert err == (f"acquire: interrupted; the 6 frames so far are kept: continue with acquire scan -o {out} "
+                   "--resume\n")
+    assert opened[0]["port"] == "/dev/ttyACM7" and opened[0]["camera"] == "/dev/video2"
+    assert opened[0]["step_rate"] == 2000 and opened[0]["acceleration"] == 10000
+    assert len(read_capture(out).frames) == 6 and not dev.laser
+    assert acquire_main(["scan", "-o", str(out), "--resume"]) == 0  # serial again, by the capture's device
+    assert opened[1]["port"] is None and opened[1]["camera"] == "/dev/video2" and opened[1]["size"] == (640, 480)
+    cap = read_capture(out)
+    assert [f.turntable_step for f in cap.frames if f.role == "laser"] == [0, 160, 320, 480, 640]
+    assert "(resumed after 6)" in capsys.readouterr().out
