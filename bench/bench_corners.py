@@ -59,6 +59,7 @@ def main() -> int:
         ("SB + cornerSubPix 3", DetectorOptions("sb", refine=True, subpix_window=3)),
         ("SB + cornerSubPix 5", DetectorOptions("sb", refine=True, subpix_window=5)),
         ("SB + cornerSubPix 11", DetectorOptions("sb", refine=True, subpix_window=11)),
+        ("default (auto)", DetectorOptions()),
         ("classic + cornerSubPix 5", DetectorOptions("classic", subpix_window=5)),
         ("classic + cornerSubPix 11", DetectorOptions("classic", subpix_window=11)),
     ]:

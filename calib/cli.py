@@ -24,7 +24,8 @@ def _add_camera(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", choices=("auto", "sb", "classic"), default="auto",
                    help="chessboard detector: SB with classic fallback (auto), SB only, classic only")
     p.add_argument("--no-refine", action="store_true", help="do not refine SB corners with cornerSubPix")
-    p.add_argument("--subpix-window", type=int, default=5, help="cornerSubPix half window (px)")
+    p.add_argument("--subpix-window", type=int, default=None,
+                   help="cornerSubPix half window (px; default image width / 120: 5 at 640 px, 11 at 1280 px)")
     p.add_argument("--subpix-iters", type=int, default=30)
     p.add_argument("--subpix-eps", type=float, default=0.01)
     p.add_argument("--reject-sigma", type=float, default=4.0,

@@ -29,13 +29,14 @@ class DetectorOptions:
 
     ``detector``: ``auto`` (findChessboardCornersSB, then the classic detector if SB fails),
     ``sb`` or ``classic``. ``refine``: run cornerSubPix after SB too (the classic detector
-    always does). ``subpix_window`` is cornerSubPix's half window (px); ``subpix_iters`` and
-    ``subpix_eps`` its stop criteria.
+    always does). ``subpix_window`` is cornerSubPix's half window (px; None: image width / 120,
+    i.e. 5 at 640 px and 11 at 1280 px, which measured best on simulated truth, see
+    bench/bench_corners.py); ``subpix_iters`` and ``subpix_eps`` its stop criteria.
     """
 
     detector: str = "auto"
     refine: bool = True
-    subpix_window: int = 5
+    subpix_window: int | None = None
     subpix_iters: int = 30
     subpix_eps: float = 0.01
 
@@ -92,9 +93,16 @@ def read_grey(path: Path | str) -> np.ndarray:
     return img
 
 
+def subpix_window(opt: DetectorOptions, width: int) -> int:
+    """cornerSubPix half window (px) for an image ``width`` px wide."""
+    if opt.subpix_window is not None:
+        return int(opt.subpix_window)
+    return int(np.clip(round(width / 120), 3, 15))
+
+
 def _subpix(grey: np.ndarray, pts: np.ndarray, opt: DetectorOptions) -> np.ndarray:
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, opt.subpix_iters, opt.subpix_eps)
-    w = opt.subpix_window
+    w = subpix_window(opt, grey.shape[1])
     return cv2.cornerSubPix(grey, pts.astype(np.float32).reshape(-1, 1, 2), (w, w), (-1, -1), crit)
 
 
@@ -144,6 +152,18 @@ def detect_charuco(grey: np.ndarray, board: BoardSpec, min_corners: int = 6) -> 
     return corners.reshape(-1, 2).astype(float), ids.reshape(-1).astype(int)
 
 
+def canonical_order(points: np.ndarray) -> np.ndarray:
+    """The grid's points (N,2) labelled from the corner nearest the image's top-left.
+
+    A chessboard or symmetric circle grid looks the same turned by 180°, and detectors label it
+    from either end; reversing the list is that turn. A fixed choice keeps one physical corner the
+    origin across frames (needed when one board pose is shared by many frames, on the turntable).
+    """
+    if points[0].sum() > points[-1].sum():
+        return points[::-1].copy()
+    return points
+
+
 def detect_board(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions | None = None, path: str = "") -> Detection:
     """Find ``board`` in a grey image (H,W) uint8; a miss is a Detection with ``error`` set."""
     opt = opt or DetectorOptions()
@@ -153,11 +173,13 @@ def detect_board(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions | None
         pts, method = detect_chessboard(grey, board, opt)
         if pts is None:
             return Detection(path, size, np.zeros((0, 2)), np.zeros(0, int), method, f"no {board.label} found")
-        return Detection(path, size, pts.astype(float), all_ids, method)
+        return Detection(path, size, canonical_order(pts.astype(float)), all_ids, method)
     if board.type in ("circles", "acircles"):
         pts = detect_circles(grey, board)
         if pts is None:
             return Detection(path, size, np.zeros((0, 2)), np.zeros(0, int), "circles", f"no {board.label} found")
+        if board.type == "circles":
+            pts = canonical_order(pts.astype(float))
         return Detection(path, size, pts.astype(float), all_ids, "circles")
     res = detect_charuco(grey, board)
     if res is None:

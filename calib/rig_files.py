@@ -61,7 +61,7 @@ def detect_board_frames(
     frames = cap.frames_with_role("board")
     if not frames:
         raise FabScanError(f"{cap.path}: capture has no board frames")
-    opt = detector or DetectorOptions(detector="classic", subpix_window=5)
+    opt = detector or DetectorOptions()
 
     def work(f):
         img = cap.image(f)
