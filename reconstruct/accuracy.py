@@ -340,6 +340,20 @@ def _initial_revolved(p: np.ndarray, slices: int = 10) -> tuple[float, float, fl
     return float(cx0), float(cy0), a, b, float(rb), float(slope)
 
 
+def _side_top(s: np.ndarray, min_per_bin: int = 20) -> float:
+    """Where the side's points end (mm along the axis): the top of the highest axial bin holding at least
+    half the median count per bin. A rim blurred upward by the scanner (stripe on the edge) and lone
+    stray points do not raise it, as the highest point would."""
+    lo, hi = float(np.min(s)), float(np.max(s))
+    if hi - lo <= 0 or len(s) < 2 * min_per_bin:
+        return hi
+    w = max(0.25, min_per_bin * (hi - lo) / len(s))
+    edges = np.arange(lo, hi + w, w)
+    counts, _ = np.histogram(s, bins=edges)
+    full = np.nonzero(counts >= 0.5 * np.median(counts[counts > 0]))[0]
+    return float(min(edges[full[-1] + 1], hi)) if full.size else hi
+
+
 def _revolved_solid(theta: np.ndarray, kind: str) -> Solid:
     x0, y0, a, b, rb, k, h = theta
     R = _rotation_from_tilt(a, b)
@@ -414,9 +428,9 @@ def _fit_revolved(points: np.ndarray, kind: str, nominal: ReferenceObject | None
         # the height is then not measured: fix it at the highest side point (a lower bound)
         side = (part == 1) & (np.abs(d) < band)
         q = solid.to_object(p[side] if side.any() else p)
-        theta[6] = float(q[:, 2].max())
+        theta[6] = _side_top(q[:, 2])
         free = [i for i in free if i != 6]
-        notes.append("top cap unseen: height is the highest side point's, a lower bound")
+        notes.append("top cap unseen: height is where the side's points end, a lower bound")
     # polish: plain least squares on the inliers, for the estimate and its covariance
     inl = np.abs(_revolved_solid(theta, kind).signed_distance(p)) < band if loss != "linear" else np.ones(len(p), bool)
     if inl.sum() < len(free) + 10:

@@ -81,7 +81,8 @@ def _deviation_rows(report: AccuracyReport) -> list[list[str]]:
             row("points to nominal surface (fitted pose)", report.deviation_nominal)]
     t = report.truth
     if t is not None:
-        rows.append(row("points to true surface" + ("" if t.signed else " (unsigned)"), t.points))
+        if t.mesh_to_truth is None:  # a mesh's samples: the mesh row says it
+            rows.append(row("points to true surface" + ("" if t.signed else " (unsigned)"), t.points))
         if t.mesh_to_truth is not None:
             rows.append(row("mesh to true surface", t.mesh_to_truth))
         if t.truth_to_mesh is not None:
@@ -272,7 +273,7 @@ def report_figures(report: AccuracyReport) -> dict[str, str]:
         nom_r = lambda xx: nb + (nt - nb) * np.asarray(xx, float) / nh  # noqa: E731
         sel = f.part == 1
         xlabel, ylabel = "height along the fitted axis (mm)", "distance from the axis (mm)"
-        lab_fit = f"fitted: {rb:.3f} → {rt:.3f} mm"
+        lab_fit = f"fitted: {rb:.3f} mm at 0 → {rt:.3f} mm at {h:.2f} mm"
         lab_nom = f"nominal: {nb:g} → {nt:g} mm"
     xx, med = _binned_median(x[sel], rad[sel], e)
     isel = idx[sel[idx]]
@@ -307,7 +308,7 @@ def report_figures(report: AccuracyReport) -> dict[str, str]:
         ax.set_title(f"{n}: {100 * report.coverage.fractions[n]:.0f}% covered")
         ax.set_xlabel("azimuth (°)")
         ax.set_ylabel({"side": "axial bin (bottom → top)", "surface": "polar band (top → bottom)"}.get(n, "ring (centre → rim)"))
-    fig.suptitle("coverage: bins holding points near the surface (dark = points)", fontsize=10)
+    fig.suptitle("coverage: bins holding points near the surface (dark = points)", fontsize=10, y=1.06)
     figs["coverage"] = _png(fig)
 
     # predicted against observed
@@ -364,7 +365,7 @@ _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:24px auto;max-width:1180px;color:#222;padding:0 16px}
 h1{font-size:1.5em;margin-bottom:.2em} h2{font-size:1.15em;margin-top:1.6em;border-bottom:1px solid #ddd;padding-bottom:.2em}
 table{border-collapse:collapse;margin:.5em 0;font-size:.92em} td,th{padding:3px 10px;border-bottom:1px solid #eee;text-align:right}
-td:first-child,th:first-child{text-align:left} td.note{text-align:left;color:#666}
+td:first-child,th:first-child{text-align:left} td.note{text-align:left;color:#666} th.note{text-align:left}
 .ok{color:#176f2c;font-weight:600} .bad{color:#b00020;font-weight:600} .na{color:#888}
 .verdict{display:inline-block;padding:6px 14px;border-radius:6px;font-weight:600;margin:.4em 0}
 .v-ok{background:#e3f5e6;color:#176f2c} .v-bad{background:#fde7ea;color:#b00020} .v-na{background:#eee;color:#555}
@@ -375,7 +376,8 @@ img{max-width:100%;height:auto;display:block;margin:.6em 0} .warn{color:#8a5a00}
 
 
 def _html_table(head: list[str], rows: list[list[str]], note_col: int | None = None, flag_col: int | None = None) -> str:
-    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+    out = ["<table><tr>" + "".join(f"<th class='{'note' if i == note_col else ''}'>{html.escape(h)}</th>"
+                                   for i, h in enumerate(head)) + "</tr>"]
     for r in rows:
         cells = []
         for i, c in enumerate(r):
@@ -433,7 +435,9 @@ def report_html(report: AccuracyReport) -> str:
              f"<img alt='coverage' src='data:image/png;base64,{figs['coverage']}'>"]
     if report.truth is not None:
         t = report.truth
-        rows = [["Hausdorff, points → truth (mm)", _f(t.hausdorff_points_mm)]]
+        rows = [["mean signed error, bias (mm)" if t.signed else "mean error (mm)", _f(t.points.mean_mm)],
+                ["RMS error (mm)", _f(t.points.rms_mm)], ["P95 |error| (mm)", _f(t.points.p95_mm)],
+                ["Hausdorff, points → truth (mm)", _f(t.hausdorff_points_mm)]]
         if t.hausdorff_mesh_mm is not None:
             rows.append(["Hausdorff, mesh ↔ truth (mm)", _f(t.hausdorff_mesh_mm)])
         body += ["<h2>Against the truth</h2>", _html_table(["", "value"], rows)]

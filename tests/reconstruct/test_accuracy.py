@@ -42,7 +42,7 @@ def _pose(off=(3.0, 0.0), tilt_deg=1.0, tilt_az_deg=30.0, rb=40.0):
     return R, np.array([off[0], off[1], rb * math.sin(th)])
 
 
-def revolved_points(rng, n=20_000, rb=40.0, rt=20.0, h=80.0, noise=0.05, top_frac=0.0, top_extent=1.0,
+def revolved_points(rng, n=10_000, rb=40.0, rt=20.0, h=80.0, noise=0.05, top_frac=0.0, top_extent=1.0,
                     az_range=2 * np.pi, **pose):
     """Points on a truncated cone (rt == rb: a cylinder) with Gaussian noise along the normal (mm),
     turntable frame; a fraction ``top_frac`` on the top cap within ``top_extent`` of its radius."""
@@ -61,7 +61,7 @@ def revolved_points(rng, n=20_000, rb=40.0, rt=20.0, h=80.0, noise=0.05, top_fra
     return q @ R.T + t, R
 
 
-def sphere_points(rng, n=20_000, r=30.0, centre=(2.0, -3.0), noise=0.05, min_elev_deg=-40.0):
+def sphere_points(rng, n=10_000, r=30.0, centre=(2.0, -3.0), noise=0.05, min_elev_deg=-40.0):
     """Points on the part of a resting sphere above elevation ``min_elev_deg`` (seen from above)."""
     u = rng.uniform(math.sin(math.radians(min_elev_deg)), 1.0, n)
     az = rng.uniform(0, 2 * np.pi, n)
@@ -179,21 +179,22 @@ def test_report_files_json_and_html(tmp_path):
     assert "bottom_radius_mm" in text and "within tolerance" in text
 
 
-def _synthetic_truth(tmp_path: Path) -> Path:
+@pytest.fixture(scope="module")
+def truth_dir(tmp_path_factory) -> Path:
     """A simulated capture's truth/ (the cone scene: 6, -4 mm off-centre, tilted 1.2 deg)."""
     from acquire.sim.scene import load_scene
     from acquire.sim.truth import write_static_truth
 
-    return write_static_truth(tmp_path / "cap", load_scene(REPO / "datasets" / "scenes" / "cone.toml", preset="small"))
+    scene = load_scene(REPO / "datasets" / "scenes" / "cone.toml", preset="small")
+    return write_static_truth(tmp_path_factory.mktemp("sim") / "cap", scene)
 
 
-def test_truth_errors_and_calibration_honesty(tmp_path):
-    tdir = _synthetic_truth(tmp_path)
-    truth = load_truth(tdir)
+def test_truth_errors_and_calibration_honesty(truth_dir):
+    truth = load_truth(truth_dir)
     assert truth.analytic
     rng = np.random.default_rng(6)
     mesh = truth.mesh
-    pts, face = trimesh.sample.sample_surface(mesh, 30_000, seed=1)
+    pts, face = trimesh.sample.sample_surface(mesh, 15_000, seed=1)
     side = (pts[:, 2] > 1.0) & (np.abs(mesh.face_normals[face][:, 2]) < 0.9)  # the side only, as a scan sees it
     pts, nrm = np.asarray(pts)[side], mesh.face_normals[face][side]
     err = rng.normal(0, 0.05, len(pts))
@@ -216,9 +217,8 @@ def test_truth_errors_and_calibration_honesty(tmp_path):
     assert rep.fit.dims["tilt_deg"] == pytest.approx(1.2, abs=0.02)
 
 
-def test_mesh_input_and_cli(tmp_path, capsys):
-    tdir = _synthetic_truth(tmp_path)
-    truth = load_truth(tdir)
+def test_mesh_input_and_cli(tmp_path, truth_dir, capsys):
+    truth = load_truth(truth_dir.parent)  # the capture folder works too
     # a scanned mesh 0.1 mm too large in radius, coarser than the truth, in the truth's pose
     prof = ([(r, 80.0) for r in np.linspace(0, 20.1, 11)] + [(20.1 + 20 * k / 40, 80 - 2 * k) for k in range(1, 41)]
             + [(r, 0.0) for r in np.linspace(40.1, 0, 21)[1:]])
@@ -228,9 +228,9 @@ def test_mesh_input_and_cli(tmp_path, capsys):
     m.vertices = np.asarray(m.vertices) @ truth.R.T + truth.t
     stl = tmp_path / "scan.stl"
     m.export(str(stl))
-    scan = load_scan(stl)
+    scan = load_scan(stl, mesh_samples=20_000)
     assert scan.kind == "mesh"
-    rep = accuracy_report(scan, OBJECTS / "cone.toml", truth=truth)
+    rep = accuracy_report(scan, OBJECTS / "cone.toml", truth=truth, truth_samples=20_000)
     assert rep.mesh is not None and rep.mesh.watertight
     assert rep.mesh.volume_error_percent == pytest.approx(100 * (m.volume / (math.pi * 80 / 3 * 2800) - 1), abs=0.01)
     assert rep.fit.dims["bottom_radius_mm"] == pytest.approx(40.1, abs=0.01)
@@ -240,14 +240,14 @@ def test_mesh_input_and_cli(tmp_path, capsys):
     pts, _ = revolved_points(rng, n=6000, rb=30.0, rt=15.0, h=50.0, top_frac=0.1, top_extent=0.6)
     ply = tmp_path / "points.ply"
     write_ply_points(ply, PointCloud(pts, sigma=np.full(len(pts), 0.05)))
-    code = accuracy_main([str(ply), "--reference", str(LARGE), str(SMALL), "-o", str(tmp_path / "rep")])
+    code = accuracy_main([str(ply), "--reference", str(LARGE), str(SMALL), "-o", str(tmp_path / "rep"), "--no-html"])
     out = capsys.readouterr()
     assert code == 0, out.err
     assert "cone-thesis-small.toml" in out.err.splitlines()[-1]
     assert "thesis truncated cone, small" in out.out and "honesty" in out.out
     doc = json.loads((tmp_path / "rep" / "accuracy.json").read_text())
     assert doc["input"]["has_sigma"] and doc["reference"]["name"] == "thesis truncated cone, small"
-    assert (tmp_path / "rep" / "accuracy.html").stat().st_size > 10_000
+    assert not (tmp_path / "rep" / "accuracy.html").exists()
 
 
 def test_choose_reference_picks_the_right_cone():
