@@ -47,6 +47,13 @@ def read_json(path: Path | str) -> Any:
         raise FormatError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})") from None
 
 
+def default_file_mode() -> int:
+    """The mode an ordinary new file gets under the process's umask (mkstemp's files are 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def write_json_atomic(path: Path | str, doc: Any) -> None:
     """Write JSON so that a reader sees either the old file or the whole new one, never a part."""
     path = Path(path)
@@ -58,6 +65,7 @@ def write_json_atomic(path: Path | str, doc: Any) -> None:
             f.write("\n")
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import FabScanError
+from calib.fileformat import default_file_mode
 from reconstruct.mesh import MeshCheck, check_mesh
 from reconstruct.pointcloud import PointCloud
 
@@ -59,6 +60,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     except OSError as e:
         Path(tmp).unlink(missing_ok=True)
