@@ -142,6 +142,20 @@ def run_demo(
 
     stage("calibrate turntable", turntable)
     stage("acquire scan (simulated cone)", capture("scan", "scan"))
+    recon_dir = out / "reconstruction"
+
+    def reconstruct():
+        from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+        res = reconstruct_capture(cap_dir / "scan", rig_path, recon_dir, ReconstructOptions(progress=False))
+        figs = {"points": f"{len(res.cloud)} (coloured, with per-point sigma)" if res.cloud.sigma is not None
+                else f"{len(res.cloud)}"}
+        if res.mesh is not None:
+            figs["mesh"] = res.mesh.check.summary()
+        outs = [res.points_path] + ([res.mesh_path] if res.mesh_path else []) + [res.report_path]
+        return outs, figs
+
+    stage("reconstruct", reconstruct)
     return stages
 
 
