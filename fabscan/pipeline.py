@@ -27,6 +27,7 @@ class StageResult:
     seconds: float
     outputs: list[Path]
     figures: dict[str, str] = field(default_factory=dict)
+    text: str = ""
 
 
 def rig_errors(est: Rig, truth: Rig) -> dict[str, float]:
@@ -80,13 +81,17 @@ def run_demo(
     cap_dir, cal_dir = out / "captures", out / "calibration"
     stages: list[StageResult] = []
 
+    pending: list[StageResult] = []
+
     def stage(name: str, fn: Callable[[], tuple[list[Path], dict[str, str]]]) -> None:
         t0 = time.perf_counter()
         outputs, figures = fn()
         st = StageResult(name, time.perf_counter() - t0, outputs, figures)
         stages.append(st)
-        if report:
+        if report and name != "accuracy of the points":
             report(st)
+        elif report:
+            pending.append(st)
 
     def capture(kind: str, name: str, **opts: Any):
         def fn():
@@ -156,6 +161,39 @@ def run_demo(
         return outs, figs
 
     stage("reconstruct", reconstruct)
+    reports: dict[str, Any] = {}
+
+    def accuracy(kind: str):
+        def fn():
+            from reconstruct.accuracy import accuracy_report, load_scan, load_truth
+            from reconstruct.accuracy_report import write_report
+
+            truth = load_truth(cap_dir / "scan" / "truth")
+            src = recon_dir / ("points.ply" if kind == "points" else "mesh.stl")
+            rep = accuracy_report(load_scan(src), truth.object, truth=truth)
+            paths = write_report(rep, out / f"accuracy-{kind}")
+            reports[kind] = rep
+            figs = {}
+            for dc in rep.dimensions:
+                if dc.nominal is not None and dc.name.endswith("_mm"):
+                    figs[dc.name] = f"{dc.fitted:.3f} ± {dc.sigma:.3f} (nominal {dc.nominal:.3f}, error {dc.error:+.3f})"
+            if rep.truth is not None:
+                figs["against the true surface"] = (f"RMS {rep.truth.points.rms_mm:.3f} mm, mean {rep.truth.points.mean_mm:+.3f} mm, "
+                                                    f"Hausdorff {rep.truth.hausdorff_points_mm:.3f} mm")
+            if rep.honesty is not None:
+                figs["observed / predicted error"] = (f"{rep.honesty.rms_ratio:.2f} (RMS ratio; 1 = honest), "
+                                                      f"{rep.honesty.within_2sigma:.0%} within 2 sigma")
+            return list(paths.values()), figs
+        return fn
+
+    stage("accuracy of the mesh", accuracy("mesh"))
+    stage("accuracy of the points", accuracy("points"))
+    from reconstruct.accuracy_report import format_report
+
+    stages[-1].text = format_report(reports["points"])
+    if report:
+        for st in pending:
+            report(st)
     return stages
 
 
@@ -165,4 +203,6 @@ def format_stage(st: StageResult) -> str:
     lines += [f"   {k}: {v}" for k, v in st.figures.items()]
     if st.outputs:
         lines.append("   wrote: " + ", ".join(str(p) for p in st.outputs))
+    if st.text:
+        lines.append(st.text)
     return "\n".join(lines)
