@@ -228,6 +228,10 @@ def test_accuracy_dispatch(monkeypatch, capsys):
     fake = types.ModuleType("reconstruct.accuracy_cli")
     fake.main = lambda argv: 7 if argv == ["x", "--y"] else 0
     monkeypatch.setitem(sys.modules, "reconstruct.accuracy_cli", fake)
+    import reconstruct
+
+    # once the real module was imported (by another test) the package attribute wins over sys.modules
+    monkeypatch.setattr(reconstruct, "accuracy_cli", fake, raising=False)
     assert cli.main(["accuracy", "x", "--y"]) == 7
 
 
