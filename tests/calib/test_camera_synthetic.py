@@ -102,3 +102,12 @@ def test_projection_uncertainty_is_calibrated():
     mean_m2 = np.mean(maha)
     assert frac >= 0.85, frac
     assert 1.2 < mean_m2 < 3.0, mean_m2
+
+
+def test_splined_lens_model_solves():
+    """The splined stereographic model (for wide lenses) fits synthetic boards to the noise level."""
+    dets, _, _ = synthetic_detections(seed=5, n_frames=30)
+    cal = calibrate_mrcal(dets, BOARD, lensmodel="LENSMODEL_SPLINED_STEREOGRAPHIC")
+    assert cal.lensmodel.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12")
+    assert abs(cal.rms_per_axis - 0.3) < 0.03
+    assert abs(cal.pixel_sigma - 0.3) < 0.03
