@@ -17,13 +17,30 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--quick", action="store_true", help="the small 640x480 simulator preset (about a minute)")
     d.add_argument("--scene", type=Path, help="a simulated scene (default: datasets/scenes/cone.toml)")
     d.add_argument("--seed", type=int, default=0)
+    sc = sub.add_parser("scan", help="calibrate (or reuse a calibration), scan, reconstruct and measure with a scanner",
+                        description="Run every stage with a real scanner (--device serial[:PORT]) or the simulator. "
+                        "Device options are those of `acquire`.")
+    sc.add_argument("-o", "--output", type=Path, required=True, help="folder for captures, calibration and results")
+    sc.add_argument("--device", default="sim", help="serial[:PORT] for the FabScan, or sim (default)")
+    sc.add_argument("--calibration", type=Path, help="reuse camera.cameramodel and rig.json from this folder")
+    sc.add_argument("--reference", type=Path, help="a datasets/objects/*.toml to measure the scan against")
+    sc.add_argument("--board", help="calibration board, e.g. chessboard:9x6:15mm (real scanner)")
+    sc.add_argument("--camera", help="camera index or device path (real scanner)")
+    sc.add_argument("--resolution", help="scan resolution: lowest, low, normal, high, higher, overkill")
+    sc.add_argument("--scene", help="simulated scene (with --device sim)")
+    sc.add_argument("--preset", default="full", choices=("full", "small"), help="simulator preset")
     args = parser.parse_args(argv)
     try:
-        from fabscan.pipeline import format_stage, run_demo
+        from fabscan.pipeline import format_stage, run_demo, run_scan
 
-        stages = run_demo(args.output, quick=args.quick, scene=args.scene, seed=args.seed,
-                          report=lambda st: print(format_stage(st), flush=True))
-        print(f"demo finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
+        show = lambda st: print(format_stage(st), flush=True)  # noqa: E731
+        if args.command == "demo":
+            stages = run_demo(args.output, quick=args.quick, scene=args.scene, seed=args.seed, report=show)
+            print(f"demo finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
+            return 0
+        stages = run_scan(args.output, _acquirer(args), calibration=args.calibration, reference=args.reference,
+                          report=show)
+        print(f"scan finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
         return 0
     except FabScanError as e:
         print(f"fabscan {args.command}: error: {e}", file=sys.stderr)
@@ -31,6 +48,28 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"fabscan {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _acquirer(args: argparse.Namespace):
+    """``capture(kind, directory)`` running the `acquire` stage with this command's device options."""
+    from acquire.cli import main as acquire_main
+
+    def capture(kind: str, directory: Path) -> None:
+        argv = [kind, "-o", str(directory), "--device", args.device]
+        if directory.joinpath("capture.json").exists():
+            argv.append("--resume")  # an interrupted earlier run: continue it
+        if args.device == "sim":
+            argv += ["--preset", args.preset] + (["--scene", args.scene] if args.scene else [])
+        else:
+            argv += (["--camera", args.camera] if args.camera else []) + (["--board", args.board] if args.board else [])
+        if kind == "scan" and args.resolution:
+            argv += ["--resolution", args.resolution]
+        rc = acquire_main(argv)
+        if rc != 0:
+            raise FabScanError(f"the {kind} capture did not complete (acquire said why above); "
+                               f"run the same command again to resume it")
+
+    return capture
 
 
 if __name__ == "__main__":

@@ -206,3 +206,114 @@ def format_stage(st: StageResult) -> str:
     if st.text:
         lines.append(st.text)
     return "\n".join(lines)
+
+
+def run_scan(
+    out_dir: Path | str,
+    capture: Callable[[str, Path], None],
+    calibration: Path | str | None = None,
+    reference: Path | str | None = None,
+    report: Callable[[StageResult], None] | None = None,
+) -> list[StageResult]:
+    """Scan with a scanner: calibrate it (or reuse ``calibration``), scan, reconstruct, measure.
+
+    ``capture(kind, directory)`` takes one capture of ``kind`` into ``directory`` with the scanner
+    (the real one over serial or the simulator: the caller decides). ``calibration`` is a folder
+    holding ``camera.cameramodel`` and ``rig.json`` from an earlier run; without it the three
+    calibration captures are taken and solved first. ``reference``: a ``datasets/objects/*.toml``
+    to measure the result against (the scan's ``truth/`` is used too when the simulator made it).
+    """
+    from calib.camera_files import calibrate_camera_files
+    from calib.errors import FabScanError
+    from calib.rig_files import calibrate_laser_capture, calibrate_turntable_capture
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cap_dir = out / "captures"
+    stages: list[StageResult] = []
+
+    def stage(name: str, fn: Callable[[], tuple[list[Path], dict[str, str]]]) -> None:
+        t0 = time.perf_counter()
+        outputs, figures = fn()
+        st = StageResult(name, time.perf_counter() - t0, outputs, figures)
+        stages.append(st)
+        if report:
+            report(st)
+
+    def take(kind: str, name: str):
+        def fn():
+            capture(kind, cap_dir / name)
+            return [cap_dir / name], {}
+        return fn
+
+    if calibration is not None:
+        cal = Path(calibration)
+        camera_path, rig_path = cal / "camera.cameramodel", cal / "rig.json"
+        for pth in (camera_path, rig_path):
+            if not pth.is_file():
+                raise FabScanError(f"{cal}: holds no {pth.name} (a calibration folder from an earlier fabscan run)")
+        rig = read_rig(rig_path)
+        rig.require_turntable()
+        if not rig.lasers:
+            raise FabScanError(f"{rig_path}: has no laser calibration yet — run `calibrate laser` first")
+    else:
+        cal = out / "calibration"
+        camera_path, rig_path = cal / "camera.cameramodel", cal / "rig.json"
+        stage("acquire camera-calibration", take("camera-calibration", "camera"))
+
+        def camera():
+            run = calibrate_camera_files([cap_dir / "camera"], None, camera_path)
+            figs = {"RMS": f"{run.calibration.rms_per_point:.3f} px per point"}
+            figs.update({f"warning {i + 1}": w for i, w in enumerate(run.report.warnings)})
+            return run.written[:3], figs
+
+        stage("calibrate camera", camera)
+        stage("acquire laser-calibration", take("laser-calibration", "laser"))
+
+        def laser():
+            run = calibrate_laser_capture(cap_dir / "laser", camera_path, rig_path)
+            return run.written, {f"laser {lid}": f"normal 1σ {c.normal_sigma_deg:.4f}°, d 1σ {c.distance_sigma_mm:.3f} mm"
+                                 for lid, c in run.calibrations.items()}
+
+        stage("calibrate laser", laser)
+        stage("acquire turntable-calibration", take("turntable-calibration", "turntable"))
+
+        def turntable():
+            run = calibrate_turntable_capture(cap_dir / "turntable", camera_path, rig_path)
+            c = run.calibration
+            return run.written, {"axis": f"1σ {c.axis_sigma_deg:.4f}°, point 1σ {c.point_sigma_mm:.3f} mm",
+                                 **{f"warning {i + 1}": w for i, w in enumerate(c.warnings)}}
+
+        stage("calibrate turntable", turntable)
+
+    stage("acquire scan", take("scan", "scan"))
+    recon_dir = out / "reconstruction"
+
+    def reconstruct():
+        from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+        res = reconstruct_capture(cap_dir / "scan", rig_path, recon_dir, ReconstructOptions(progress=False))
+        figs = {"points": str(len(res.cloud))}
+        if res.mesh is not None:
+            figs["mesh"] = res.mesh.check.summary()
+        return [res.points_path] + ([res.mesh_path] if res.mesh_path else []) + [res.report_path], figs
+
+    stage("reconstruct", reconstruct)
+    if reference is not None:
+        def accuracy():
+            from reconstruct.accuracy import accuracy_report, load_scan, load_truth
+            from reconstruct.accuracy_report import format_report, write_report
+
+            truth_dir = cap_dir / "scan" / "truth"
+            truth = load_truth(truth_dir) if truth_dir.is_dir() else None
+            rep = accuracy_report(load_scan(recon_dir / "points.ply"), reference, truth=truth)
+            paths = write_report(rep, out / "accuracy")
+            st_text.append(format_report(rep))
+            return list(paths.values()), {}
+
+        st_text: list[str] = []
+        stage("accuracy", accuracy)
+        stages[-1].text = st_text[0]
+        if report:
+            print(stages[-1].text)
+    return stages
