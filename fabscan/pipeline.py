@@ -131,7 +131,10 @@ def run_demo(
         return run.written, figs
 
     stage("calibrate laser", laser)
-    stage("acquire turntable-calibration (simulated)", capture("turntable-calibration", "turntable"))
+    # the full demo keeps within minutes: 37 turntable poses over 180° and 200 scan positions
+    # (the simulator's full preset takes 73 and 400)
+    full = {} if quick else {"turntable_positions": 37}
+    stage("acquire turntable-calibration (simulated)", capture("turntable-calibration", "turntable", **full))
 
     def turntable():
         run = calibrate_turntable_capture(cap_dir / "turntable", camera_path, rig_path)
@@ -146,7 +149,7 @@ def run_demo(
         return run.written, figs
 
     stage("calibrate turntable", turntable)
-    stage("acquire scan (simulated cone)", capture("scan", "scan"))
+    stage("acquire scan (simulated cone)", capture("scan", "scan", **({} if quick else {"scan_positions": 200})))
     recon_dir = out / "reconstruction"
 
     def reconstruct():
