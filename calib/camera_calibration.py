@@ -278,7 +278,7 @@ def calibrate_mrcal(
     board: BoardSpec,
     lensmodel: str = "LENSMODEL_OPENCV5",
     outlier_rejection: bool = True,
-    regularization: bool = True,
+    regularization: bool | None = None,
 ) -> CameraCalibration:
     """Solve the intrinsics with mrcal: seed, stereographic core, then ``lensmodel``.
 
@@ -286,6 +286,9 @@ def calibrate_mrcal(
     (focal length from OpenCV's homography-based estimate), a geometry-only and a core-only
     solve, then the full model with mrcal's regularization and outlier rejection.
     ``LENSMODEL_SPLINED_STEREOGRAPHIC`` picks order 3, 16x12 knots over the field of view.
+    ``regularization`` (None: only for the splined model, which needs it) keeps mrcal's
+    regularization in the final solve; for the OpenCV models it biased the distortion terms by
+    1.5 sigma on simulated truth (fabscan demo's camera), so they end unregularized.
     """
     if lensmodel.split("_order")[0] not in LENSMODELS:
         raise FabScanError(f"lens model '{lensmodel}' is not one of {', '.join(LENSMODELS)}")
@@ -320,6 +323,8 @@ def calibrate_mrcal(
         do_apply_outlier_rejection=outlier_rejection,
     )
     mrcal.optimize(**oi)
+    if regularization is None:
+        regularization = name.startswith("LENSMODEL_SPLINED")
     if not regularization:
         oi["do_apply_regularization"] = False
         mrcal.optimize(**oi)
