@@ -111,3 +111,29 @@ def test_splined_lens_model_solves():
     assert cal.lensmodel.startswith("LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12")
     assert abs(cal.rms_per_axis - 0.3) < 0.03
     assert abs(cal.pixel_sigma - 0.3) < 0.03
+
+
+def test_report_warns_of_an_outlier_image_and_poor_coverage():
+    from calib.camera_report import build_report
+
+    dets, _, _ = synthetic_detections(seed=7, n_frames=16)
+    rng = np.random.default_rng(1)
+    dets[4].points += rng.normal(0, 1.2, dets[4].points.shape)  # a blurred, badly detected view
+    cal = calibrate_mrcal(dets, BOARD, outlier_rejection=False)
+    warnings = build_report(cal).warnings
+    assert any("synthetic04 is an outlier image" in w for w in warnings), warnings
+    assert not any("synthetic05" in w for w in warnings)
+    # all boards far away in the top-left of the image: poor coverage is said in plain words
+    model = mrcal.cameramodel(intrinsics=("LENSMODEL_OPENCV5", TRUE_INTRINSICS), imagersize=SIZE)
+    np.random.seed(8)
+    q, _ = mrcal.synthesize_board_observations(
+        [model], object_width_n=10, object_height_n=8, object_spacing=30.0, calobject_warp=None,
+        rt_ref_boardcenter=np.array([0.0, 0.0, 0.0, -500.0, -330.0, 1600.0]),
+        rt_ref_boardcenter__noiseradius=np.array([np.radians(30), np.radians(30), np.radians(10), 60.0, 40.0, 100.0]),
+        Nframes=12, which="all-cameras-must-see-full-board")
+    rng = np.random.default_rng(0)
+    corner = [Detection(f"corner{i}", SIZE, q[i, 0].reshape(-1, 2) + rng.normal(0, 0.3, (80, 2)), np.arange(80))
+              for i in range(12)]
+    assert all(np.all(d.points[:, 0] < SIZE[0] / 2) and np.all(d.points[:, 1] < SIZE[1] / 2) for d in corner)
+    cal = calibrate_mrcal(corner, BOARD, outlier_rejection=False)
+    assert any("poor coverage" in w for w in build_report(cal).warnings)
