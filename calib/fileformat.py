@@ -32,15 +32,21 @@ def check_format(doc: Any, path: Path | str, name: str, major: int) -> None:
         )
 
 
-def read_json(path: Path | str) -> Any:
-    """Read a JSON file, turning a missing or corrupt file into a one-line :class:`FormatError`."""
+def read_text(path: Path | str) -> str:
+    """A text file's contents; a missing or unreadable file is a one-line :class:`FormatError`."""
     path = Path(path)
     try:
-        text = path.read_text()
+        return path.read_text()
     except FileNotFoundError:
         raise FormatError(f"{path}: no such file") from None
     except OSError as e:
         raise FormatError(f"{path}: cannot read ({e.strerror})") from None
+
+
+def read_json(path: Path | str) -> Any:
+    """Read a JSON file, turning a missing or corrupt file into a one-line :class:`FormatError`."""
+    path = Path(path)
+    text = read_text(path)
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from calib.errors import FormatError
+from calib.fileformat import read_text
 
 _MISSING = object()
 
@@ -19,12 +20,7 @@ _MISSING = object()
 def read_toml(path: Path | str) -> dict[str, Any]:
     """Parse a TOML file; a missing or malformed file is a one-line :class:`FormatError`."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise FormatError(f"{path}: no such file") from None
-    except OSError as e:
-        raise FormatError(f"{path}: cannot read ({e.strerror})") from None
+    text = read_text(path)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
