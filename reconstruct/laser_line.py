@@ -170,6 +170,52 @@ def _difference(laser: np.ndarray, background: np.ndarray, channel: int | None) 
     return cv2.subtract(np.ascontiguousarray(lc), np.ascontiguousarray(bc))
 
 
+_BAND_BYTES = 1 << 20
+"""Colour frames are differenced in bands of about this many bytes, each band's peaks found while it
+is in cache (a whole-frame BGR difference is ~3.7 MB at 1280x960)."""
+
+
+def _row_peaks(
+    laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(H,) column of the first maximum of each row of the difference and its value (uint8 DN).
+
+    The same as ``_difference(...).argmax(axis=1)`` (with the mask applied), but a colour frame is
+    processed band by band so the 3-channel difference never leaves the cache.
+    """
+    if not (laser.ndim == 3 and laser.shape[2] > 1) or not (
+        laser.flags.c_contiguous and background.flags.c_contiguous
+    ):
+        diff = _difference(laser, background, channel)
+        if mask is not None:
+            diff = np.where(mask, diff, np.uint8(0))
+        c0 = diff.argmax(axis=1)
+        return c0, diff[np.arange(diff.shape[0]), c0]
+    h, w, n = laser.shape
+    c = 2 if channel is None else int(channel)
+    band = max(1, min(h, _BAND_BYTES // max(1, w * n)))
+    c0 = np.empty(h, np.intp)
+    top = np.empty(h, np.uint8)
+    tmp = np.empty((band, w, n), np.uint8)
+    ch = np.empty((band, w), np.uint8)
+    for y0 in range(0, h, band):
+        y1 = min(h, y0 + band)
+        t, d = tmp[: y1 - y0], ch[: y1 - y0]
+        cv2.subtract(laser[y0:y1], background[y0:y1], dst=t)
+        cv2.extractChannel(t, c, dst=d)
+        if mask is not None:
+            d = np.where(mask[y0:y1], d, np.uint8(0))
+        am = d.argmax(axis=1)
+        c0[y0:y1] = am
+        top[y0:y1] = d[np.arange(y1 - y0), am]
+    return c0, top
+
+
+def _noise_row_step(h: int, w: int) -> int:
+    """Row subsampling of the noise estimate: every 16th row, or fewer rows for ~40k pixels."""
+    return max(16, int(round(h * w / 40000)))
+
+
 def _check_mask(mask: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
     if mask is None:
         return None
@@ -273,16 +319,25 @@ def _fit(
     c0 = c0.astype(np.int32)
     rows = rows.astype(np.int32)
     idx = c0[:, None] + k[None, :]
-    inside = (idx >= 0) & (idx < w)
-    np.clip(idx, 0, w - 1, out=idx)
+    if rows.size and int(c0.min()) >= r and int(c0.max()) < w - r:
+        inside = np.ones(idx.shape, bool)  # no window crosses the border (the usual case)
+    else:
+        inside = (idx >= 0) & (idx < w)
+        np.clip(idx, 0, w - 1, out=idx)
     lflat, lrs, lcs, loff = _flat_view(lc)
     bflat, brs, bcs, boff = _flat_view(bc)
-    ls = np.take(lflat, (rows * lrs + loff)[:, None] + idx * lcs)
-    bs = np.take(bflat, (rows * brs + boff)[:, None] + idx * bcs)
+    lidx = (rows * lrs)[:, None] + idx * lcs
+    ls = np.take(lflat, lidx + loff if loff else lidx)
+    if (brs, bcs) == (lrs, lcs):  # the same layout: one index array serves both frames
+        bs = np.take(bflat, lidx + boff if boff else lidx)
+    else:
+        bs = np.take(bflat, (rows * brs + boff)[:, None] + idx * bcs)
     y = ls.astype(np.float32)
     y -= bs
-    sat = (ls == SATURATED_DN) & inside
-    usable = inside & ~sat
+    sat = ls == SATURATED_DN
+    sat &= inside
+    usable = ~sat
+    usable &= inside
     u = k.astype(np.float32)[None, :]
     dot = _rowdot
 
@@ -321,36 +376,10 @@ def _fit(
     np.clip(amp, 1.0, 8.0 * SATURATED_DN, out=amp)
 
     # Gauss-Newton least squares of A exp(-(u-mu)^2/(2 s^2)) on the signed difference over
-    # +-3 sigma (+1 px): unbiased, and near the Cramer-Rao bound under white noise.
-    usable_f = usable.astype(np.float32)
-    rms = np.zeros(rows.size, np.float32)
-    for _ in range(max(1, int(iterations))):
-        d = u - mu[:, None]
-        d2 = d * d
-        inv_s2 = 1.0 / (sig * sig)
-        reach = 3.0 * sig + 1.0
-        fw = usable_f * (d2 <= (reach * reach)[:, None])
-        g = np.exp(d2 * (-0.5 * inv_s2)[:, None])
-        g *= fw
-        m = g * amp[:, None]
-        res = y * fw
-        res -= m
-        jm = m * d
-        jm *= inv_s2[:, None]
-        js = jm * d
-        js *= (1.0 / sig)[:, None]
-        da, dm, ds, det3 = _solve3_sym(
-            dot(g, g), dot(g, jm), dot(g, js), dot(jm, jm), dot(jm, js), dot(js, js),
-            dot(g, res), dot(jm, res), dot(js, res),
-        )
-        step_ok = det3 > 0
-        rms = np.sqrt(dot(res, res) / np.maximum(fw.sum(1), 1.0))
-        mu = mu + np.where(step_ok, np.clip(dm, -1.0, 1.0), 0.0)
-        sig = np.clip(sig + np.where(step_ok, np.clip(ds, -0.5 * sig, sig), 0.0), 0.4, float(r))
-        amp = np.clip(amp + np.where(step_ok, da, 0.0), 1.0, 8.0 * SATURATED_DN)
-        mu = np.clip(mu, -r + 0.5, r - 0.5)
-        nfit = fw.sum(1)
-        mu, sig, amp = (a.astype(np.float32) for a in (mu, sig, amp))
+    # +-3 sigma (+1 px): unbiased, and near the Cramer-Rao bound under white noise. The samples
+    # beyond 3 sigma + 1 px of the centre never enter the fit, so rows whose start says the stripe
+    # is narrow are fitted on a window cut to that reach (most rows: ~2x fewer samples than +-r).
+    mu, sig, amp, rms, nfit = _gauss_newton_windows(y, usable, mu, sig, amp, r, iterations)
 
     col = c0.astype(np.float64) + mu
     # A stripe wider than the window (scattering skirts on plaster) is kept: its centre is sound.
@@ -358,6 +387,85 @@ def _fit(
     centre = np.clip(np.rint(col).astype(np.int32), 0, w - 1)
     saturated = np.take(lflat, rows * lrs + loff + centre * lcs) == SATURATED_DN
     return _Fit(col, amp.astype(np.float64), sig.astype(np.float64), rms.astype(np.float64), saturated, ok)
+
+
+_CONVERGED_PX = 0.05
+"""A row whose Gauss-Newton step moved the centre by less than this (px) skips further iterations."""
+
+
+def _gauss_newton_windows(
+    y: np.ndarray, usable: np.ndarray, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, r: int,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton on the window the rows need, at most +-r; returns mu, sig, amp, rms, nfit.
+
+    A row's fit reaches |mu| + 3 sigma + 1 px from the peak; with a margin for sigma growing by
+    during the fit beyond 3 sigma only the far tail is lost) that is the window for the whole frame (one pass, no per-row split:
+    a frame of narrow stripes, the usual case, is fitted on ~+-9 px instead of +-12 at sigma 2).
+    """
+    if mu.size == 0:
+        return _gauss_newton(y, usable, mu, sig, amp, r, r, iterations)
+    need = float(np.max(np.abs(mu) + 3.0 * sig)) + 1.0
+    rw = min(max(int(np.ceil(need)), 3), r)
+    cols = slice(r - rw, r + rw + 1)
+    return _gauss_newton(y[:, cols], usable[:, cols], mu, sig, amp, rw, r, iterations)
+
+
+def _gauss_newton(
+    y: np.ndarray, usable: np.ndarray, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, rw: int,
+    r: int, iterations: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Up to ``iterations`` Gauss-Newton steps on (N, 2rw+1) windows; converged rows stop early."""
+    dot = _rowdot
+    u = np.arange(-rw, rw + 1, dtype=np.float32)[None, :]
+    usable_f = usable.astype(np.float32)
+    ones = np.ones(2 * rw + 1, np.float32)
+    n = mu.size
+    rms = np.zeros(n, np.float32)
+    nfit = np.zeros(n, np.float32)
+    active = None  # None: all rows
+    for it in range(max(1, int(iterations))):
+        if active is None:
+            yv, uf, m0, s0, a0 = y, usable_f, mu, sig, amp
+        else:
+            yv, uf, m0, s0, a0 = y[active], usable_f[active], mu[active], sig[active], amp[active]
+        d = u - m0[:, None]
+        d2 = d * d
+        inv_s2 = 1.0 / (s0 * s0)
+        reach = 3.0 * s0 + 1.0
+        fw = uf * (d2 <= (reach * reach)[:, None])
+        g = np.exp(d2 * (-0.5 * inv_s2)[:, None])
+        g *= fw
+        m = g * a0[:, None]
+        res = yv * fw
+        res -= m
+        jm = m * d
+        jm *= inv_s2[:, None]
+        js = jm * d
+        js *= (1.0 / s0)[:, None]
+        da, dm, ds, det3 = _solve3_sym(
+            dot(g, g), dot(g, jm), dot(g, js), dot(jm, jm), dot(jm, js), dot(js, js),
+            dot(g, res), dot(jm, res), dot(js, res),
+        )
+        step_ok = det3 > 0
+        nf = fw @ ones
+        rms_a = np.sqrt(dot(res, res) / np.maximum(nf, 1.0))
+        step_m = np.where(step_ok, np.clip(dm, -1.0, 1.0), 0.0)
+        m1 = np.clip(m0 + step_m, -r + 0.5, r - 0.5)
+        s1 = np.clip(s0 + np.where(step_ok, np.clip(ds, -0.5 * s0, s0), 0.0), 0.4, float(r))
+        a1 = np.clip(a0 + np.where(step_ok, da, 0.0), 1.0, 8.0 * SATURATED_DN)
+        if active is None:
+            mu, sig, amp = m1.astype(np.float32), s1.astype(np.float32), a1.astype(np.float32)
+            rms, nfit = rms_a.astype(np.float32), nf
+            moving = np.abs(step_m) >= _CONVERGED_PX
+            active = np.nonzero(moving)[0]
+        else:
+            mu[active], sig[active], amp[active] = m1, s1, a1
+            rms[active], nfit[active] = rms_a, nf
+            active = active[np.abs(step_m) >= _CONVERGED_PX]
+        if active.size == 0:
+            break
+    return mu, sig, amp, rms, nfit
 
 
 def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -395,19 +503,18 @@ def _guo_start(
     yl = np.where(region, y, 1.0).astype(np.float64)
     wt = np.where(region, yl * yl, 0.0)
     lny = np.log(yl)
-    k2 = k * k
-    s0, s1, s2 = wt.sum(1), (wt * k).sum(1), (wt * k2).sum(1)
-    s3, s4 = (wt * k2 * k).sum(1), (wt * k2 * k2).sum(1)
-    t0, t1, t2 = (wt * lny).sum(1), (wt * lny * k).sum(1), (wt * lny * k2).sum(1)
+    powers = k[0][:, None] ** np.arange(5)[None, :]  # (K,5): 1, k, k^2, k^3, k^4
+    s0, s1, s2, s3, s4 = (wt @ powers).T  # the weighted moments in one product
+    t0, t1, t2 = ((wt * lny) @ powers[:, :3]).T
     a, b, c, det = _solve3_sym(s0, s1, s2, s2, s3, s4, t0, t1, t2)
-    good = (det > 0) & (c < 0) & (region.sum(1) >= 3)
+    good = (det > 0) & (c < 0) & (np.count_nonzero(region, axis=1) >= 3)
     c_safe = np.where(good, c, -0.5)
     mu = np.where(good, -b / (2.0 * c_safe), 0.0)
     sig = np.sqrt(-0.5 / c_safe)
     amp = np.exp(np.clip(a - b * b / (4.0 * c_safe), -50, 50))
     # Degenerate log-parabola: centroid and extent of the connected top.
-    n_top = np.maximum(connected.sum(1), 1)
-    centroid = (connected * k).sum(1) / n_top
+    n_top = np.maximum(np.count_nonzero(connected, axis=1), 1)
+    centroid = (connected @ k[0]) / n_top
     mu = np.where(good, mu, centroid)
     sig = np.where(good, sig, np.maximum(n_top / 2.355, 0.7))
     amp = np.where(good, amp, np.maximum(centre_y, 1.0))
@@ -621,14 +728,10 @@ def _single_peak(
     noise_k = _check_positive("noise_k", noise_k)
     if min_peak is not None:
         min_peak = _check_positive("min_peak", min_peak, allow_zero=True)
-    diff = _difference(laser, background, channel)
-    if mask is not None:
-        diff = np.where(mask, diff, np.uint8(0))
-    sigma = estimate_noise_sigma(lc, bc)
+    c0, top = _row_peaks(laser, background, channel, mask)
+    sigma = estimate_noise_sigma(lc, bc, _noise_row_step(h, w))
     thr = _threshold(sigma, noise_k, min_peak)
-    c0 = diff.argmax(axis=1)
-    ar = np.arange(h)
-    rows = ar[diff[ar, c0] > thr]
+    rows = np.nonzero(top > thr)[0]
     if rows.size == 0:
         return _empty(sigma, thr)
     fit = _fit(lc, bc, rows, c0[rows], half_window, iterations)

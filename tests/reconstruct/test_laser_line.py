@@ -79,6 +79,45 @@ def test_no_pixel_locking_and_horus_is_five_times_worse(sigma: float) -> None:
     assert rms(eh) > 5.0 * rms(e), f"ours {rms(e):.4f} px, Horus {rms(eh):.4f} px"
 
 
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
+def test_single_peak_path_bias_and_rms(sigma: float) -> None:
+    # The fast path (candidates=1): banded difference, cut fit window, adaptive 2nd iteration.
+    rng = np.random.default_rng(50 + int(sigma))
+    es = []
+    for _ in range(3):
+        x0 = random_track(rng)
+        laser, background = synthetic_stripe_pair(
+            x0, W, sigma=sigma, peak=rng.uniform(60, 250, H), rng=rng, **REALISTIC
+        )
+        line = extract_laser_line(laser, background, candidates=1)
+        assert len(line) == H
+        es.append(line.cols - x0[line.rows])
+    e = np.concatenate(es)
+    assert abs(e.mean()) < 0.02
+    assert rms(e) < 0.05
+
+
+def test_colour_bands_give_the_grey_result(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Colour frames are differenced in bands; with bands of 7 rows (the last one short) the result
+    # must be exactly that of the laser channel given as a grey frame, with and without a mask.
+    import reconstruct.laser_line as ll
+
+    monkeypatch.setattr(ll, "_BAND_BYTES", W * 3 * 7)
+    rng = np.random.default_rng(12)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=2.0, peak=rng.uniform(60, 400, H), rng=rng)
+    grey_l, grey_b = np.ascontiguousarray(laser[:, :, 2]), np.ascontiguousarray(background[:, :, 2])
+    mask = np.zeros((H, W), bool)
+    mask[30:200, 20:300] = True
+    for kw in ({}, {"mask": mask}):
+        a = extract_laser_line(laser, background, candidates=1, **kw)
+        b = extract_laser_line(grey_l, grey_b, candidates=1, **kw)
+        np.testing.assert_array_equal(a.rows, b.rows)
+        np.testing.assert_allclose(a.cols, b.cols, rtol=0, atol=1e-9)
+        assert a.noise_sigma == b.noise_sigma
+    assert len(a) == 170
+
+
 def test_horus_is_worse_under_realistic_noise_at_sigma_1() -> None:
     e, eh = errors(1.0, 2, np.random.default_rng(7), **REALISTIC)
     assert rms(eh) > 3.0 * rms(e)
