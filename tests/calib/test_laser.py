@@ -213,3 +213,30 @@ def test_ciclop_laser_in_pattern_lies_on_plane(shared_data):
     print(f"Ciclop right laser on the board: median |distance| from the published plane {np.median(np.abs(dist)):.3f} mm over {len(dist)} points")
     assert np.median(np.abs(dist)) < 1.0, np.median(np.abs(dist))
     assert np.mean(np.abs(dist) < 1.0) > 0.9
+
+
+def test_stripes_on_one_line_are_refused():
+    """A board face through the turntable axis, and a laser plane through the axis: every stripe is
+    the same line, which leaves the plane free to turn about it."""
+    import synthetic_rig
+
+    model, tt = camera(), turntable()
+    rt_tb = synthetic_rig.board_on_table(10.0, toward_camera_mm=0.0)
+    # the laser plane holding the turntable axis
+    a, p = tt.axis, tt.point
+    n = np.cross(a, [1.0, 0.0, 0.0])
+    n /= np.linalg.norm(n)
+    n = np.cross(a, n)
+    n /= np.linalg.norm(n)
+    plane = np.concatenate([n, [n @ p]])
+    rng = np.random.default_rng(0)
+    views = []
+    for s in np.arange(-400, 401, 100):
+        q_l, X = stripe_on_board(model, tt, rt_tb, int(s), plane)
+        if len(q_l) >= 10:
+            q_c = mrcal.project(X, *model.intrinsics())
+            views.append(LaserView(q_c + rng.normal(0, 0.2, q_c.shape), np.arange(BOARD.n_points),
+                                   [Stripe(0, q_l + rng.normal(0, 0.1, q_l.shape))], int(s)))
+    assert len(views) >= 5
+    with pytest.raises(FabScanError, match="lie on one line"):
+        calibrate_laser(model, BOARD.object_points(), views)
