@@ -149,12 +149,78 @@ def _run_turntable(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_rig(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "rig",
+        help="joint refinement of camera, lasers and turntable over all three calibration captures",
+        description="Refine the camera intrinsics (optionally fixed), every board pose, the laser planes and their "
+                    "axes and the turntable in one least-squares problem over the camera-, laser- and "
+                    "turntable-calibration captures, with outlier rejection; write rig.json with the joint "
+                    "covariances (and the refined camera model next to it).",
+    )
+    p.add_argument("--camera-capture", type=Path, help="the camera-calibration capture (needed unless --fix-intrinsics)")
+    p.add_argument("--laser-capture", type=Path, required=True, help="the laser-calibration capture")
+    p.add_argument("--turntable-capture", type=Path, required=True, help="the turntable-calibration capture")
+    p.add_argument("--camera", type=Path, required=True, help="camera model (.cameramodel) from `calibrate camera`")
+    p.add_argument("--rig", type=Path, required=True, help="rig file from `calibrate laser` and `calibrate turntable` (the seed)")
+    p.add_argument("-o", "--output", type=Path, help="rig file to write (default: overwrite --rig)")
+    p.add_argument("--camera-output", type=Path,
+                   help="refined camera model to write (default: camera-refined.cameramodel next to the rig)")
+    p.add_argument("--fix-intrinsics", action="store_true", help="hold the camera intrinsics fixed")
+    p.add_argument("--reject-sigma", type=float, default=4.0,
+                   help="reject observations beyond K sigmas of their group's noise and re-solve (default 4)")
+    p.add_argument("--detection-cache", type=Path,
+                   help="board detection cache to read and extend (default: <output stem>.detections.json; "
+                        "the camera model's own cache saves detecting its frames again)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run_rig)
+
+
+def _run_rig(args: argparse.Namespace) -> int:
+    from calib.rig_joint import refine_rig
+
+    res = refine_rig(args.camera_capture, args.laser_capture, args.turntable_capture, args.camera, args.rig,
+                     output=args.output, fix_intrinsics=args.fix_intrinsics, reject_k=args.reject_sigma,
+                     camera_output=args.camera_output, detection_cache=args.detection_cache)
+    rig, unc = res.rig, res.rig.uncertainty
+    tt, tu = rig.turntable, unc["turntable"]
+    a, pt = tt.axis, tt.point
+    print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) ± {tu['axis_sigma_deg']:.4f}°, through "
+          f"({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) ± {tu['point_sigma_mm']:.3f} mm, direction {tt.direction:+d}")
+    for las in rig.lasers:
+        lu = unc["lasers"].get(str(las.id), {})
+        n, d = las.plane[:3], las.plane[3]
+        print(f"laser {las.id}: plane n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}) ± {lu.get('normal_sigma_deg', float('nan')):.4f}°, "
+              f"d = {d:.3f} ± {lu.get('distance_sigma_mm', float('nan')):.3f} mm")
+        if las.axis is not None and lu.get("axis_sigma_deg") is not None:
+            ad, ap = las.axis.direction, las.axis.point
+            print(f"  axis through ({ap[0]:.2f}, {ap[1]:.2f}, {ap[2]:.2f}) mm, direction ({ad[0]:.5f}, {ad[1]:.5f}, "
+                  f"{ad[2]:.5f}) ± {lu['axis_sigma_deg']:.4f}°")
+    if res.fixed_intrinsics:
+        print("camera: intrinsics held fixed")
+    else:
+        import numpy as np
+
+        sig = np.sqrt(np.clip(np.diag(res.intrinsics_cov), 0, None))
+        intr = res.model.intrinsics()[1]
+        print(f"camera: {res.model.intrinsics()[0]} refined: " + ", ".join(
+            f"{n} {v:.3f} ± {s:.3f}" for n, v, s in zip(("fx", "fy", "cx", "cy"), intr[:4], sig[:4])))
+    for g in res.sigma_px:
+        print(f"  {g.replace('_', ' '):<12} noise {res.sigma_px[g]:.4f} px, {res.points[g]} points, "
+              f"{res.rejected[g]} rejected")
+    for w in res.warnings:
+        print(f"  warning: {w}")
+    print("wrote: " + ", ".join(str(p) for p in res.written))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_camera(sub)
     _add_laser(sub)
     _add_turntable(sub)
+    _add_rig(sub)
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -53,15 +53,26 @@ def _open(capture_dir: Path | str, kind: str, camera: Path | str) -> tuple[Captu
 
 def detect_board_frames(
     cap: Capture, board: BoardSpec, detector: DetectorOptions | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int], None] | None = None, cache_file: Path | None = None,
 ) -> tuple[list[BoardFrame], list[str]]:
-    """Board detections in the capture's ``board`` frames; and the files where none was found."""
+    """Board detections in the capture's ``board`` frames; and the files where none was found.
+
+    With ``cache_file`` the detections are read from and added to that detection cache
+    (``fabscan.detections/1``, as ``calibrate camera`` keeps it).
+    """
     from concurrent.futures import ThreadPoolExecutor
 
     frames = cap.frames_with_role("board")
     if not frames:
         raise FabScanError(f"{cap.path}: capture has no board frames")
     opt = detector or DetectorOptions()
+    if cache_file is not None:
+        from calib.detect import detect_images
+
+        dets = detect_images([cap.path / f.file for f in frames], board, opt, cache_file=cache_file, workers=2,
+                             progress=progress)
+        found = [BoardFrame(f.turntable_step, f.laser_step, f.file, d.points, d.ids) for f, d in zip(frames, dets) if d.found]
+        return found, [f.file for f, d in zip(frames, dets) if not d.found]
 
     def work(f):
         img = cap.image(f)
@@ -123,23 +134,18 @@ class LaserRun:
     written: list[Path] = field(default_factory=list)
 
 
-def calibrate_laser_capture(
-    capture_dir: Path | str,
-    camera: Path | str,
-    output: Path | str,
-    fit_step_scale: bool = False,
-    progress: Callable[[int, int], None] | None = None,
-) -> LaserRun:
-    """Solve every laser of a ``laser-calibration`` capture and write ``output`` (``fabscan.rig/1``).
+def laser_views(
+    cap: Capture, model: mrcal.cameramodel, board: BoardSpec, progress: Callable[[int, int], None] | None = None,
+    cache_file: Path | None = None,
+) -> tuple[dict[int, list[LaserView]], list[str]]:
+    """The board detections and laser stripes of a laser-calibration capture, per laser id.
 
-    A laser whose frames span more than one laser step (or that the capture marks ``movable``) is
-    solved as a stepper laser (plane at step 0 and its axis); otherwise as a fixed plane. If
-    ``output`` exists, its lasers are replaced and its turntable kept.
+    Each laser's views are the board frames (one per turntable step) with the stripes found on
+    the board in the laser/background pairs at that step; and the board frames without a board.
     """
     from reconstruct.laser_line import extract_laser_line
 
-    cap, model, board = _open(capture_dir, "laser-calibration", camera)
-    boards, missing = detect_board_frames(cap, board)
+    boards, missing = detect_board_frames(cap, board, cache_file=cache_file)
     obj = board.object_points()
     poses = {}
     board_file = {}
@@ -149,7 +155,6 @@ def calibrate_laser_capture(
         board_file[bf.turntable_step] = bf.file
     if not poses:
         raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames")
-    lasers_meta = {int(l_["id"]): l_ for l_ in cap.lasers} or {0: {"id": 0, "steps_per_revolution": 3200}}
     stripes: dict[int, dict[int, list[Stripe]]] = {}
     pairs = list(cap.laser_pairs())
     if not pairs:
@@ -172,10 +177,33 @@ def calibrate_laser_capture(
             progress(i + 1, len(pairs))
     if not stripes:
         raise FabScanError(f"{cap.path}: no laser stripe found on the board in any laser frame — is the laser on and aimed at the board?")
+    views = {
+        lid: [LaserView(poses[tt][0].pixels, poses[tt][0].ids, st, tt, poses[tt][0].file) for tt, st in sorted(by_tt.items())]
+        for lid, by_tt in sorted(stripes.items())
+    }
+    return views, missing
+
+
+def calibrate_laser_capture(
+    capture_dir: Path | str,
+    camera: Path | str,
+    output: Path | str,
+    fit_step_scale: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> LaserRun:
+    """Solve every laser of a ``laser-calibration`` capture and write ``output`` (``fabscan.rig/1``).
+
+    A laser whose frames span more than one laser step (or that the capture marks ``movable``) is
+    solved as a stepper laser (plane at step 0 and its axis); otherwise as a fixed plane. If
+    ``output`` exists, its lasers are replaced and its turntable kept.
+    """
+    cap, model, board = _open(capture_dir, "laser-calibration", camera)
+    obj = board.object_points()
+    views_by_laser, missing = laser_views(cap, model, board, progress)
+    lasers_meta = {int(l_["id"]): l_ for l_ in cap.lasers} or {0: {"id": 0, "steps_per_revolution": 3200}}
     cals: dict[int, LaserCalibration] = {}
-    for lid, by_tt in sorted(stripes.items()):
+    for lid, views in sorted(views_by_laser.items()):
         meta = lasers_meta.get(lid, {"steps_per_revolution": 3200})
-        views = [LaserView(poses[tt][0].pixels, poses[tt][0].ids, st, tt, poses[tt][0].file) for tt, st in sorted(by_tt.items())]
         n_steps = len({s.laser_step for v in views for s in v.stripes})
         stepper = n_steps > 1  # a laser seen at one step only is solved as a fixed plane
         cals[lid] = calibrate_laser(model, obj, views, stepper=stepper,
