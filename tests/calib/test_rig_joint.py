@@ -168,3 +168,31 @@ def test_rig_without_turntable(joint_sim, tmp_path, capsys):
                       "--turntable-capture", str(s / "tt"), "--camera", str(s / "sep" / "camera.cameramodel"),
                       "--rig", str(tmp_path / "seed.json"), "-o", str(tmp_path / "r.json")], capsys)
     assert "calibrate turntable" in one_line_error(rc, err)
+
+
+def test_outliers_rejected(joint_sim, tmp_path):
+    """Corners moved by 2 px in the detections (via a doctored detection cache) are rejected, and the rig stays put."""
+    import json
+
+    from calib.rig_joint import refine_rig
+
+    doc = json.loads((joint_sim / "sep" / "camera.detections.json").read_text())
+    moved = 0
+    for det in doc["detections"].values():
+        if "/tt/frames/" in det["path"] or "/cam/frames/" in det["path"]:
+            if det["points"] and moved < 40:
+                for j in (5, 17, 30):
+                    det["points"][j][0] += 2.0
+                    moved += 1
+    cache = tmp_path / "doctored.detections.json"
+    cache.write_text(json.dumps(doc))
+    sep = joint_sim / "sep"
+    res = refine_rig(joint_sim / "cam", joint_sim / "laser", joint_sim / "tt", sep / "camera.cameramodel",
+                     sep / "rig.json", output=tmp_path / "rig.json", detection_cache=cache)
+    assert res.rejected["camera"] + res.rejected["turntable"] >= moved
+    assert res.sigma_px["camera"] < 0.08 and res.sigma_px["turntable"] < 0.08
+    clean = read_rig(joint_sim / "joint" / "rig.json")
+    e_clean = rig_errors(clean, read_rig(joint_sim / "laser" / "truth" / "rig.json"))
+    e = rig_errors(res.rig, read_rig(joint_sim / "laser" / "truth" / "rig.json"))
+    for k in e:
+        assert e[k] < e_clean[k] + 0.02, (k, e[k], e_clean[k])
