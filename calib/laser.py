@@ -396,6 +396,7 @@ def calibrate_laser(
         cov = np.linalg.inv(J.T @ J) * s2
     except np.linalg.LinAlgError:
         raise FabScanError("the laser solve is degenerate: the stripes do not constrain the plane") from None
+    cov_given_camera = cov.copy()
     if camera_uncertainty:
         from calib.camera_calibration import intrinsics_covariance
         from calib.uncertainty import camera_covariance_contribution
@@ -416,7 +417,9 @@ def calibrate_laser(
     Jp = np.zeros((4, 3))
     Jp[:3, 0], Jp[:3, 1], Jp[3, 2] = Pn @ e1, Pn @ e2, 1.0
     cov_plane = Jp @ cov[:3, :3] @ Jp.T
-    covariance = {"plane": cov_plane}
+    # given the camera model: what a reconstruction through the same model sees (the camera's own
+    # errors then largely cancel: the plane was fitted through the same lens)
+    covariance = {"plane": cov_plane, "plane_given_camera": Jp @ cov_given_camera[:3, :3] @ Jp.T}
     axis = None
     axis_sigma = None
     if stepper:

@@ -219,7 +219,8 @@ def calibrate_laser_capture(
     unc = dict(rig.uncertainty)
     unc["lasers"] = {
         str(lid): {
-            "plane_cov": c.covariance["plane"],
+            "plane_cov": c.covariance["plane_given_camera"],
+            "plane_cov_with_camera": c.covariance["plane"],
             "axis_direction_cov": c.covariance.get("axis_direction"),
             "axis_point_cov": c.covariance.get("axis_point"),
             "normal_sigma_deg": c.normal_sigma_deg,
