@@ -76,6 +76,23 @@ def run_child(cap: Path, rig: Path, out: Path, parallel: str, workers: int, mesh
     return r
 
 
+def decode_floor(cap: Path, workers: int, sample: int = 40) -> dict:
+    """PNG decoding alone: ms per frame on one thread (cv2.imread, IMREAD_UNCHANGED as the scan reads), and
+    the floor it puts under the points stage: frames x ms / workers (perfect scaling, nothing else done)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    files = sorted((cap / "frames").glob("*.png"))
+    pick = files[:: max(1, len(files) // sample)][:sample]
+    for f in pick[:2]:
+        cv2.imread(str(f), cv2.IMREAD_UNCHANGED)  # warm the page cache
+    t = time.perf_counter()
+    for f in pick:
+        cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    ms = (time.perf_counter() - t) / len(pick) * 1e3
+    return {"frames": len(files), "ms_per_frame": ms, "floor_s": len(files) * ms / 1e3 / workers}
+
+
 def accuracy(cap: Path, r: dict) -> dict:
     import trimesh
 
@@ -134,6 +151,11 @@ def main() -> None:
                     f"{cpu:.1f}", f"{meshing:.1f}", f"{s['total']:.1f}", f"{r['maxrss_mb']:.0f}",
                     f"{r['counts']['kept']:,}")
     console.print(tab)
+    floor = decode_floor(cone, args.workers)
+    console.print(f"PNG decoding alone (one thread, load average {os.getloadavg()[0]:.1f}): "
+                  f"{floor['ms_per_frame']:.1f} ms per frame -> {floor['frames']} frames x "
+                  f"{floor['ms_per_frame']:.1f} ms / {args.workers} cores = {floor['floor_s']:.1f} s, "
+                  "the floor of the points stage with perfect scaling and no extraction.")
     console.print("frames/s counts every decoded PNG (a laser and a background frame per step); CPU s is the "
                   "sum over workers of wall time inside decode/extract/triangulate (it includes waiting for a "
                   "core on a shared machine).")

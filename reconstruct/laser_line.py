@@ -595,11 +595,7 @@ def laser_candidates(
     sigma = estimate_noise_sigma(lc, bc)
     thr = _threshold(sigma, noise_k, min_peak)
 
-    dil = cv2.dilate(diff, np.ones((1, 2 * sep + 1), np.uint8))
-    is_max = (diff == dil) & (diff > thr)
-    # A flat top gives a run of equal maxima: keep the first pixel of each run.
-    is_max[:, 1:] &= ~is_max[:, :-1]
-    rr, cc = np.nonzero(is_max)
+    rr, cc = _local_maxima(diff, sep, thr)
     vals = diff[rr, cc]
     order = np.lexsort((-vals.astype(np.int32), rr))
     rr, cc = rr[order], cc[order]
@@ -645,6 +641,29 @@ def laser_candidates(
         out_sat[rr2, rank] = sat[sel]
         out_valid[rr2, rank] = True
     return LaserCandidates(out_cols, out_peak, out_width, out_conf, out_sat, out_valid, sigma, thr)
+
+
+def _local_maxima(diff: np.ndarray, sep: int, thr: float) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column (row-major order) of the pixels that are the maximum of their row within +-sep
+    and above thr; of a run of equal maxima (a flat top) only the first pixel.
+
+    All in uint8 masks with OpenCV (compare, threshold, findNonZero): ~3x faster than numpy's boolean
+    arrays and ``nonzero`` on a full frame. ``src > thr`` on integers is ``src > floor(thr)``, which is
+    what cv2.threshold does for 8-bit images.
+    """
+    diff = np.ascontiguousarray(diff)
+    dil = cv2.dilate(diff, np.ones((1, 2 * sep + 1), np.uint8))
+    is_max = cv2.compare(diff, dil, cv2.CMP_EQ)
+    _, above = cv2.threshold(diff, float(np.floor(thr)), 255, cv2.THRESH_BINARY)
+    cv2.bitwise_and(is_max, above, dst=is_max)
+    if is_max.shape[1] > 1:
+        not_prev = cv2.bitwise_not(is_max[:, :-1])
+        is_max[:, 1:] = cv2.bitwise_and(is_max[:, 1:], not_prev)
+    pts = cv2.findNonZero(is_max)
+    if pts is None:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    pts = pts.reshape(-1, 2)
+    return pts[:, 1].astype(np.intp), pts[:, 0].astype(np.intp)
 
 
 def extract_laser_line(
