@@ -108,7 +108,8 @@ def main() -> None:
         ("ours, 3 candidates + continuity (default)", lambda a, b: extract_laser_line(a, b)),
         ("Horus (vectorised window mask)", horus_laser_line),
     ]
-    speed = Table(title="Speed: 1280x960 frame pair, one core, decoding excluded")
+    speed = Table(title="Speed: 1280x960 frame pair, one core, decoding excluded; "
+                  f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (shared)")
     speed.add_column("mode")
     speed.add_column("BGR frames/s", justify="right")
     speed.add_column("ms", justify="right")

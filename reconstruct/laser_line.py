@@ -779,11 +779,13 @@ def _finish(
     rows: np.ndarray, cols: np.ndarray, peak: np.ndarray, width: np.ndarray, conf: np.ndarray,
     saturated: np.ndarray, sigma: float, thr: float, min_run: int, jump: float,
 ) -> LaserLine:
-    """Drop runs of consecutive rows shorter than min_run (speckle), then pack the result."""
+    """Drop runs of consecutive rows shorter than min_run (speckle) and the dim end rows of each run
+    (see :func:`_dim_run_ends`), then pack the result. min_run 1 keeps everything."""
     if min_run > 1 and rows.size:
         linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= jump)
         run_id = np.concatenate([[0], np.cumsum(~linked)])
         keep = np.bincount(run_id)[run_id] >= min_run
+        keep &= ~_dim_run_ends(run_id, peak)
         rows, cols, peak, width, conf, saturated = (
             a[keep] for a in (rows, cols, peak, width, conf, saturated)
         )
@@ -792,6 +794,37 @@ def _finish(
         width.astype(np.float64), np.clip(conf, 0.0, 1.0).astype(np.float64),
         saturated.astype(bool), float(sigma), float(thr),
     )
+
+
+EDGE_PEAK_RATIO = 0.3
+"""A run's first or last row is dropped when its peak is below this fraction of the median peak of the
+next rows inward (up to 5)."""
+
+
+def _dim_run_ends(run_id: np.ndarray, peak: np.ndarray) -> np.ndarray:
+    """(N,) bool: the first / last row of a run (of >= 4 rows) that is much dimmer than the rows inward.
+
+    Where a stripe ends at an object's edge (the top rim of a cone, an occluding contour across the
+    stripe) the last row is lit over part of the pixel only (or only by the blur of the optics): its
+    peak is a fraction of its neighbours' and the light comes from the side of the pixel toward the
+    run, so the pixel row overstates the point's extent by up to half a pixel (on the full-preset cone
+    ~0.2-0.4 mm above the true rim). Such a row gives ~20 % of the neighbours' peak; a row of a whole
+    stripe, even on a textured surface, rarely falls below 30 %.
+    """
+    out = np.zeros(run_id.size, bool)
+    if run_id.size < 4:
+        return out
+    starts = np.concatenate([[0], np.nonzero(np.diff(run_id))[0] + 1])
+    ends = np.concatenate([starts[1:], [run_id.size]])
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        if b - a < 4:
+            continue
+        m = min(5, b - a - 1)
+        if peak[a] < EDGE_PEAK_RATIO * np.median(peak[a + 1 : a + 1 + m]):
+            out[a] = True
+        if peak[b - 1] < EDGE_PEAK_RATIO * np.median(peak[b - 1 - m : b - 1]):
+            out[b - 1] = True
+    return out
 
 
 def _empty(sigma: float, thr: float) -> LaserLine:

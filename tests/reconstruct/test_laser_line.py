@@ -170,6 +170,22 @@ def test_isolated_speckle_is_dropped() -> None:
     assert line.rows.min() == 50 and line.rows.max() == 199 and len(line) == 150
 
 
+def test_dim_end_rows_of_a_run_are_dropped() -> None:
+    # A stripe ending at an object's edge: the last row is lit over a fifth of the pixel only.
+    rng = np.random.default_rng(13)
+    x0 = np.full(H, np.nan)
+    x0[50:200] = 150.3
+    peak = np.full(H, 150.0)
+    peak[[50, 199]] = 30.0
+    laser, background = synthetic_stripe_pair(x0, W, sigma=1.5, peak=peak, rng=rng, **REALISTIC)
+    line = extract_laser_line(laser, background)
+    assert line.rows.min() == 51 and line.rows.max() == 198 and len(line) == 148
+    fast = extract_laser_line(laser, background, candidates=1)
+    assert fast.rows.min() == 51 and fast.rows.max() == 198
+    everything = extract_laser_line(laser, background, min_run=1)
+    assert everything.rows.min() == 50 and everything.rows.max() == 199
+
+
 def test_saturated_plateau_gives_its_centre() -> None:
     rng = np.random.default_rng(6)
     x0 = random_track(rng)
