@@ -499,6 +499,14 @@ def refine_rig(
         raise FabScanError("the joint solve is degenerate: the captures do not constrain the rig") from None
     if not np.all(np.isfinite(cov)):
         raise FabScanError("the joint solve is degenerate: the captures do not constrain the rig")
+    # the covariance *given the camera model* (as `calibrate laser` writes plane_cov): the intrinsics held
+    # at their values, i.e. the inverse of the rest of the information matrix
+    if fix_intrinsics:
+        cov_given = cov.copy()
+    else:
+        rest = np.setdiff1d(np.arange(prob.n), np.arange(prob.n)[prob.sl["intr"]])
+        cov_given = np.zeros_like(cov)
+        cov_given[np.ix_(rest, rest)] = np.linalg.inv((Ja.T @ Ja)[np.ix_(rest, rest)]) * s2
     if fix_intrinsics:
         from calib.camera_calibration import intrinsics_covariance
         from calib.uncertainty import camera_covariance_contribution
@@ -547,8 +555,8 @@ def refine_rig(
         Jp[:3, 0], Jp[:3, 1], Jp[3, 2] = Pn @ lp.e1, Pn @ lp.e2, 1.0
         cl = cov[sl, sl]
         cov_plane = Jp @ cl @ Jp.T
-        entry: dict[str, Any] = {"plane_cov": cov_plane, "axis_direction_cov": None, "axis_point_cov": None,
-                                 "axis_sigma_deg": None}
+        entry: dict[str, Any] = {"plane_cov": Jp @ cov_given[sl, sl] @ Jp.T, "plane_cov_with_camera": cov_plane,
+                                 "axis_direction_cov": None, "axis_point_cov": None, "axis_sigma_deg": None}
         axis = None
         if lp.stepper:
             Jac = np.zeros((6, lp.size))

@@ -29,7 +29,7 @@ def joint_sim(tmp_path_factory):
     calibrate_camera_files([root / "cam"], None, sep / "camera.cameramodel", plots=False)
     calibrate_laser_capture(root / "laser", sep / "camera.cameramodel", sep / "rig.json")
     calibrate_turntable_capture(root / "tt", sep / "camera.cameramodel", sep / "rig.json")
-    # the joint run through the command; it reuses the camera stage's detection cache for the camera frames
+    # the joint run through the command, keeping its detections in the camera stage's detection cache
     rc = calibrate_main(["rig", "--camera-capture", str(root / "cam"), "--laser-capture", str(root / "laser"),
                          "--turntable-capture", str(root / "tt"), "--camera", str(sep / "camera.cameramodel"),
                          "--rig", str(sep / "rig.json"), "-o", str(root / "joint" / "rig.json"),
@@ -53,7 +53,7 @@ def sigmas(rig, truth) -> dict[str, float]:
     c = truth.turntable.point
     for las in rig.lasers:
         lu = u["lasers"][str(las.id)]
-        P = np.asarray(lu["plane_cov"])
+        P = np.asarray(lu["plane_cov_with_camera"])  # how far the plane itself may be from the truth
         g = np.concatenate([c, [-1.0]])
         out[f"laser{las.id}_normal_deg"] = lu["normal_sigma_deg"]
         out[f"laser{las.id}_offset_mm"] = math.sqrt(g @ P @ g)
@@ -93,6 +93,8 @@ def test_joint_no_worse_than_separate_and_honest(joint_sim):
     assert all(rig_prov["rejected"][g] <= 0.02 * rig_prov["points"][g] for g in rig_prov["points"])
     lu = joint.uncertainty["lasers"]["0"]
     assert np.array(lu["plane_cov"]).shape == (4, 4) and 0 < lu["stripe_sigma_px"] < 0.2
+    # given the camera, the plane is known better than with the camera's share
+    assert np.trace(np.array(lu["plane_cov"])) < np.trace(np.array(lu["plane_cov_with_camera"]))
     assert np.array(joint.uncertainty["turntable"]["axis_cov"]).shape == (3, 3)
     assert joint.turntable.direction == truth.turntable.direction
     assert e_joint["turntable_point_along_mm"] < 0.2  # the table surface, from the board's base height
@@ -177,18 +179,20 @@ def test_outliers_rejected(joint_sim, tmp_path):
     from calib.rig_joint import refine_rig
 
     doc = json.loads((joint_sim / "sep" / "camera.detections.json").read_text())
-    moved = 0
-    for det in doc["detections"].values():
-        if "/tt/frames/" in det["path"] or "/cam/frames/" in det["path"]:
-            if det["points"] and moved < 40:
-                for j in (5, 17, 30):
-                    det["points"][j][0] += 2.0
-                    moved += 1
+    paths = sorted({d["path"] for d in doc["detections"].values()
+                    if ("/tt/frames/" in d["path"] or "/cam/frames/" in d["path"]) and len(d["points"]) > 30})
+    doctored = set(paths[::5])
+    for det in doc["detections"].values():  # every entry of these images (whatever detector options made it)
+        if det["path"] in doctored:
+            for j in (5, 17, 30):
+                det["points"][j][0] += 2.0
+    moved = 3 * len(doctored)
     cache = tmp_path / "doctored.detections.json"
     cache.write_text(json.dumps(doc))
     sep = joint_sim / "sep"
     res = refine_rig(joint_sim / "cam", joint_sim / "laser", joint_sim / "tt", sep / "camera.cameramodel",
                      sep / "rig.json", output=tmp_path / "rig.json", detection_cache=cache)
+    print("moved", moved, res.rejected, res.sigma_px)
     assert res.rejected["camera"] + res.rejected["turntable"] >= moved
     assert res.sigma_px["camera"] < 0.08 and res.sigma_px["turntable"] < 0.08
     clean = read_rig(joint_sim / "joint" / "rig.json")
