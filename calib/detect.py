@@ -20,7 +20,7 @@ import numpy as np
 from calib.boards import BoardSpec
 from calib.errors import FabScanError
 
-DETECTORS = ("auto", "sb", "classic", "classic-first")
+DETECTORS = ("auto", "sb", "classic")
 
 
 @dataclass(frozen=True)
@@ -28,9 +28,8 @@ class DetectorOptions:
     """How to find chessboard corners.
 
     ``detector``: ``auto`` (findChessboardCornersSB, then the classic detector if SB fails),
-    ``sb``, ``classic``, or ``classic-first`` (the classic detector, SB if it fails: as accurate
-    after cornerSubPix on simulated truth and about 20 times faster at 1280x960, for the many
-    frames of turntable captures). ``refine``: run cornerSubPix after SB too (the classic detector
+    ``sb`` or ``classic`` (as accurate as SB after cornerSubPix on simulated truth and about 20
+    times faster at 1280x960 when it finds the board; the rig captures' many frames use it). ``refine``: run cornerSubPix after SB too (the classic detector
     always does). ``subpix_window`` is cornerSubPix's half window (px; None: image width / 120,
     i.e. 5 at 640 px and 11 at 1280 px, which measured best on simulated truth, see
     bench/bench_corners.py); ``subpix_iters`` and ``subpix_eps`` its stop criteria.
@@ -111,11 +110,7 @@ def _subpix(grey: np.ndarray, pts: np.ndarray, opt: DetectorOptions) -> np.ndarr
 def detect_chessboard(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions) -> tuple[np.ndarray | None, str]:
     """Inner corners (N,2) of a ``cols`` x ``rows`` chessboard, or None; and the method used."""
     size = (board.cols, board.rows)
-    if opt.detector == "classic-first":
-        ok, pts = cv2.findChessboardCorners(grey, size)
-        if ok:
-            return _subpix(grey, pts, opt).reshape(-1, 2), "classic+subpix"
-    if opt.detector in ("auto", "sb", "classic-first"):
+    if opt.detector in ("auto", "sb"):
         # histogram normalisation helps low-contrast views but loses dark ones: try both
         for flags in (cv2.CALIB_CB_ACCURACY, cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE):
             ok, pts = cv2.findChessboardCornersSB(grey, size, flags=flags)
@@ -125,9 +120,14 @@ def detect_chessboard(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions) 
             if opt.refine:
                 return _subpix(grey, pts, opt).reshape(-1, 2), "sb+subpix"
             return pts.reshape(-1, 2), "sb"
-        if opt.detector in ("sb", "classic-first"):
-            return None, opt.detector
-    ok, pts = cv2.findChessboardCorners(grey, size)
+        if opt.detector == "sb":
+            return None, "sb"
+    # after SB failed, FAST_CHECK spares the classic detector seconds on a view without the board;
+    # --detector classic keeps OpenCV's default flags (its own test procedure)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    if opt.detector == "auto":
+        flags |= cv2.CALIB_CB_FAST_CHECK
+    ok, pts = cv2.findChessboardCorners(grey, size, flags=flags)
     if not ok:
         return None, "classic"
     return _subpix(grey, pts, opt).reshape(-1, 2), "classic+subpix"

@@ -65,7 +65,7 @@ def detect_board_frames(
     frames = cap.frames_with_role("board")
     if not frames:
         raise FabScanError(f"{cap.path}: capture has no board frames")
-    opt = detector or DetectorOptions(detector="classic-first")
+    opt = detector or DetectorOptions(detector="classic")
     if cache_file is not None:
         from calib.detect import detect_images
 
