@@ -167,7 +167,8 @@ class _Problem:
         self.direction, self.spr = tt.direction, float(tt.steps_per_revolution)
         self.a0, self.p0 = tt.axis.copy(), tt.point.copy()
         self.te1, self.te2 = _tangent_basis(self.a0)
-        self.lasers = {las.id: _LaserParam(las) for las in rig.lasers}
+        # only the lasers with stripes are parameters (another would leave the problem singular)
+        self.lasers = {las.id: _LaserParam(las) for las in rig.lasers if las.id in {st[0] for st in stripes}}
 
         # observations, flattened per block
         def flat(obs, obj):
@@ -438,7 +439,7 @@ def refine_rig(
                             for s in v.stripes if len(s.pixels) >= 5]
     if not stripes:
         raise FabScanError(f"{las_cap.path}: no usable laser stripe on the board")
-    missing_lasers = [las.id for las in seed.lasers if las.id not in views]
+    missing_lasers = [las.id for las in seed.lasers if las.id not in {st[0] for st in stripes}]
     if missing_lasers:
         warnings.append(f"lasers {missing_lasers} have no stripes in the laser capture: kept as they were")
 
@@ -540,7 +541,7 @@ def refine_rig(
     lasers, las_unc = [], {}
     old_unc = dict(seed.uncertainty.get("lasers", {}) or {})
     for las in seed.lasers:
-        if las.id not in views:
+        if las.id not in prob.lasers:
             lasers.append(las)
             if str(las.id) in old_unc:
                 las_unc[str(las.id)] = old_unc[str(las.id)]
