@@ -34,9 +34,10 @@ from acquire.capture import Capture, read_capture
 from calib.boards import BoardSpec, board_from_dict
 from calib.camera_model import check_image_size, read_cameramodel
 from calib.errors import FabScanError
+from calib.fileformat import write_json_atomic
 from calib.laser import _basis, _plane_at, _plane_from_params
 from calib.pose import board_pose, intersect_rays_plane
-from calib.rig import Laser, LaserAxis, Rig, Turntable, read_rig, write_rig
+from calib.rig import Laser, LaserAxis, Rig, Turntable, _jsonable, read_rig, write_rig
 from calib.turntable import _tangent_basis
 
 CORNER_GROUPS = ("camera", "turntable", "laser_board")
@@ -643,6 +644,26 @@ def refine_rig(
     out_rig = Rig(camera=cam_path, turntable=turntable, lasers=lasers, uncertainty=unc, provenance=prov)
     write_rig(output, out_rig)
     written.insert(0, output)
+    # how far the joint solve moved the separate solves' results
+    changes: dict[str, Any] = {
+        "turntable_axis_deg": math.degrees(math.acos(min(1.0, float(turntable.axis @ seed.turntable.axis)))),
+        "turntable_point_mm": float(np.linalg.norm(turntable.point - seed.turntable.point)),
+    }
+    for las in lasers:
+        old_l = seed.laser(las.id)
+        changes[f"laser{las.id}_normal_deg"] = math.degrees(math.acos(min(1.0, abs(float(las.plane[:3] @ old_l.plane[:3])))))
+        changes[f"laser{las.id}_d_mm"] = float(abs(las.plane[3] - old_l.plane[3]))
+    if not fix_intrinsics:
+        changes["intrinsics"] = (out_model.intrinsics()[1] - intr0).tolist()
+    report = {
+        "format": "fabscan.rig-report/1", "fix_intrinsics": bool(fix_intrinsics), "rounds": rounds,
+        "groups": {g: {"sigma_px": sigma_px[g], "rms_px": rms_px[g], "points": points[g], "rejected": rejected[g]}
+                   for g in sigma_px},
+        "changes_from_seed": changes, "warnings": warnings,
+    }
+    rpath = output.with_name("rig-report.json")
+    write_json_atomic(rpath, _jsonable(report))
+    written.append(rpath)
     for g, n in rejected.items():
         tot = n + points[g]
         if tot and n > 0.05 * tot:

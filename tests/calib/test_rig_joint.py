@@ -98,6 +98,11 @@ def test_joint_no_worse_than_separate_and_honest(joint_sim):
     assert np.array(joint.uncertainty["turntable"]["axis_cov"]).shape == (3, 3)
     assert joint.turntable.direction == truth.turntable.direction
     assert e_joint["turntable_point_along_mm"] < 0.2  # the table surface, from the board's base height
+    import json
+
+    rep = json.loads((joint_sim / "joint" / "rig-report.json").read_text())
+    assert rep["format"] == "fabscan.rig-report/1" and set(rep["groups"]) == set(rig_prov["sigma_px"])
+    assert rep["changes_from_seed"]["turntable_axis_deg"] < 0.1
 
 
 def test_fix_intrinsics(joint_sim, tmp_path):
