@@ -300,7 +300,8 @@ def fit_stripe_centres(
     rows, cols: (N,) integer row and column of a local maximum of the difference (a peak).
     half_window: the fit looks at columns cols-half_window .. cols+half_window (px); it must
         cover a saturated plateau and 3 sigma of flank.
-    iterations: Gauss-Newton iterations after the closed-form start (1 is nearly as good, 2 is safe).
+    iterations: at most this many Gauss-Newton iterations after the closed-form start (1 is nearly as
+        good, 2 is safe); a row whose step moved its centre by less than 0.05 px stops there.
     Returns (col, peak, width, ok, saturated), each (N,): sub-pixel column (px, pixel-centre
     convention), Gaussian amplitude (DN), Gaussian sigma (px), whether the fit converged to a
     plausible stripe, and whether the laser frame is clipped at the centre.
@@ -314,7 +315,6 @@ def _fit(
 ) -> _Fit:
     h, w = lc.shape
     r = max(2, int(half_window))
-    nk = 2 * r + 1
     k = np.arange(-r, r + 1, dtype=np.int32)
     c0 = c0.astype(np.int32)
     rows = rows.astype(np.int32)
@@ -338,8 +338,6 @@ def _fit(
     sat &= inside
     usable = ~sat
     usable &= inside
-    u = k.astype(np.float32)[None, :]
-    dot = _rowdot
 
     # Start, where the stripe is whole and unclipped: log-parabola through the 3 samples around the
     # peak (exact for a sampled Gaussian).
@@ -377,8 +375,7 @@ def _fit(
 
     # Gauss-Newton least squares of A exp(-(u-mu)^2/(2 s^2)) on the signed difference over
     # +-3 sigma (+1 px): unbiased, and near the Cramer-Rao bound under white noise. The samples
-    # beyond 3 sigma + 1 px of the centre never enter the fit, so rows whose start says the stripe
-    # is narrow are fitted on a window cut to that reach (most rows: ~2x fewer samples than +-r).
+    # beyond that never enter the fit, so the window is cut to the rows' reach.
     mu, sig, amp, rms, nfit = _gauss_newton_windows(y, usable, mu, sig, amp, r, iterations)
 
     col = c0.astype(np.float64) + mu
@@ -399,9 +396,10 @@ def _gauss_newton_windows(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Gauss-Newton on the window the rows need, at most +-r; returns mu, sig, amp, rms, nfit.
 
-    A row's fit reaches |mu| + 3 sigma + 1 px from the peak; with a margin for sigma growing by
-    during the fit beyond 3 sigma only the far tail is lost) that is the window for the whole frame (one pass, no per-row split:
-    a frame of narrow stripes, the usual case, is fitted on ~+-9 px instead of +-12 at sigma 2).
+    A row's fit uses the samples within 3 sigma + 1 px of its centre, i.e. up to |mu| + 3 sigma + 1 px
+    from the peak at the start values; the largest of that over the rows is the window of the whole
+    frame (one pass, no per-row split; a sigma that grows during the fit loses only the far tail). A
+    frame of narrow stripes, the usual case, is fitted on +-9 px instead of +-12 at sigma 2.
     """
     if mu.size == 0:
         return _gauss_newton(y, usable, mu, sig, amp, r, r, iterations)
@@ -424,7 +422,7 @@ def _gauss_newton(
     rms = np.zeros(n, np.float32)
     nfit = np.zeros(n, np.float32)
     active = None  # None: all rows
-    for it in range(max(1, int(iterations))):
+    for _ in range(max(1, int(iterations))):
         if active is None:
             yv, uf, m0, s0, a0 = y, usable_f, mu, sig, amp
         else:
