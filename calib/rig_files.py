@@ -311,7 +311,8 @@ def calibrate_turntable_capture(
     }
     rpath = rig_path.with_name("turntable-report.json")
     write_json_atomic(rpath, _jsonable(report))
-    return TurntableRun(rig, cal, report, [rig_path, rpath])
+    png = _plot_turntable(cal, obs, model, board, rig_path.with_name("turntable-report.png"))
+    return TurntableRun(rig, cal, report, [rig_path, rpath, png])
 
 
 def _jsonable(x: Any) -> Any:
@@ -324,6 +325,47 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     return x
+
+
+def _plot_turntable(cal: TurntableCalibration, obs: list[BoardObservation], model: mrcal.cameramodel,
+                    board: BoardSpec, path: Path) -> Path:
+    """Board origins seen at each step, in the fitted turntable frame (they should lie on one
+    circle about the axis at one height), and the reprojection RMS per frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    obj = board.object_points()
+    pts = []
+    for o in obs:
+        rt, _ = board_pose(model, obj[o.ids], o.pixels)
+        pts.append(cal.turntable.camera_to_object(rt[3:], 0))  # the origin where it was seen, table frame
+    P = np.array(pts)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
+    r = np.hypot(P[:, 0], P[:, 1])
+    axes[0].scatter(P[:, 0], P[:, 1], c=[o.turntable_step for o in obs], s=14, cmap="viridis")
+    th = np.linspace(0, 2 * np.pi, 200)
+    axes[0].plot(np.mean(r) * np.cos(th), np.mean(r) * np.sin(th), "k--", lw=0.7)
+    axes[0].plot(0, 0, "r+")
+    axes[0].set_aspect("equal")
+    axes[0].set_title("board origin per frame, table frame (top view)")
+    axes[0].set_xlabel("x (mm)")
+    axes[0].set_ylabel("y (mm)")
+    axes[1].plot([o.turntable_step for o in obs], r - np.mean(r), "o", ms=3, label="radius − mean")
+    axes[1].plot([o.turntable_step for o in obs], P[:, 2] - np.mean(P[:, 2]), "s", ms=3, label="height − mean")
+    axes[1].set_xlabel("turntable step")
+    axes[1].set_ylabel("mm")
+    axes[1].set_title("circle fit: per-frame deviations")
+    axes[1].legend()
+    axes[2].plot([o.turntable_step for o in obs], cal.frame_rms_px, "o-", ms=3)
+    axes[2].set_xlabel("turntable step")
+    axes[2].set_ylabel("RMS reprojection error (px)")
+    axes[2].set_title(f"all frames: {cal.rms_px:.3f} px")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
 
 
 def _plot_laser(cals: dict[int, LaserCalibration], path: Path) -> Path:

@@ -225,6 +225,11 @@ def calibrate_turntable(
         k = len(o.ids)
         frame_rms.append(float(np.sqrt(np.mean(np.sum(r[i : i + k] ** 2, axis=1)))))
         i += k
+    med = float(np.median(frame_rms))
+    for o, fr in zip(obs, frame_rms):
+        if fr > max(3 * med, med + 0.3):
+            warnings.append(f"{o.name or o.turntable_step}: RMS {fr:.2f} px against a median of {med:.2f} px "
+                            "(an oblique or blurred view; `calibrate rig` rejects such outliers)")
     span = float(np.degrees(2 * math.pi * (steps.max() - steps.min()) / spr))
     if span < 90:
         warnings.append(f"the board poses span only {span:.0f} degrees: 160 or more pins the axis down much better")
