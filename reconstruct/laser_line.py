@@ -754,7 +754,7 @@ def _single_peak(
     fit = _fit(lc, bc, rows, c0[rows], half_window, iterations)
     conf = _confidence(fit, thr, sigma)
     good = fit.ok & (fit.peak > 0.5 * thr)
-    jump = max_jump if max_jump is not None else 3.0 + 2.0 * float(np.median(fit.width[good])) if good.any() else 3.0
+    jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(fit.width[good]) if good.any() else 3.0
     return _finish(
         rows[good], fit.cols[good], fit.peak[good], fit.width[good], conf[good],
         fit.saturated[good], sigma, thr, min_run, jump,
@@ -818,11 +818,19 @@ def _dim_run_ends(run_id: np.ndarray, peak: np.ndarray) -> np.ndarray:
         if b - a < 4:
             continue
         m = min(5, b - a - 1)
-        if peak[a] < EDGE_PEAK_RATIO * np.median(peak[a + 1 : a + 1 + m]):
+        if peak[a] < EDGE_PEAK_RATIO * _median(peak[a + 1 : a + 1 + m]):
             out[a] = True
-        if peak[b - 1] < EDGE_PEAK_RATIO * np.median(peak[b - 1 - m : b - 1]):
+        if peak[b - 1] < EDGE_PEAK_RATIO * _median(peak[b - 1 - m : b - 1]):
             out[b - 1] = True
     return out
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a non-empty 1-D array, without its per-call overhead (~10x faster on a few values)."""
+    n = x.size
+    lo, hi = (n - 1) // 2, n // 2
+    part = np.partition(x, (lo, hi)) if n > 1 else x
+    return 0.5 * (float(part[lo]) + float(part[hi]))
 
 
 def _empty(sigma: float, thr: float) -> LaserLine:
