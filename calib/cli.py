@@ -142,7 +142,7 @@ def _run_turntable(args: argparse.Namespace) -> int:
     print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) ± {c.axis_sigma_deg:.4f}°, through "
           f"({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) ± {c.point_sigma_mm:.3f} mm, direction {c.turntable.direction:+d}")
     print(f"  step scale {c.step_scale:.5f} ± {c.step_scale_sigma:.5f}; reprojection RMS {c.rms_px:.3f} px over "
-          f"{len(c.frame_rms_px)} poses spanning {c.angle_span_deg:.0f}°")
+          f"{len(c.frame_rms_px)} poses spanning {c.angle_span_deg:.0f}°, {c.rejected} outlier corners rejected")
     for w in c.warnings:
         print(f"  warning: {w}")
     print("wrote: " + ", ".join(str(p) for p in run.written))

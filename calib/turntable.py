@@ -59,6 +59,7 @@ class TurntableCalibration:
     pixel_sigma: float
     angle_span_deg: float
     warnings: list[str] = field(default_factory=list)
+    rejected: int = 0
 
 
 def _tangent_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +124,7 @@ def calibrate_turntable(
     fit_step_scale: bool = True,
     up_hint: np.ndarray = np.array([0.0, -1.0, 0.0]),
     camera_uncertainty: bool = True,
+    reject_sigma: float = 4.0,
 ) -> TurntableCalibration:
     """Solve the turntable axis from a board standing on the table, seen at many steps.
 
@@ -130,7 +132,8 @@ def calibrate_turntable(
     board points it saw. ``base_mm`` is the distance from the board's lowest row of points down
     to the table surface (Horus' "pattern origin distance"); the axis point is put on the table
     surface with it (None: on the lowest row's height, with a warning). ``up_hint`` is the
-    camera-frame direction that is roughly up (default: −y, an upright camera). With
+    camera-frame direction that is roughly up (default: −y, an upright camera). Corners beyond
+    ``reject_sigma`` robust sigmas are dropped and the solve repeated (0: keep all). With
     ``camera_uncertainty`` the covariances include what the camera calibration's own uncertainty
     (from the model's optimization inputs, if it keeps them) adds.
     """
@@ -174,12 +177,27 @@ def calibrate_turntable(
             out.append((X @ Rz.T) @ R_ct.T + p)
         return np.concatenate(out)
 
+    keep = np.ones(len(q_all), bool)
+
     def resid(x, intrinsics=None):
         lm, intr = lens if intrinsics is None else (lens[0], intrinsics)
-        return (mrcal.project(points_cam(x), lm, intr) - q_all).ravel()
+        return (mrcal.project(points_cam(x), lm, intr) - q_all)[keep].ravel()
 
-    sol = least_squares(resid, x0, method="lm", x_scale="jac")
-    x = sol.x
+    # k-sigma outlier rejection: points whose error exceeds reject_sigma robust sigmas (per axis)
+    # are dropped and the solve repeated, so one blurred or oblique view does not inflate the noise
+    x = x0
+    for _ in range(5):
+        sol = least_squares(resid, x, method="lm", x_scale="jac")
+        x = sol.x
+        keep_all = keep.copy()
+        keep[:] = True
+        e = np.linalg.norm((mrcal.project(points_cam(x), *lens) - q_all), axis=1)
+        robust = 1.4826 * np.median(e) / math.sqrt(2 * math.log(2))  # Rayleigh median -> per-axis sigma
+        if reject_sigma > 0:
+            keep = e <= reject_sigma * robust
+        if np.array_equal(keep, keep_all):
+            break
+    r_all = (mrcal.project(points_cam(x), *lens) - q_all)
     r = sol.fun.reshape(-1, 2)
     m, n = sol.fun.size, x.size
     sigma2 = float(np.sum(sol.fun**2) / max(m - n, 1))
@@ -223,13 +241,13 @@ def calibrate_turntable(
     i = 0
     for o in obs:
         k = len(o.ids)
-        frame_rms.append(float(np.sqrt(np.mean(np.sum(r[i : i + k] ** 2, axis=1)))))
+        frame_rms.append(float(np.sqrt(np.mean(np.sum(r_all[i : i + k] ** 2, axis=1)))))
         i += k
     med = float(np.median(frame_rms))
     for o, fr in zip(obs, frame_rms):
         if fr > max(3 * med, med + 0.3):
             warnings.append(f"{o.name or o.turntable_step}: RMS {fr:.2f} px against a median of {med:.2f} px "
-                            "(an oblique or blurred view; `calibrate rig` rejects such outliers)")
+                            "(an oblique or blurred view; consider removing it)")
     span = float(np.degrees(2 * math.pi * (steps.max() - steps.min()) / spr))
     if span < 90:
         warnings.append(f"the board poses span only {span:.0f} degrees: 160 or more pins the axis down much better")
@@ -257,4 +275,5 @@ def calibrate_turntable(
         pixel_sigma=math.sqrt(sigma2),
         angle_span_deg=span,
         warnings=warnings,
+        rejected=int((~keep).sum()),
     )
