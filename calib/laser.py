@@ -118,17 +118,18 @@ def _basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(v, e1)
 
 
-def _line_residual(model, plane, rt_cam_board, rays, q):
-    """Signed image distance (M,) px of laser pixels from the image of laser-plane ∩ board-plane.
+def stripe_line_residual(lensmodel: str, intrinsics: np.ndarray, plane: np.ndarray, board: np.ndarray,
+                         rays: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Signed image distance (M,) px of stripe pixels ``q`` (M,2) from the image of the line where the
+    laser ``plane`` (4,) cuts the ``board`` plane (4,), both camera frame, mm.
 
-    For each pixel: its ray meets the board at X_b; the nearest point X_L on the line, and a
+    For each pixel: its ray (M,3) meets the board at X_b; the nearest point X_L on the line, and a
     point a little along the line, are projected; the residual is the pixel's offset from the
     projected line, across it (the stripe's position along itself is not observed).
     """
-    B = board_plane(rt_cam_board)
-    Xb, ok = intersect_rays_plane(rays, B)
+    Xb, ok = intersect_rays_plane(rays, board)
     n, d = plane[:3], plane[3]
-    nb, db = B[:3], B[3]
+    nb, db = board[:3], board[3]
     u = np.cross(n, nb)
     un = np.linalg.norm(u)
     if un < 1e-6:
@@ -138,13 +139,17 @@ def _line_residual(model, plane, rt_cam_board, rays, q):
     A = np.stack([n, nb])
     L0 = A.T @ np.linalg.solve(A @ A.T, np.array([d, db]))
     XL = L0 + ((np.nan_to_num(Xb) - L0) @ u)[:, None] * u
-    lens = model.intrinsics()
-    qL = mrcal.project(XL, *lens)
-    t = mrcal.project(XL + 0.5 * u, *lens) - qL
+    qL = mrcal.project(XL, lensmodel, intrinsics)
+    t = mrcal.project(XL + 0.5 * u, lensmodel, intrinsics) - qL
     t /= np.linalg.norm(t, axis=1, keepdims=True)
     r = np.sum((qL - q) * np.column_stack([-t[:, 1], t[:, 0]]), axis=1)
     r[~ok] = 0.0
     return r
+
+
+def _line_residual(model, plane, rt_cam_board, rays, q):
+    """:func:`stripe_line_residual` for a board at pose ``rt_cam_board`` seen by ``model``."""
+    return stripe_line_residual(*model.intrinsics(), plane, board_plane(rt_cam_board), rays, q)
 
 
 def initial_stepper_axis(planes: dict[int, np.ndarray], steps_per_revolution: int) -> tuple[np.ndarray, np.ndarray, float]:

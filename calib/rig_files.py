@@ -25,7 +25,7 @@ from calib.errors import FabScanError
 from calib.fileformat import write_json_atomic
 from calib.laser import LaserCalibration, LaserView, Stripe, calibrate_laser
 from calib.pose import board_pose
-from calib.rig import Rig, read_rig, write_rig
+from calib.rig import Rig, _jsonable, read_rig, write_rig
 from calib.turntable import BoardObservation, TurntableCalibration, calibrate_turntable
 
 
@@ -314,18 +314,6 @@ def calibrate_turntable_capture(
     write_json_atomic(rpath, _jsonable(report))
     png = _plot_turntable(cal, obs, model, board, rig_path.with_name("turntable-report.png"))
     return TurntableRun(rig, cal, report, [rig_path, rpath, png])
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
 
 
 def _plot_turntable(cal: TurntableCalibration, obs: list[BoardObservation], model: mrcal.cameramodel,

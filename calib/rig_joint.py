@@ -35,8 +35,8 @@ from calib.boards import BoardSpec, board_from_dict
 from calib.camera_model import check_image_size, read_cameramodel
 from calib.errors import FabScanError
 from calib.fileformat import write_json_atomic
-from calib.laser import _basis, _plane_at, _plane_from_params
-from calib.pose import board_pose, intersect_rays_plane
+from calib.laser import _basis, _plane_at, _plane_from_params, stripe_line_residual
+from calib.pose import board_pose
 from calib.rig import Laser, LaserAxis, Rig, Turntable, _jsonable, read_rig, write_rig
 from calib.turntable import _tangent_basis
 
@@ -93,27 +93,8 @@ def _Rz(th: float) -> np.ndarray:
 
 
 def _line_residual(lens: _Lens, plane: np.ndarray, B: np.ndarray, rays: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Signed image distance (M,) px of stripe pixels from the image of laser-plane ∩ board-plane ``B``.
-
-    As :func:`calib.laser._line_residual`, with the board plane given and the lens as a tuple.
-    """
-    Xb, ok = intersect_rays_plane(rays, B)
-    n, d = plane[:3], plane[3]
-    nb, db = B[:3], B[3]
-    u = np.cross(n, nb)
-    un = np.linalg.norm(u)
-    if un < 1e-6:
-        return np.full(len(q), 1e3)
-    u /= un
-    A = np.stack([n, nb])
-    L0 = A.T @ np.linalg.solve(A @ A.T, np.array([d, db]))
-    XL = L0 + ((np.nan_to_num(Xb) - L0) @ u)[:, None] * u
-    qL = mrcal.project(XL, lens.lm, lens.intr)
-    t = mrcal.project(XL + 0.5 * u, lens.lm, lens.intr) - qL
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    r = np.sum((qL - q) * np.column_stack([-t[:, 1], t[:, 0]]), axis=1)
-    r[~ok] = 0.0
-    return r
+    """:func:`calib.laser.stripe_line_residual` with the lens as a tuple."""
+    return stripe_line_residual(lens.lm, lens.intr, plane, B, rays, q)
 
 
 class _LaserParam:
