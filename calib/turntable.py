@@ -206,7 +206,6 @@ def calibrate_turntable(
         cov_x = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
         raise FabScanError("the turntable solve is degenerate: the board poses do not constrain the axis") from None
-    cov_data = cov_x.copy()
     if camera_uncertainty:
         from calib.camera_calibration import intrinsics_covariance
         from calib.uncertainty import camera_covariance_contribution
