@@ -49,6 +49,8 @@ class PointCloud:
     frame:     (N,) int64, index of the capture frame the point came from, or None.
     laser:     (N,) int64, id of the laser whose line made the point, or None.
     pixel:     (N,2) float64, image coordinates (u, v) of the laser-line sample, px, or None.
+    covariance: (N,3,3) float64, mm², each point's position covariance (turntable frame), or None.
+                Kept in memory only (no file format here carries it).
     """
 
     positions: np.ndarray
@@ -58,6 +60,7 @@ class PointCloud:
     frame: np.ndarray | None = None
     laser: np.ndarray | None = None
     pixel: np.ndarray | None = None
+    covariance: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=np.float64)
@@ -66,7 +69,8 @@ class PointCloud:
         object.__setattr__(self, "positions", p)
         n = len(p)
         spec = {"normals": (np.float64, (n, 3)), "colors": (np.uint8, (n, 3)), "sigma": (np.float64, (n,)),
-                "frame": (np.int64, (n,)), "laser": (np.int64, (n,)), "pixel": (np.float64, (n, 2))}
+                "frame": (np.int64, (n,)), "laser": (np.int64, (n,)), "pixel": (np.float64, (n, 2)),
+                "covariance": (np.float64, (n, 3, 3))}
         for name, (dtype, shape) in spec.items():
             value = getattr(self, name)
             if value is None:

@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -195,6 +195,7 @@ class _UnitResult:
     laser: np.ndarray
     colors: np.ndarray | None
     seconds: dict[str, float]
+    covariance: np.ndarray | None = None
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
@@ -250,7 +251,7 @@ class _Worker:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
-        pos, pix, sig, frm, las = [], [], [], [], []
+        pos, pix, sig, frm, las, covs = [], [], [], [], [], []
         pixels_in = dropped = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
@@ -272,12 +273,14 @@ class _Worker:
             pos.append(tp.positions)
             pix.append(tp.pixel)
             sig.append(tp.sigma)
+            covs.append(tp.covariance)
             frm.append(np.full(len(tp), self.frame_index[lf.file], dtype=np.int64))
             las.append(np.full(len(tp), lf.laser, dtype=np.int64))
         backgrounds.clear()
         positions = np.concatenate(pos) if pos else np.empty((0, 3))
         pixel = np.concatenate(pix) if pix else np.empty((0, 2))
         sigma = np.concatenate(sig) if sig and all(s is not None for s in sig) else None
+        covariance = np.concatenate(covs) if covs and all(c is not None for c in covs) else None
         colors = None
         if unit.texture is not None and len(positions):
             t0 = time.perf_counter()
@@ -291,7 +294,7 @@ class _Worker:
             sec["decode"] += time.perf_counter() - t0
         return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel, sigma,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
-                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec)
+                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance)
 
 
 _PROCESS_WORKER: _Worker | None = None
@@ -395,7 +398,8 @@ def triangulate_capture(scan: ScanInput, options: ReconstructOptions | None = No
     chunks = [c for c in chunks if len(c.positions)]
     colours = all(c.colors is not None for c in chunks)
     cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None, sigma=c.sigma,
-                                     frame=c.frame, laser=c.laser, pixel=c.pixel) for c in chunks])
+                                     frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance)
+                          for c in chunks])
     per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
     stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
                         "texture_frames": len(scan.textures)},
@@ -551,6 +555,11 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         task = progress.task("normals", None, f"{len(cloud):,} points")
         k_normals = normal_neighbours(cloud, scan)
         cloud = estimate_normals(cloud, k=k_normals)
+        if cloud.covariance is not None and cloud.normals is not None:
+            # each point's sigma along its surface normal: the direction an error moves the surface
+            n = cloud.normals
+            s_n = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", n, cloud.covariance, n), 0.0))
+            cloud = replace(cloud, sigma=s_n, covariance=None)
         seconds["normals"] = time.perf_counter() - t
         progress.update(task, total=1, completed=1)
 
@@ -602,7 +611,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "filters": fstats["filters"],
         "normals": {"method": "PCA, oriented away from the turntable axis", "neighbours": k_normals},
         "sigma": None if cloud.sigma is None else {
-            "kind": "worst-direction 1-sigma, mm (sqrt of the largest eigenvalue of the point covariance; "
+            "kind": "1-sigma along the estimated surface normal, mm (sqrt(nᵀ C n) of the point covariance C: "
                     "laser plane covariance and stripe pixel noise, first order)",
             **_summary_stats(cloud.sigma)},
         "mesh": mesh_info,

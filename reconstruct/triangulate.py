@@ -157,6 +157,8 @@ class TriangulatedPoints:
     pixel: (M,2) float64 ``(u, v)`` px of the stripe samples (pixel-centre convention).
     sigma: (M,) float64 mm worst-direction standard deviation, or None without uncertainty.
     kept: (N,) bool over the input pixels: which ones gave a point.
+    covariance: (M,3,3) float64 mm², each point's covariance in the turntable frame (the frame of
+    ``positions``), or None without uncertainty.
     """
 
     positions: np.ndarray
@@ -164,6 +166,7 @@ class TriangulatedPoints:
     pixel: np.ndarray
     sigma: np.ndarray | None
     kept: np.ndarray
+    covariance: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -215,9 +218,14 @@ class Triangulator:
         rays = pixel_rays(self.model, px)
         pts, valid = triangulate_rays(rays, plane, self.min_cos)
         pts, rays, pxk = pts[valid], rays[valid], px[valid]
-        sigma = None
+        sigma = cov_obj = None
+        obj = self.rig.turntable.camera_to_object(pts, turntable_step)
         if cov is not None or s_px:
             du = ray_column_derivative(self.model, pxk) if s_px else None
-            sigma = worst_sigma(point_covariance(rays, pts, plane, cov, du, s_px))
-        obj = self.rig.turntable.camera_to_object(pts, turntable_step)
-        return TriangulatedPoints(obj, pts, pxk, sigma, valid)
+            cov_cam = point_covariance(rays, pts, plane, cov, du, s_px)
+            sigma = worst_sigma(cov_cam)
+            # the covariance turns with the points: L, the linear part of camera → object frame
+            c0 = self.rig.turntable.camera_to_object(np.zeros((1, 3)), turntable_step)
+            L = (self.rig.turntable.camera_to_object(np.eye(3), turntable_step) - c0).T
+            cov_obj = L @ cov_cam @ L.T
+        return TriangulatedPoints(obj, pts, pxk, sigma, valid, cov_obj)
