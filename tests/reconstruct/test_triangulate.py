@@ -188,3 +188,25 @@ def test_triangulator_sigma_only_with_uncertainty():
     ray = np.array([0.08, -0.04, 1.0])
     np.testing.assert_allclose(s, 0.1 * np.linalg.norm(ray), rtol=1e-9)  # X = r·d, d ± 0.1 mm
     assert Triangulator(_rig(plane, uncertainty=unc), model, with_sigma=False).triangulate(px, 0, 0, 0).sigma is None
+
+
+def test_point_covariance_turns_into_the_turntable_frame():
+    """The object-frame covariance is the camera-frame one turned with the points: same eigenvalues,
+    and its direction of largest spread is the camera-frame one mapped through the same rotation."""
+    model = pinhole_model(1000.0, 1000.0, 320.0, 240.0, (640, 480))
+    plane = np.array([0.0, 0.0, 1.0, 500.0])
+    px = np.array([[400.0, 200.0], [250.0, 300.0]])
+    tt = Turntable(point=[0.0, 50.0, 300.0], axis=[0.1, -1.0, 0.05])
+    unc = {"lasers": {"0": {"plane_cov": (np.diag([0, 0, 0, 0.1**2])).tolist(), "stripe_sigma_px": 0.0}}}
+    tri = Triangulator(_rig(plane, tt, uncertainty=unc), model)
+    step = 437
+    tp = tri.triangulate(px, 0, 0, step)
+    C = tp.covariance
+    assert C.shape == (2, 3, 3)
+    np.testing.assert_allclose(np.sqrt(np.linalg.eigvalsh(C)[:, -1]), tp.sigma, rtol=1e-9)
+    # the camera-frame spread is along the ray (d only): in the object frame along the turned ray
+    rays = pixel_rays(model, px)
+    turned = tt.camera_to_object(tp.points_cam + rays, step) - tp.positions
+    for k in range(2):
+        w, v = np.linalg.eigh(C[k])
+        assert abs(abs(v[:, -1] @ turned[k]) / np.linalg.norm(turned[k]) - 1) < 1e-9
