@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from calib.errors import FabScanError
+from calib.errors import run_user_command
 
 
 def _add_camera(sub: argparse._SubParsersAction) -> None:
@@ -222,14 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     _add_turntable(sub)
     _add_rig(sub)
     args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except FabScanError as e:
-        print(f"calibrate {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"calibrate {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_user_command(f"calibrate {args.command}", lambda: args.func(args))
 
 
 if __name__ == "__main__":

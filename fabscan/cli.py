@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from calib.errors import FabScanError
+from calib.errors import FabScanError, run_user_command
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,24 +30,21 @@ def main(argv: list[str] | None = None) -> int:
     sc.add_argument("--scene", help="simulated scene (with --device sim)")
     sc.add_argument("--preset", default="full", choices=("full", "small"), help="simulator preset")
     args = parser.parse_args(argv)
-    try:
-        from fabscan.pipeline import format_stage, run_demo, run_scan
+    return run_user_command(f"fabscan {args.command}", lambda: _run(args))
 
-        show = lambda st: print(format_stage(st), flush=True)  # noqa: E731
-        if args.command == "demo":
-            stages = run_demo(args.output, quick=args.quick, scene=args.scene, seed=args.seed, report=show)
-            print(f"demo finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
-            return 0
-        stages = run_scan(args.output, _acquirer(args), calibration=args.calibration, reference=args.reference,
-                          report=show)
-        print(f"scan finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
+
+def _run(args: argparse.Namespace) -> int:
+    from fabscan.pipeline import format_stage, run_demo, run_scan
+
+    show = lambda st: print(format_stage(st), flush=True)  # noqa: E731
+    if args.command == "demo":
+        stages = run_demo(args.output, quick=args.quick, scene=args.scene, seed=args.seed, report=show)
+        print(f"demo finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
         return 0
-    except FabScanError as e:
-        print(f"fabscan {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"fabscan {args.command}: interrupted", file=sys.stderr)
-        return 130
+    stages = run_scan(args.output, _acquirer(args), calibration=args.calibration, reference=args.reference,
+                      report=show)
+    print(f"scan finished in {sum(s.seconds for s in stages):.0f} s; everything is in {args.output}")
+    return 0
 
 
 def _acquirer(args: argparse.Namespace):

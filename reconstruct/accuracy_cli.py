@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from calib.errors import FabScanError
+from calib.errors import run_user_command
 
 PROG = "reconstruct accuracy"
 
@@ -72,14 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # argparse has printed the usage line; a dispatcher gets the status back
         return int(e.code) if isinstance(e.code, int) else 2
-    try:
-        return run(args)
-    except FabScanError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    return run_user_command(PROG, lambda: run(args))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from calib.errors import FabScanError
+from calib.errors import run_user_command
 
 PROG = "reconstruct"
 
@@ -73,20 +73,17 @@ def main(argv: list[str] | None = None) -> int:
         colour=not args.no_colour, sigma=not args.no_sigma, workers=args.workers, parallel=args.parallel,
         progress=False if args.quiet else None,
     )
-    try:
+
+    def body() -> int:
         result = reconstruct_capture(args.capture, args.rig, args.output, options)
-    except FabScanError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted (nothing written)", file=sys.stderr)
-        return 130
-    print(summary(result))
-    if not result.mesh_ok:
-        print(f"{PROG}: error: the mesh failed its check and was not written: "
-              + "; ".join(result.mesh.check.problems()), file=sys.stderr)
-        return 1
-    return 0
+        print(summary(result))
+        if not result.mesh_ok:
+            print(f"{PROG}: error: the mesh failed its check and was not written: "
+                  + "; ".join(result.mesh.check.problems()), file=sys.stderr)
+            return 1
+        return 0
+
+    return run_user_command(PROG, body, interrupted="interrupted (nothing written)")
 
 
 def summary(result) -> str:
