@@ -7,7 +7,15 @@ below the lower limit (0.5 mm), plus table points and scattered outliers that th
 Each method runs in its own fresh process (spawn) so its peak memory (peak resident set above the
 resident set once the libraries and the points are loaded) is its own.
 
-Run: ``uv run python bench/bench_mesh.py [--points 450000] [--objects cone,ridged,blob] [--quick]``
+The bunny (``--objects ...,bunny``) is a real simulated scan instead: the cached 200-step 1280x960 capture
+of bench/bench_reconstruct.py ($FABSCAN_BENCH_CACHE/bunny-full-200, simulated there if missing),
+reconstructed once with its true rig (truth/rig.json) into points (filtered, PCA normals, ~61k points),
+and meshed with the methods below, with and without the camera viewpoints; distances to its true mesh
+(truth/object.ply) over mesh samples above z = 3 mm (the bottom cap is the table plane, where the bunny's
+underside is not), Hausdorff both ways over that band. The true mesh has five small holes in its
+underside, so its volume (the reference of "vol err") is approximate.
+
+Run: ``uv run python bench/bench_mesh.py [--points 450000] [--objects cone,ridged,blob,bunny] [--quick]``
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
 import manifold3d  # noqa: E402
 import trimesh  # noqa: E402
@@ -114,16 +123,16 @@ def _psr(cloud, depth, boundary="Neumann"):
     return np.asarray(v), np.asarray(f, dtype=np.int64)
 
 
-def m_psr_raw(cloud, depth):
+def m_psr_raw(cloud, depth, viewpoints=None):
     return _psr(cloud, depth)
 
 
-def m_psr_dirichlet_clip(cloud, depth):
+def m_psr_dirichlet_clip(cloud, depth, viewpoints=None):
     v, f = largest_body(*_psr(cloud, depth, "Dirichlet"))
     return clip_to_height(v, f, 0.0, cloud.positions[:, 2].max())
 
 
-def m_psr_table_points_clip(cloud, depth):
+def m_psr_table_points_clip(cloud, depth, viewpoints=None):
     """Rig knowledge the other way: add synthetic points (normal -z) on the table inside the footprint."""
     from scipy import ndimage
 
@@ -149,18 +158,50 @@ def m_psr_table_points_clip(cloud, depth):
     return clip_to_height(v, f, 0.0, p[:, 2].max())
 
 
-def m_ours(cloud, depth):
-    m = mesh_turntable_scan(cloud, depth=depth)
+def m_ours(cloud, depth, viewpoints=None, screening=None):
+    kw = {} if screening is None else {"screening_weight": screening}
+    m = mesh_turntable_scan(cloud, depth=depth, viewpoints=viewpoints, **kw)
     return m.vertices, m.faces
 
 
+def m_previous(cloud, depth, viewpoints=None):
+    """The default before the viewpoints: normals as estimated (away from the axis), screening 10."""
+    return m_ours(cloud, depth, None, 10.0)
+
+
+def m_camera_s10(cloud, depth, viewpoints=None):
+    return m_ours(cloud, depth, viewpoints, 10.0)
+
+
+def m_camera_s1(cloud, depth, viewpoints=None):
+    return m_ours(cloud, depth, viewpoints, 1.0)
+
+
+def m_axis_s025(cloud, depth, viewpoints=None):
+    return m_ours(cloud, depth, None, 0.25)
+
+
+# (label, method, depth; None = auto); the bunny runs BUNNY_METHODS, the solids METHODS
 METHODS = [
     ("gpytoolbox PSR d9, raw", m_psr_raw, 9),
     ("PSR d9 Dirichlet + clip", m_psr_dirichlet_clip, 9),
     ("PSR d9 + table points + clip", m_psr_table_points_clip, 9),
-    ("ours: PSR d8 + clip", m_ours, 8),
-    ("ours: PSR d9 + clip", m_ours, 9),
-    ("ours: PSR d10 + clip", m_ours, 10),
+    ("previous: PSR d8 s10 + clip", m_previous, 8),
+    ("PSR d9 s10 + clip", m_previous, 9),
+    ("PSR d9 s1 + clip", m_camera_s1, 9),
+    ("ours: PSR d8 s0.25 + clip", m_ours, 8),
+    ("ours: PSR d10 s0.25 + clip", m_ours, 10),
+    ("ours: auto depth (default)", m_ours, None),
+]
+BUNNY_METHODS = [
+    ("previous: axis normals d8 s10", m_previous, 8),
+    ("axis normals d9 s10", m_previous, 9),
+    ("axis normals d9 s0.25", m_axis_s025, 9),
+    ("camera normals d8 s10", m_camera_s10, 8),
+    ("camera normals d9 s10", m_camera_s10, 9),
+    ("camera normals d9 s1", m_camera_s1, 9),
+    ("ours: camera d8 s0.25", m_ours, 8),
+    ("ours: camera d10 s0.25", m_ours, 10),
     ("ours: auto depth (default)", m_ours, None),
 ]
 
@@ -175,13 +216,13 @@ def _status(key: str) -> int:
     return 0
 
 
-def _run_child(conn, fn, cloud, depth):
+def _run_child(conn, fn, cloud, depth, viewpoints):
     import gpytoolbox  # noqa: F401  (imported before the baseline, like the libraries above)
 
     base = _status("VmRSS:")
     t = time.perf_counter()
     try:
-        v, f = fn(cloud, depth)
+        v, f = fn(cloud, depth, viewpoints)
         err = None
     except Exception as e:  # a failed method is a row of the table, not the end of the bench
         v, f, err = None, None, f"{type(e).__name__}: {e}"
@@ -190,10 +231,10 @@ def _run_child(conn, fn, cloud, depth):
     conn.close()
 
 
-def run_method(fn, cloud, depth):
+def run_method(fn, cloud, depth, viewpoints=None):
     ctx = mp.get_context("spawn")  # a fresh interpreter: no freed-but-resident heap of the parent to reuse
     a, b = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_run_child, args=(b, fn, cloud, depth))
+    proc = ctx.Process(target=_run_child, args=(b, fn, cloud, depth, viewpoints))
     proc.start()
     b.close()  # so that recv() fails instead of waiting forever if the child dies
     try:
@@ -206,10 +247,13 @@ def run_method(fn, cloud, depth):
     return out
 
 
-def measure(v, f, truth_volume, tsamp, truth_pts_for_h):
+def measure(v, f, truth_volume, tsamp, truth_pts_for_h, z_min=None):
+    """Check, volume error %, and mesh-to-truth distances (mm; over mesh samples above `z_min` if given)."""
     chk = check_mesh(v, f)
     tm = trimesh.Trimesh(v, f, process=False)
     q, _ = trimesh.sample.sample_surface(tm, 100_000, seed=3)
+    if z_min is not None:
+        q = q[q[:, 2] > z_min]
     d = point_to_surface(q, *tsamp)
     # Hausdorff: also from the truth to the mesh (the mesh sampled densely, point-to-plane)
     mp_, fi = trimesh.sample.sample_surface(tm, 400_000, seed=4)
@@ -221,7 +265,7 @@ def measure(v, f, truth_volume, tsamp, truth_pts_for_h):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=450_000)
-    ap.add_argument("--objects", default="cone,ridged,blob")
+    ap.add_argument("--objects", default="cone,ridged,blob,bunny")
     ap.add_argument("--quick", action="store_true", help="only the default method")
     args = ap.parse_args()
     methods = [m for m in METHODS if m[2] is None] if args.quick else METHODS
@@ -231,6 +275,9 @@ def main() -> int:
     print(head)
     print("-" * len(head))
     for name in args.objects.split(","):
+        if name == "bunny":
+            bench_bunny([m for m in BUNNY_METHODS if m[2] is None] if args.quick else BUNNY_METHODS)
+            continue
         truth = OBJECTS[name]()
         raw = scan_of(truth, args.points, rng)
         t = time.perf_counter()
@@ -250,10 +297,54 @@ def main() -> int:
                 print(f"{name:<7} {label:<32} {dt:7.2f} {peak:8.0f}  failed: {err}")
                 continue
             chk, s = measure(v, f, truth.volume, tsamp, hpts)
-            print(f"{name:<7} {label:<32} {dt:7.2f} {peak:8.0f} {chk.watertight!s:>7} {chk.winding_consistent!s:>7} "
-                  f"{chk.boundary_edges:>9} {chk.n_bodies:>6} {chk.genus!s:>5} {s['vol']:>+9.2f} {s['mean']:>8.3f} "
-                  f"{s['rms']:>7.3f} {('>=' if s['haus'] >= HAUSDORFF_CAP else '') + format(s['haus'], '.2f'):>8}", flush=True)
+            _row(name, label, dt, peak, chk, s)
     return 0
+
+
+def _row(name, label, dt, peak, chk, s):
+    print(f"{name:<7} {label:<32} {dt:7.2f} {peak:8.0f} {chk.watertight!s:>7} {chk.winding_consistent!s:>7} "
+          f"{chk.boundary_edges:>9} {chk.n_bodies:>6} {chk.genus!s:>5} {s['vol']:>+9.2f} {s['mean']:>8.3f} "
+          f"{s['rms']:>7.3f} {('>=' if s['haus'] >= HAUSDORFF_CAP else '') + format(s['haus'], '.2f'):>8}", flush=True)
+
+
+def bench_bunny(methods) -> None:
+    """The bunny's simulated scan: points from the pipeline (true rig), meshed by each method."""
+    import json
+    import os
+
+    from bench_reconstruct import CACHE, capture
+
+    from calib.rig import read_rig
+    from reconstruct.mesh import camera_viewpoints
+    from reconstruct.scan import ReconstructOptions, open_scan, reconstruct_capture
+
+    cap = capture("bunny-full-200")
+    rig = cap / "truth" / "rig.json"
+    out = CACHE / "out" / "bunny-points"
+    t = time.perf_counter()
+    res = reconstruct_capture(cap, rig, out, ReconstructOptions(mesh=False, progress=False,
+                                                                workers=os.cpu_count() or 1))
+    t_points = time.perf_counter() - t
+    cloud = res.cloud
+    steps = np.array([f.turntable_step for f in open_scan(cap, rig).capture.frames])
+    viewpoints = camera_viewpoints(read_rig(rig).turntable, steps[cloud.frame])
+    truth = trimesh.load(cap / "truth" / "object.ply", process=False)   # turntable frame, mm
+    doc = json.loads((cap / "truth" / "object.json").read_text())
+    assert doc["frame"].startswith("turntable frame"), doc["frame"]
+    band = 3.0                                    # mm: above the table, as bench_reconstruct measures
+    p, fi = trimesh.sample.sample_surface(truth, 1_000_000, seed=7)
+    tsamp = (cKDTree(p), p, truth.face_normals[fi])
+    hpts = p[p[:, 2] > band][::10]
+    print(f"bunny   {len(cloud)} points from the 200-step capture ({t_points:.1f} s, points only), "
+          f"auto depth {poisson_depth_for(cloud.positions)}; true volume ~{abs(truth.volume):.0f} mm³; "
+          f"distances over mesh samples above z = {band} mm")
+    for label, fn, depth in methods:
+        v, f, dt, peak, err = run_method(fn, cloud, depth, viewpoints)
+        if err:
+            print(f"{'bunny':<7} {label:<32} {dt:7.2f} {peak:8.0f}  failed: {err}")
+            continue
+        chk, s = measure(v, f, abs(truth.volume), tsamp, hpts, z_min=band)
+        _row("bunny", label, dt, peak, chk, s)
 
 
 if __name__ == "__main__":

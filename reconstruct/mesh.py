@@ -5,14 +5,20 @@ the axis; the object stands on the plane z = 0).
 
 How a scan becomes a closed solid (chosen by measurement, see docs/meshing.md and bench/bench_mesh.py):
 
-1. screened Poisson reconstruction (gpytoolbox's binding of Kazhdan's PoissonRecon, Neumann boundary)
-   of the oriented points. It is closed and manifold, but a turntable never sees the underside and
-   often not the top, so the surface balloons over those openings (+70 % volume on a cone);
-2. the largest body is kept (Poisson makes small islands out of noise);
-3. it is clipped with exact plane trims (manifold3d) to the height range the scanner saw: at the table
+1. the normals are turned towards the camera that saw each point (`viewpoints`, when the caller knows
+   them): a point was seen, so its outward side faces that camera. Orienting away from the turntable
+   axis is wrong wherever a surface faces the axis (the inside of the bunny's ears, 10 % of its points),
+   and Poisson then makes handles and webs there;
+2. screened Poisson reconstruction (gpytoolbox's binding of Kazhdan's PoissonRecon, Neumann boundary,
+   a light screening weight 0.25) of the oriented points. It is closed and manifold, but a turntable
+   never sees the underside and often not the top, so the surface balloons over those openings (+70 %
+   volume on a cone); the light screening keeps the surface over unseen patches flatter (the bunny's
+   ear insides and crotch);
+3. the largest body is kept (Poisson makes small islands out of noise);
+4. it is clipped with exact plane trims (manifold3d) to the height range the scanner saw: at the table
    plane when the object stands on it (the bottom cap is the turntable plate), and at the highest
    scanned point (a flat cap where the top was unseen; a no-op where it was seen);
-4. the result is checked by :func:`check_mesh` (trimesh's watertight and winding tests, an edge count
+5. the result is checked by :func:`check_mesh` (trimesh's watertight and winding tests, an edge count
    for non-manifold edges, Euler number and genus, signed volume, bodies) and the check is returned.
 """
 
@@ -35,12 +41,17 @@ __all__ = [
     "poisson_depth_for",
     "poisson_reconstruct",
     "largest_body",
+    "camera_viewpoints",
+    "orient_normals_to_viewpoints",
     "clip_to_height",
+    "weld_close_vertices",
     "scanned_top_mm",
     "mesh_turntable_scan",
 ]
 
 MIN_POINTS = 100  # below this Poisson has nothing to fit
+WELD_MM = 1e-4  # PoissonRecon leaves vertex clusters ~1e-5 mm apart; float32 at 100 mm resolves ~8e-6 mm
+SCREENING_WEIGHT = 0.25  # bench/bench_mesh.py: 10 -> 0.25 halves the bunny's error; the solids barely move
 
 
 @dataclass(frozen=True)
@@ -59,6 +70,8 @@ class MeshCheck:
     volume_mm3:          signed enclosed volume, mm³ (positive when the faces wind outward).
     n_bodies:            connected pieces (by shared vertices).
     n_faces, n_vertices: sizes.
+    float32_coincident:  referenced vertices that become one when rounded to float32, as STL, PLY and
+                         OBJ readers see them (a reader then merges them and the file is not manifold).
     """
 
     watertight: bool
@@ -73,6 +86,7 @@ class MeshCheck:
     n_bodies: int
     n_faces: int
     n_vertices: int
+    float32_coincident: int = 0
 
     @property
     def ok(self) -> bool:
@@ -94,6 +108,8 @@ class MeshCheck:
             out.append(f"{self.n_bodies} separate bodies")
         if self.genus is not None and self.genus != self.expected_genus:
             out.append(f"genus {self.genus}, expected {self.expected_genus}")
+        if self.float32_coincident:
+            out.append(f"{self.float32_coincident} vertices coincide at float32 precision (as files store them)")
         if self.watertight and self.volume_mm3 <= 0:
             out.append(f"volume {self.volume_mm3:.1f} mm³ is not positive (faces wound inward)")
         return out
@@ -153,22 +169,24 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
         manifold = _manifold(v, f).status() == manifold3d.Error.NoError
     closed = watertight and manifold
     genus = (2 * n_bodies - euler) // 2 if closed else None
+    coincident = int(len(used) - len(np.unique(v[used].astype(np.float32), axis=0)))
     return MeshCheck(watertight=watertight, winding_consistent=winding, manifold=manifold,
                      nonmanifold_edges=nonmanifold, boundary_edges=boundary, euler_number=euler,
                      genus=genus, expected_genus=expected_genus, volume_mm3=_signed_volume(v, f),
-                     n_bodies=n_bodies, n_faces=len(f), n_vertices=len(used))
+                     n_bodies=n_bodies, n_faces=len(f), n_vertices=len(used), float32_coincident=coincident)
 
 
 # ---------------------------------------------------------------- building blocks
 
 
-def poisson_depth_for(positions: np.ndarray, sigma_mm: float | None = None, *, cells_per_spacing: float = 1.5,
-                      min_depth: int = 6, max_depth: int = 10) -> int:
-    """Octree depth for screened Poisson so that a cell is about `cells_per_spacing` point spacings
-    (and not finer than 1.5 x the point noise `sigma_mm`): finer cells only fit the noise and make
-    handles and islands, coarser ones round off detail. positions (N,3) mm.
+def poisson_depth_for(positions: np.ndarray, sigma_mm: float | None = None, *, cells_per_spacing: float = 0.75,
+                      min_depth: int = 6, max_depth: int = 9) -> int:
+    """Octree depth for screened Poisson so that a cell is about `cells_per_spacing` median point
+    spacings (and not finer than 1.5 x the point noise `sigma_mm`), at most `max_depth`. positions (N,3) mm.
 
-    Measured (bench/bench_mesh.py): ~100k points on an 80 mm object give depth 8, ~450k give depth 9.
+    Measured with the light screening (bench/bench_mesh.py): 60k-450k points on an 80 mm object give
+    depth 9, which is more accurate than 8 on the bunny and the three solids; depth 10 is no better and
+    takes 2-10x as long and 300+ MB, hence the cap.
     """
     p = np.asarray(positions, dtype=np.float64)
     extent = 1.1 * float(np.ptp(p, axis=0).max())  # PoissonRecon's default box is 1.1 x the bounding cube
@@ -180,7 +198,7 @@ def poisson_depth_for(positions: np.ndarray, sigma_mm: float | None = None, *, c
 
 
 def poisson_reconstruct(positions: np.ndarray, normals: np.ndarray, depth: int = 9,
-                        screening_weight: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+                        screening_weight: float = SCREENING_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
     """Screened Poisson surface (gpytoolbox, Neumann boundary) of oriented points.
 
     positions (N,3) mm, normals (N,3) outward unit vectors; returns vertices (V,3) float64 mm in the same
@@ -199,6 +217,37 @@ def poisson_reconstruct(positions: np.ndarray, normals: np.ndarray, depth: int =
     return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64)
 
 
+def camera_viewpoints(turntable, turntable_steps: np.ndarray) -> np.ndarray:
+    """The camera's centre in the turntable frame (at step 0), mm, for each turntable step.
+
+    turntable: a :class:`calib.rig.Turntable`; turntable_steps: (N,) int microsteps (the step each point's
+    frame was taken at). Returns (N,3) float64: the turntable turns, so in the object's frame the camera
+    circles the axis. Computed once per distinct step.
+    """
+    steps = np.asarray(turntable_steps).reshape(-1)
+    uniq, inv = np.unique(steps, return_inverse=True)
+    centres = np.array([turntable.camera_to_object(np.zeros(3), int(s)) for s in uniq]).reshape(-1, 3)
+    return centres[inv]
+
+
+def orient_normals_to_viewpoints(positions: np.ndarray, normals: np.ndarray,
+                                 viewpoints: np.ndarray) -> tuple[np.ndarray, int]:
+    """Normals flipped to face the camera that saw each point: n · (c − p) > 0.
+
+    positions, normals, viewpoints: (N,3), one frame, mm (normals unit). A seen point's outward side faces
+    its camera, whatever way the surface faces the turntable axis. Returns the (N,3) normals and how many
+    were flipped.
+    """
+    n = np.array(normals, dtype=np.float64)
+    p = np.asarray(positions, dtype=np.float64)
+    c = np.asarray(viewpoints, dtype=np.float64)
+    if c.shape != p.shape or n.shape != p.shape:
+        raise FabScanError(f"viewpoints {c.shape} and normals {n.shape} must match the points {p.shape}")
+    flip = np.einsum("ij,ij->i", n, c - p) < 0
+    n[flip] *= -1.0
+    return n, int(flip.sum())
+
+
 def largest_body(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The connected piece (by shared vertices) with the most faces, vertices re-indexed; (V,3), (F,3)."""
     v = np.asarray(vertices)
@@ -213,6 +262,34 @@ def largest_body(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     f = f[keep]
     used, f_new = np.unique(f, return_inverse=True)
     return v[used], f_new.reshape(-1, 3)
+
+
+def weld_close_vertices(vertices: np.ndarray, faces: np.ndarray,
+                        tol_mm: float = WELD_MM) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices closer than `tol_mm` into their mean and drop the faces that collapse.
+
+    vertices (V,3) mm, faces (F,3). A file stores float32 positions, and a reader that merges equal
+    positions would otherwise join two such vertices and make the mesh non-manifold. Faces that become
+    identical (a collapsed sliver pocket) are removed in pairs. Returns (V',3) float64 and (F',3) int64;
+    the caller checks the result (:func:`check_mesh`).
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    pairs = cKDTree(v).query_pairs(tol_mm, output_type="ndarray")
+    if len(pairs) == 0:
+        return v, f
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
+    n, labels = connected_components(graph, directed=False)
+    count = np.bincount(labels, minlength=n).astype(np.float64)
+    v = np.stack([np.bincount(labels, weights=v[:, i], minlength=n) for i in range(3)], axis=1) / count[:, None]
+    f = labels[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    _, inverse, counts = np.unique(np.sort(f, axis=1), axis=0, return_inverse=True, return_counts=True)
+    f = f[counts[inverse.reshape(-1)] == 1]
+    used, f = np.unique(f, return_inverse=True)
+    return v[used], f.reshape(-1, 3)
 
 
 def _manifold(vertices: np.ndarray, faces: np.ndarray):
@@ -282,9 +359,11 @@ class ScanMesh:
     z_bottom_mm: float | None
     z_top_mm: float | None
     seconds: dict[str, float] = field(default_factory=dict)
+    normals_flipped: int = 0  # normals turned to face their camera (0 without viewpoints)
 
 
-def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None, screening_weight: float = 10.0,
+def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None,
+                        screening_weight: float = SCREENING_WEIGHT, viewpoints: np.ndarray | None = None,
                         table_z_mm: float = 0.0, stand_tolerance_mm: float = 3.0, clip_bottom: bool = True,
                         clip_top: bool = True, expected_genus: int = 0) -> ScanMesh:
     """A single closed, manifold, outward-wound mesh of a turntable scan.
@@ -292,6 +371,9 @@ def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None, screenin
     cloud: points in the turntable frame, mm, ideally filtered (:func:`reconstruct.pointcloud.filter_scan`);
     normals are estimated (PCA, oriented away from the axis) when the cloud has none.
     depth: Poisson octree depth; None picks it from the point spacing (:func:`poisson_depth_for`).
+    viewpoints: (N,3) mm, turntable frame: the camera centre each point was seen from
+    (:func:`camera_viewpoints`); the normals are turned to face it before Poisson. Without it the
+    normals are used as they are (oriented away from the axis), which fails on surfaces facing the axis.
     The bottom is cut at the table plane `table_z_mm` when the lowest point is within `stand_tolerance_mm`
     of it (the object stands on the plate), else at the lowest point; the top is cut at the highest point
     (`clip_top`, at :func:`scanned_top_mm`, robust to noise), which closes an unseen top with a flat cap and
@@ -309,12 +391,16 @@ def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None, screenin
         cloud = estimate_normals(cloud)
         seconds["normals"] = time.perf_counter() - t
     p = cloud.positions
+    normals = cloud.normals
+    flipped = 0
+    if viewpoints is not None:
+        normals, flipped = orient_normals_to_viewpoints(p, normals, viewpoints)
     if depth is None:
         sigma = float(np.median(cloud.sigma)) if cloud.sigma is not None else None
         depth = poisson_depth_for(p, sigma)
 
     t = time.perf_counter()
-    v, f = poisson_reconstruct(p, cloud.normals, depth, screening_weight)
+    v, f = poisson_reconstruct(p, normals, depth, screening_weight)
     seconds["poisson"] = time.perf_counter() - t
     if len(f) == 0:
         raise FabScanError("the surface reconstruction returned no surface — are the normals oriented?")
@@ -325,8 +411,9 @@ def mesh_turntable_scan(cloud: PointCloud, *, depth: int | None = None, screenin
     z_top = scanned_top_mm(p[:, 2]) if clip_top else None
     if z_bottom is not None or z_top is not None:
         v, f = clip_to_height(v, f, z_bottom, z_top)
+    v, f = weld_close_vertices(v, f)
     seconds["clip"] = time.perf_counter() - t
     t = time.perf_counter()
     check = check_mesh(v, f, expected_genus)
     seconds["check"] = time.perf_counter() - t
-    return ScanMesh(v, f, check, int(depth), z_bottom, z_top, seconds)
+    return ScanMesh(v, f, check, int(depth), z_bottom, z_top, seconds, flipped)

@@ -7,7 +7,8 @@ import pytest
 import trimesh
 
 from calib.errors import FabScanError
-from reconstruct.mesh import check_mesh, clip_to_height, largest_body, mesh_turntable_scan, poisson_depth_for
+from reconstruct.mesh import (check_mesh, clip_to_height, largest_body, mesh_turntable_scan,
+                              orient_normals_to_viewpoints, poisson_depth_for, weld_close_vertices)
 from reconstruct.pointcloud import PointCloud, estimate_normals, filter_scan
 
 R0, R1, H = 40.0, 20.0, 60.0                                 # truncated cone, stands at the origin
@@ -189,3 +190,59 @@ def test_scanned_top_is_robust_to_noise():
     z = rng.uniform(0, 60, 100_000) + rng.normal(0, 0.3, 100_000)
     assert z.max() > 60.5                              # the highest point is ~2 sigma too high
     assert scanned_top_mm(z) == pytest.approx(60.0, abs=0.1)
+
+
+def off_axis_ring_scan(rng: np.random.Generator, n: int = 60_000, sigma: float = 0.05):
+    """A thick ring (tube radius 8 around a circle of radius 14, centre 30 mm off the axis, lying flat
+    at z = 8): half its surface faces the turntable axis or down. Returns positions, true normals and,
+    for each point, a camera centre that sees it (300 mm away along the normal, tilted at random)."""
+    t = trimesh.creation.torus(14.0, 8.0, major_sections=96, minor_sections=48)
+    t.apply_translation([30.0, 0.0, 8.0])
+    p, fi = trimesh.sample.sample_surface(t, n, seed=int(rng.integers(1 << 31)))
+    nrm = t.face_normals[fi]
+    tilt = rng.normal(0.0, 0.3, (n, 3))
+    view = nrm + tilt - np.einsum("ij,ij->i", tilt, nrm)[:, None] * nrm
+    view /= np.linalg.norm(view, axis=1)[:, None]
+    return p + rng.normal(0, sigma, (n, 1)) * nrm, nrm, p + 300.0 * view, t
+
+
+def test_normals_face_the_camera_that_saw_them():
+    rng = np.random.default_rng(31)
+    p, nrm, cams, _ = off_axis_ring_scan(rng, 20_000)
+    axis_rule = estimate_normals(PointCloud(p)).normals           # away from the turntable axis
+    assert np.mean(np.einsum("ij,ij->i", axis_rule, nrm) < 0) > 0.2    # wrong on the faces towards the axis
+    n, flipped = orient_normals_to_viewpoints(p, axis_rule, cams)
+    assert flipped > 0.2 * len(p) and np.mean(np.einsum("ij,ij->i", n, nrm) < 0) < 0.005
+    with pytest.raises(FabScanError, match="must match"):
+        orient_normals_to_viewpoints(p, axis_rule, cams[:10])
+
+
+def test_viewpoints_make_a_surface_facing_the_axis_mesh_right():
+    """A genus-1 object off the axis: with normals away from the axis Poisson makes a wrong surface
+    (the check or the volume says so); with the cameras' viewpoints it is the right solid of genus 1."""
+    rng = np.random.default_rng(32)
+    p, _, cams, truth = off_axis_ring_scan(rng)
+    cloud = estimate_normals(PointCloud(p, sigma=np.full(len(p), 0.05)))
+    kw = dict(clip_bottom=False, clip_top=False, expected_genus=1)
+    bad = mesh_turntable_scan(cloud, **kw)
+    assert not bad.check.ok or abs(bad.check.volume_mm3 / truth.volume - 1) > 0.05
+    good = mesh_turntable_scan(cloud, viewpoints=cams, **kw)
+    assert good.check.ok, good.check.summary()
+    assert good.check.genus == 1 and good.normals_flipped > 0.2 * len(p)
+    assert good.check.volume_mm3 == pytest.approx(truth.volume, rel=0.01)
+    assert not check_mesh(good.vertices, good.faces).ok          # the expected genus is part of the check
+
+
+def test_float32_coincident_vertices_are_caught_and_welded():
+    s = trimesh.creation.icosphere(3, radius=40.0)
+    v = s.vertices.copy()
+    a, b = s.edges_unique[0]
+    v[a] = v[a].astype(np.float32)
+    v[b] = v[a] * (1 + 1e-9)                           # distinct in float64, one vertex in a float32 file
+    c = check_mesh(v, s.faces)
+    assert c.watertight and c.float32_coincident == 1 and not c.ok
+    assert "float32" in c.summary()
+    v2, f2 = weld_close_vertices(v, s.faces)
+    c2 = check_mesh(v2, f2)
+    assert c2.ok, c2.summary()
+    assert len(v2) == len(v) - 1 and len(f2) == len(s.faces) - 2    # one edge collapsed, its two faces gone
