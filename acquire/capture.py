@@ -27,6 +27,11 @@ CAPTURE_FORMAT = "fabscan.capture"
 CAPTURE_MAJOR = 1
 KINDS = ("scan", "camera-calibration", "laser-calibration", "turntable-calibration")
 ROLES = ("background", "laser", "texture", "board")
+# Frames are PNG at zlib level 1 without row filters: decoding is what bounds `reconstruct` (two frames
+# per step), and unfiltered rows decode 10-40% faster than libpng's adaptive filters (1280x960: 18-21
+# ms against 20-23 simulated, 12-20 against 17-27 on Ciclop webcam frames), for files 5% smaller on
+# simulated frames and up to 35% larger on noisy webcam frames (bench/bench_reconstruct.py).
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
 @dataclass(frozen=True)
@@ -249,7 +254,7 @@ class CaptureWriter:
         n = len(self._doc["frames"])
         rel = f"frames/{n:06d}.png"
         tmp = self.path / "frames" / f".{n:06d}.tmp.png"
-        if not cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        if not cv2.imwrite(str(tmp), img, PNG_PARAMS):
             raise FormatError(f"{self.path}: cannot write {rel}")
         tmp.replace(self.path / rel)
         frame = Frame(

@@ -289,7 +289,8 @@ def calibrate_turntable_capture(
     rig.turntable = cal.turntable
     unc = dict(rig.uncertainty)
     unc["turntable"] = {
-        "axis_cov": cal.covariance["axis"], "point_cov": cal.covariance["point"],
+        "axis_cov": cal.covariance["axis_given_camera"], "point_cov": cal.covariance["point_given_camera"],
+        "axis_cov_with_camera": cal.covariance["axis"], "point_cov_with_camera": cal.covariance["point"],
         "step_scale_sigma": cal.step_scale_sigma, "axis_sigma_deg": cal.axis_sigma_deg,
         "point_sigma_mm": cal.point_sigma_mm, "pixel_sigma_px": cal.pixel_sigma,
     }

@@ -509,6 +509,8 @@ def refine_rig(
     st = prob.sl["tt"].start
     cov_axis = Jax @ cov[st : st + 2, st : st + 2] @ Jax.T
     cov_point = E @ cov[st + 2 : st + 4, st + 2 : st + 4] @ E.T
+    cov_axis_given = Jax @ cov_given[st : st + 2, st : st + 2] @ Jax.T
+    cov_point_given = E @ cov_given[st + 2 : st + 4, st + 2 : st + 4] @ E.T
     rt_tb = x[prob.sl["tb"]]
     z_board = mrcal.transform_point_rt(rt_tb, tt_board.object_points())[:, 2]
     z_table = float(np.min(z_board))
@@ -599,7 +601,8 @@ def refine_rig(
 
     unc = dict(seed.uncertainty)
     unc["turntable"] = {
-        "axis_cov": cov_axis, "point_cov": cov_point, "step_scale_sigma": 0.0,
+        "axis_cov": cov_axis_given, "point_cov": cov_point_given, "step_scale_sigma": 0.0,
+        "axis_cov_with_camera": cov_axis, "point_cov_with_camera": cov_point,
         "axis_sigma_deg": float(np.degrees(math.sqrt(max(np.linalg.eigvalsh(cov_axis).max(), 0)))),
         "point_sigma_mm": float(math.sqrt(max(np.linalg.eigvalsh(cov_point).max(), 0))),
         "pixel_sigma_px": sigma_px["turntable"],

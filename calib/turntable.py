@@ -206,6 +206,7 @@ def calibrate_turntable(
         cov_x = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
         raise FabScanError("the turntable solve is degenerate: the board poses do not constrain the axis") from None
+    cov_given = cov_x
     if camera_uncertainty:
         from calib.camera_calibration import intrinsics_covariance
         from calib.uncertainty import camera_covariance_contribution
@@ -221,6 +222,8 @@ def calibrate_turntable(
     Ja = P @ E / np.linalg.norm(a0 + x[0] * e1 + x[1] * e2)
     cov_axis = Ja @ cov_x[0:2, 0:2] @ Ja.T
     cov_point = E @ cov_x[2:4, 2:4] @ E.T
+    cov_axis_given = Ja @ cov_given[0:2, 0:2] @ Ja.T
+    cov_point_given = E @ cov_given[2:4, 2:4] @ E.T
     scale = math.exp(x[10]) if fit_step_scale else 1.0
     scale_sigma = scale * math.sqrt(cov_x[10, 10]) if fit_step_scale else 0.0
 
@@ -266,7 +269,8 @@ def calibrate_turntable(
         rt_table_board=np.concatenate([x[4:7], t_tb]),
         step_scale=scale,
         step_scale_sigma=scale_sigma,
-        covariance={"axis": cov_axis, "point": cov_point, "step_scale": np.array([[scale_sigma**2]])},
+        covariance={"axis": cov_axis, "point": cov_point, "step_scale": np.array([[scale_sigma**2]]),
+                    "axis_given_camera": cov_axis_given, "point_given_camera": cov_point_given},
         axis_sigma_deg=axis_sigma,
         point_sigma_mm=point_sigma,
         rms_px=float(np.sqrt(np.mean(np.sum(r**2, axis=1)))),

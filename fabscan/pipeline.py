@@ -186,6 +186,10 @@ def run_demo(
             if rep.honesty is not None:
                 figs["observed / predicted error"] = (f"{rep.honesty.rms_ratio:.2f} (RMS ratio; 1 = honest), "
                                                       f"{rep.honesty.within_2sigma:.0%} within 2 sigma")
+                for part in (rep.honesty.per_point, rep.honesty.shared):
+                    if part is not None:
+                        figs[f"observed / predicted, {part.part} part"] = (
+                            f"{part.ratio:.2f} ({part.observed_rms_mm:.4f} mm observed, {part.predicted_rms_mm:.4f} mm predicted)")
             return list(paths.values()), figs
         return fn
 

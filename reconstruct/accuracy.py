@@ -53,6 +53,7 @@ __all__ = [
     "Coverage",
     "TruthComparison",
     "Honesty",
+    "HonestyPart",
     "MeshMetrics",
     "AccuracyReport",
     "ScanInput",
@@ -788,6 +789,31 @@ class TruthComparison:
 
 
 @dataclass(frozen=True)
+class HonestyPart:
+    """One part of the predicted sigma checked on its own.
+
+    part: ``per point`` (the stripe centre's noise, independent from point to point) against the
+          scatter of the points about the fitted surface; or ``shared`` (laser plane and turntable axis:
+          one draw per calibration, the same for all points) against the systematic error, the true
+          surface's distance from the fitted one at each point (needs the truth).
+    observed_rms_mm, predicted_rms_mm: RMS of the observed error and of the predicted sigma (mm).
+    ratio: RMS(observed / predicted) per point; 1 when that part of the prediction is right. For the
+          shared part a single scan is a single draw of a few calibration parameters, so its ratio
+          scatters widely from scan to scan (like sqrt(chi² / k) with k ~ 5-10 degrees of freedom: 0.3-1.7
+          at 95%); only many calibrations test it (bench/bench_rig_seeds.py).
+    """
+
+    part: str
+    n: int
+    observed_rms_mm: float
+    predicted_rms_mm: float
+    ratio: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
 class Honesty:
     """The rig's predicted per-point sigma against the observed error.
 
@@ -797,6 +823,8 @@ class Honesty:
                when the calibration is over-confident.
     robust_ratio: 1.4826 MAD(error / sigma): the same, blind to gross outliers.
     within_2sigma: fraction of points with |error| < 2 sigma (0.954 for honest Gaussian sigmas).
+    per_point, shared: the two parts of sigma checked apart (:class:`HonestyPart`), when the points
+               carry their per-point part (``sigma_noise``); ``shared`` needs the truth.
     Sigma is taken as the standard deviation of the point along the surface normal.
     """
 
@@ -807,24 +835,55 @@ class Honesty:
     within_2sigma: float
     median_sigma_mm: float
     observed_rms_mm: float
+    per_point: HonestyPart | None = None
+    shared: HonestyPart | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()} | {
-            "within_2sigma_expected": 0.9545}
+        d = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()
+             if k not in ("per_point", "shared")}
+        return d | {"within_2sigma_expected": 0.9545,
+                    "per_point": self.per_point.to_dict() if self.per_point else None,
+                    "shared": self.shared.to_dict() if self.shared else None}
 
 
-def honesty(error_mm: np.ndarray, sigma_mm: np.ndarray, against: str) -> Honesty:
-    """:class:`Honesty` of per-point sigmas (N,) mm against errors (N,) mm."""
+def _part(name: str, observed: np.ndarray, predicted: np.ndarray) -> HonestyPart | None:
+    ok = np.isfinite(observed) & np.isfinite(predicted) & (predicted > 0)
+    o, p = observed[ok], predicted[ok]
+    if o.size == 0:
+        return None
+    return HonestyPart(name, int(o.size), float(np.sqrt(np.mean(o * o))), float(np.sqrt(np.mean(p * p))),
+                       float(np.sqrt(np.mean((o / p) ** 2))))
+
+
+def honesty(error_mm: np.ndarray, sigma_mm: np.ndarray, against: str, *,
+            residual_mm: np.ndarray | None = None, sigma_noise_mm: np.ndarray | None = None,
+            inliers: np.ndarray | None = None) -> Honesty:
+    """:class:`Honesty` of per-point sigmas (N,) mm against errors (N,) mm.
+
+    With ``sigma_noise_mm`` (N,) (the per-point part of sigma) and ``residual_mm`` (N,) (each point's
+    signed deviation from the fitted surface) the two parts are checked apart: the per-point part
+    against the residuals (over ``inliers`` (N,) bool of the fit, if given), and — when ``against`` is
+    ``truth`` — the shared part ``sqrt(sigma² - sigma_noise²)`` against ``error - residual``, the
+    systematic error that moves the fitted surface off the true one.
+    """
     e = np.asarray(error_mm, float)
     s = np.asarray(sigma_mm, float)
     ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
-    e, s = e[ok], s[ok]
-    if e.size == 0:
+    if not ok.any():
         raise FabScanError("no point has a positive, finite sigma")
+    per_point = shared = None
+    if sigma_noise_mm is not None and residual_mm is not None:
+        sn = np.asarray(sigma_noise_mm, float)
+        r = np.asarray(residual_mm, float)
+        inl = ok if inliers is None else ok & np.asarray(inliers, bool)
+        per_point = _part("per point", r[inl], sn[inl])
+        if against == "truth":
+            shared = _part("shared", (e - r)[ok], np.sqrt(np.maximum(s * s - sn * sn, 0.0))[ok])
+    e, s = e[ok], s[ok]
     z = e / s
     return Honesty(against, int(e.size), float(np.sqrt(np.mean(z * z))), robust_sigma(z) if against == "truth"
                    else float(1.4826 * np.median(np.abs(z))), float(np.mean(np.abs(z) < 2)),
-                   float(np.median(s)), float(np.sqrt(np.mean(e * e))))
+                   float(np.median(s)), float(np.sqrt(np.mean(e * e))), per_point, shared)
 
 
 @dataclass(frozen=True)
@@ -857,6 +916,7 @@ class ScanInput:
     mesh: Any = None  # trimesh.Trimesh
     kind: str = "points"
     path: Path | None = None
+    sigma_noise: np.ndarray | None = None  # (N,) mm, the per-point part of sigma (stripe noise)
 
 
 @dataclass
@@ -969,7 +1029,7 @@ def load_scan(path: Path | str, *, mesh_samples: int = MESH_SAMPLES, seed: int =
         except Exception as e:
             raise FormatError(f"{path}: not a readable PCD file ({type(e).__name__}: {e})") from None
         pts = np.column_stack([f["x"], f["y"], f["z"]]).astype(float)
-        return ScanInput(pts, f.get("sigma"), None, "points", path)
+        return ScanInput(pts, f.get("sigma"), None, "points", path, f.get("sigma_noise"))
     if ext in (".pts", ".xyz", ".txt"):
         try:
             a = np.loadtxt(path, ndmin=2, skiprows=1 if ext == ".pts" else 0)
@@ -991,15 +1051,17 @@ def load_scan(path: Path | str, *, mesh_samples: int = MESH_SAMPLES, seed: int =
         pts, _ = trimesh.sample.sample_surface(geom, mesh_samples, seed=seed)
         return ScanInput(np.asarray(pts, float), None, geom, "mesh", path)
     verts = np.asarray(getattr(geom, "vertices", np.zeros((0, 3))), float)
-    sigma = None
+    sigma = sigma_noise = None
     raw = getattr(geom, "metadata", {}).get("_ply_raw")
     if raw is not None and "vertex" in raw:
         data = raw["vertex"]["data"]
         if data.dtype.names and "sigma" in data.dtype.names:
             sigma = np.asarray(data["sigma"], float).reshape(-1)
+        if data.dtype.names and "sigma_noise" in data.dtype.names:
+            sigma_noise = np.asarray(data["sigma_noise"], float).reshape(-1)
     if len(verts) == 0:
         raise FormatError(f"{path}: holds no points")
-    return ScanInput(verts, sigma, None, "points", path)
+    return ScanInput(verts, sigma, None, "points", path, sigma_noise)
 
 
 def load_truth(truth_dir: Path | str | None = None, *, mesh_path: Path | str | None = None,
@@ -1129,9 +1191,12 @@ def accuracy_report(points: np.ndarray | ScanInput, reference: ReferenceObject |
         warnings.append(f"{int((~keep).sum())} points with non-finite coordinates ignored")
     if scan.sigma is not None and len(scan.sigma) != len(pts):
         raise FabScanError(f"{len(scan.sigma)} sigmas for {len(pts)} points")
+    if scan.sigma_noise is not None and len(scan.sigma_noise) != len(pts):
+        raise FabScanError(f"{len(scan.sigma_noise)} per-point sigmas for {len(pts)} points")
     pts = pts[keep]
     sig = scan.sigma[keep] if scan.sigma is not None else None
-    scan = ScanInput(pts, sig, scan.mesh, scan.kind, scan.path)
+    sig_n = scan.sigma_noise[keep] if scan.sigma_noise is not None and sig is not None else None
+    scan = ScanInput(pts, sig, scan.mesh, scan.kind, scan.path, sig_n)
     where = f"{scan.path}: " if scan.path else ""
     if len(pts) < MIN_POINTS:
         raise FabScanError(f"{where}holds {len(pts)} points; an accuracy report needs at least {MIN_POINTS}")
@@ -1175,10 +1240,11 @@ def accuracy_report(points: np.ndarray | ScanInput, reference: ReferenceObject |
             tm = deviation_stats(mesh_distance(_fine_mesh(scan.mesh), samples, candidates=32))
         truth_cmp = TruthComparison(deviation_stats(truth_err), truth.analytic, mt, tm)
     if sig is not None:
+        split = dict(residual_mm=fit.residuals, sigma_noise_mm=sig_n, inliers=fit.inliers)
         if truth_err is not None:
-            hon = honesty(truth_err, sig, "truth")
+            hon = honesty(truth_err, sig, "truth", **split)
         else:
-            hon = honesty(fit.residuals, sig, "fitted surface")
+            hon = honesty(fit.residuals, sig, "fitted surface", **split)
     mesh_metrics = None
     if scan.mesh is not None:
         from reconstruct.mesh import check_mesh

@@ -124,6 +124,11 @@ def format_report(report: AccuracyReport) -> str:
         parts.append(f"honesty (against the {h.against}): RMS(error/σ) = {h.rms_ratio:.2f}, robust {h.robust_ratio:.2f}, "
                      f"{100 * h.within_2sigma:.1f}% within 2σ (95.4% if honest); median predicted σ "
                      f"{_f(h.median_sigma_mm, 4)} mm, observed RMS {_f(h.observed_rms_mm, 4)} mm")
+        for part in (h.per_point, h.shared):
+            if part is not None:
+                parts.append(f"  {part.part} part: observed RMS {_f(part.observed_rms_mm, 4)} mm, predicted RMS σ "
+                             f"{_f(part.predicted_rms_mm, 4)} mm, RMS(observed/σ) = {part.ratio:.2f}"
+                             + (" (one draw of the calibration: scatters from scan to scan)" if part.part == "shared" else ""))
     if report.mesh is not None:
         m = report.mesh
         parts.append(f"mesh: watertight {_flag(m.watertight)}, volume {m.volume_mm3:.0f} mm³ vs nominal "
@@ -448,7 +453,14 @@ def report_html(report: AccuracyReport) -> str:
                      ["against", h.against], ["points", str(h.n)], ["RMS(error / σ)  (1 = honest)", f"{h.rms_ratio:.3f}"],
                      ["robust (1.4826 MAD)", f"{h.robust_ratio:.3f}"],
                      ["within 2σ (95.4% if honest)", f"{100 * h.within_2sigma:.1f}%"],
-                     ["median predicted σ (mm)", _f(h.median_sigma_mm, 4)], ["observed RMS error (mm)", _f(h.observed_rms_mm, 4)]]),
+                     ["median predicted σ (mm)", _f(h.median_sigma_mm, 4)], ["observed RMS error (mm)", _f(h.observed_rms_mm, 4)]]
+                     + [[f"{p.part} part: observed RMS / predicted RMS σ (mm); RMS(observed/σ)",
+                         f"{_f(p.observed_rms_mm, 4)} / {_f(p.predicted_rms_mm, 4)}; {p.ratio:.3f}"]
+                        for p in (h.per_point, h.shared) if p is not None]),
+                 "<div class='small'>Per point: the stripe centre's noise against the scatter about the fitted "
+                 "surface. Shared: the laser plane's and turntable axis' uncertainty against the distance of the "
+                 "true surface from the fitted one — one draw per calibration, so one scan's ratio scatters "
+                 "widely; many calibrations test it.</div>",
                  f"<img alt='honesty' src='data:image/png;base64,{figs['honesty']}'>" if "honesty" in figs else ""]
     if report.mesh is not None:
         m = report.mesh

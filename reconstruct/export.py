@@ -113,6 +113,8 @@ def write_ply_points(path: str | Path, cloud: PointCloud, *, ascii: bool = False
     attrs: dict[str, np.ndarray] = {}
     if cloud.sigma is not None:
         attrs["sigma"] = cloud.sigma.astype(np.float32)
+    if cloud.sigma_noise is not None:
+        attrs["sigma_noise"] = cloud.sigma_noise.astype(np.float32)
     if cloud.frame is not None:
         attrs["frame"] = cloud.frame.astype(np.int32)
     if cloud.laser is not None:
@@ -138,6 +140,8 @@ def _pcd_fields(cloud: PointCloud) -> list[tuple[str, np.dtype, np.ndarray]]:
         cols.append(("rgb", np.float32, packed.view(np.float32)))  # PCL's packed colour, bits in a float
     if cloud.sigma is not None:
         cols.append(("sigma", np.float32, cloud.sigma))
+    if cloud.sigma_noise is not None:
+        cols.append(("sigma_noise", np.float32, cloud.sigma_noise))
     if cloud.frame is not None:
         cols.append(("frame", np.int32, cloud.frame))
     if cloud.laser is not None:

@@ -51,6 +51,10 @@ class PointCloud:
     pixel:     (N,2) float64, image coordinates (u, v) of the laser-line sample, px, or None.
     covariance: (N,3,3) float64, mm², each point's position covariance (turntable frame), or None.
                 Kept in memory only (no file format here carries it).
+    noise:     (N,3) float64, mm, turntable frame: the per-point (independent) part of ``covariance``
+               as a vector (its covariance is ``noise noiseᵀ``), or None. In memory only.
+    sigma_noise: (N,) float64, mm, the per-point part of ``sigma`` (the rest is shared by all points of
+               one calibration: laser plane, turntable axis), or None.
     """
 
     positions: np.ndarray
@@ -61,6 +65,8 @@ class PointCloud:
     laser: np.ndarray | None = None
     pixel: np.ndarray | None = None
     covariance: np.ndarray | None = None
+    noise: np.ndarray | None = None
+    sigma_noise: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=np.float64)
@@ -70,7 +76,8 @@ class PointCloud:
         n = len(p)
         spec = {"normals": (np.float64, (n, 3)), "colors": (np.uint8, (n, 3)), "sigma": (np.float64, (n,)),
                 "frame": (np.int64, (n,)), "laser": (np.int64, (n,)), "pixel": (np.float64, (n, 2)),
-                "covariance": (np.float64, (n, 3, 3))}
+                "covariance": (np.float64, (n, 3, 3)), "noise": (np.float64, (n, 3)),
+                "sigma_noise": (np.float64, (n,))}
         for name, (dtype, shape) in spec.items():
             value = getattr(self, name)
             if value is None:

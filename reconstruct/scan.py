@@ -196,6 +196,7 @@ class _UnitResult:
     colors: np.ndarray | None
     seconds: dict[str, float]
     covariance: np.ndarray | None = None
+    noise: np.ndarray | None = None
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
@@ -251,7 +252,7 @@ class _Worker:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
-        pos, pix, sig, frm, las, covs = [], [], [], [], [], []
+        pos, pix, sig, frm, las, covs, noi = [], [], [], [], [], [], []
         pixels_in = dropped = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
@@ -274,6 +275,7 @@ class _Worker:
             pix.append(tp.pixel)
             sig.append(tp.sigma)
             covs.append(tp.covariance)
+            noi.append(tp.noise)
             frm.append(np.full(len(tp), self.frame_index[lf.file], dtype=np.int64))
             las.append(np.full(len(tp), lf.laser, dtype=np.int64))
         backgrounds.clear()
@@ -281,6 +283,7 @@ class _Worker:
         pixel = np.concatenate(pix) if pix else np.empty((0, 2))
         sigma = np.concatenate(sig) if sig and all(s is not None for s in sig) else None
         covariance = np.concatenate(covs) if covs and all(c is not None for c in covs) else None
+        noise = np.concatenate(noi) if noi and all(c is not None for c in noi) else None
         colors = None
         if unit.texture is not None and len(positions):
             t0 = time.perf_counter()
@@ -294,7 +297,7 @@ class _Worker:
             sec["decode"] += time.perf_counter() - t0
         return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel, sigma,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
-                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance)
+                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise)
 
 
 _PROCESS_WORKER: _Worker | None = None
@@ -398,7 +401,8 @@ def triangulate_capture(scan: ScanInput, options: ReconstructOptions | None = No
     chunks = [c for c in chunks if len(c.positions)]
     colours = all(c.colors is not None for c in chunks)
     cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None, sigma=c.sigma,
-                                     frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance)
+                                     frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance,
+                                     noise=c.noise)
                           for c in chunks])
     per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
     stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
@@ -536,7 +540,7 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
          t_start: float) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
-    from reconstruct.mesh import mesh_turntable_scan
+    from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan
 
     with _Progress(options.progress) as progress:
         raw, stats = triangulate_capture(scan, options, progress)
@@ -559,7 +563,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             # each point's sigma along its surface normal: the direction an error moves the surface
             n = cloud.normals
             s_n = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", n, cloud.covariance, n), 0.0))
-            cloud = replace(cloud, sigma=s_n, covariance=None)
+            s_noise = None if cloud.noise is None else np.abs(np.einsum("ni,ni->n", n, cloud.noise))
+            cloud = replace(cloud, sigma=s_n, sigma_noise=s_noise, covariance=None, noise=None)
         seconds["normals"] = time.perf_counter() - t
         progress.update(task, total=1, completed=1)
 
@@ -575,8 +580,10 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             t = time.perf_counter()
             task = progress.task("mesh", None, "screened Poisson")
             attempts = []
+            viewpoints = None if cloud.frame is None else camera_viewpoints(  # the camera that saw each point
+                scan.rig.turntable, np.array([f.turntable_step for f in scan.capture.frames])[cloud.frame])
             for depth in _mesh_depths(cloud, options):
-                mesh = mesh_turntable_scan(cloud, depth=depth)
+                mesh = mesh_turntable_scan(cloud, depth=depth, viewpoints=viewpoints)
                 attempts.append({"depth": mesh.depth, "ok": mesh.check.ok, "problems": mesh.check.problems()})
                 if mesh.check.ok:
                     break
@@ -587,7 +594,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             mesh_info.update({"check": asdict(check), "ok": check.ok, "problems": check.problems(),
                               "summary": check.summary(), "depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm,
                               "z_top_mm": mesh.z_top_mm, "bottom_closed_on_table": mesh.z_bottom_mm == 0.0,
-                              "seconds": mesh.seconds, "written": False})
+                              "seconds": mesh.seconds, "normals_flipped_to_camera": mesh.normals_flipped,
+                              "written": False})
             if check.ok:
                 mesh_name, ascii_mesh = MESH_FORMATS[options.mesh_format]
                 t = time.perf_counter()
@@ -612,8 +620,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "normals": {"method": "PCA, oriented away from the turntable axis", "neighbours": k_normals},
         "sigma": None if cloud.sigma is None else {
             "kind": "1-sigma along the estimated surface normal, mm (sqrt(nᵀ C n) of the point covariance C: "
-                    "laser plane covariance and stripe pixel noise, first order)",
-            **_summary_stats(cloud.sigma)},
+                    "laser plane and turntable axis covariances, shared by all points, and the stripe "
+                    "centre's noise, per point; first order)",
+            **_summary_stats(cloud.sigma),
+            "per_point": None if cloud.sigma_noise is None else {
+                "kind": "the per-point part alone (stripe centre noise), mm: sigma_noise",
+                **_summary_stats(cloud.sigma_noise)}},
         "mesh": mesh_info,
         "workers": options.workers or os.cpu_count() or 1,
         "parallel": options.parallel,

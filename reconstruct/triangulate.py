@@ -11,29 +11,37 @@ then it is taken into the turntable frame at step 0 by undoing the frame's turnt
 Rays within ``asin(min_cos)`` of parallel to the plane (``|n·r| < min_cos``), or meeting it behind the
 camera, are dropped, never turned into far-away points.
 
-Uncertainty (first order, camera frame; the rotation into the turntable frame keeps its size):
+Uncertainty (first order). Every point's covariance has two parts, kept apart because they behave
+differently over a scan:
 
-- the laser plane: ``J_n = -X rᵀ / (n·r)``, ``J_d = r / (n·r)`` against the plane's 4x4 covariance over
-  ``(nx, ny, nz, d)`` (``uncertainty.lasers[id].plane_cov``); for a laser on a stepper the covariance is
-  carried to the frame's laser step through :meth:`calib.rig.Laser.plane_at_step` (numerically), with
-  the axis direction and point covariances when the rig has them;
-- the stripe centre: ``stripe_sigma_px`` across the stripe, taken as noise of the column ``u``;
-  ``dX/du = (d/(n·r)) (I - r nᵀ/(n·r)) · dr/du`` with ``dr/du`` by central differences through mrcal.
+- **shared** (one draw per calibration, the same for every point of a laser step or table step):
+  the laser plane, ``J_n = -X rᵀ / (n·r)``, ``J_d = r / (n·r)`` against the plane's 4x4 covariance over
+  ``(nx, ny, nz, d)`` (``uncertainty.lasers[id].plane_cov``; for a laser on a stepper carried to the
+  frame's laser step through :meth:`calib.rig.Laser.plane_at_step`, numerically, with the axis direction
+  and point covariances when the rig has them); and the turntable axis (``uncertainty.turntable``
+  ``point_cov`` and ``axis_cov``), through the camera → turntable transform by central differences —
+  it moves a point differently at every table angle and moves the turntable frame itself;
+- **per point** (independent from row to row): the stripe centre's noise across the stripe, ``σ_u``
+  px per row when the extractor gives it (:attr:`reconstruct.laser_line.LaserLine.centre_sigma`), else
+  the rig's ``stripe_sigma_px``; ``dX/du = (d/(n·r)) (I - r nᵀ/(n·r)) · dr/du`` with ``dr/du`` by central
+  differences through mrcal. A column error moves the point along one line, so this part is a vector
+  ``σ_u dX/du`` (mm), covariance its outer product.
 
-Each point's ``sigma`` is the **worst-direction** standard deviation, ``sqrt(λ_max(C))`` of its 3x3
-covariance ``C`` (mm). Not included: the camera's own projection uncertainty and the turntable axis'.
+Each point's ``sigma`` is the **worst-direction** standard deviation, ``sqrt(λ_max(C))`` of the total
+3x3 covariance ``C`` (mm). Not included: the camera's own projection uncertainty (the plane
+covariance used is the one *given* the camera model, see docs/formats.md).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from calib.camera_model import unproject
 from calib.errors import FormatError
 from calib.pose import intersect_rays_plane
-from calib.rig import Laser, LaserAxis, Rig
+from calib.rig import Laser, LaserAxis, Rig, Turntable
 
 __all__ = [
     "DEFAULT_MIN_COS",
@@ -42,6 +50,8 @@ __all__ = [
     "triangulate_rays",
     "plane_covariance_at_step",
     "point_covariance",
+    "column_noise_vectors",
+    "turntable_covariance",
     "worst_sigma",
     "TriangulatedPoints",
     "Triangulator",
@@ -115,18 +125,36 @@ def plane_covariance_at_step(laser: Laser, uncertainty: dict | None, step: int) 
     return J @ C @ J.T
 
 
+def column_noise_vectors(rays: np.ndarray, points_cam: np.ndarray, plane: np.ndarray, ray_du: np.ndarray,
+                         column_sigma_px: float | np.ndarray) -> np.ndarray:
+    """Per-point noise vectors (N,3) mm, camera frame: ``σ_u · dX/du``, how far a 1-sigma error of the
+    stripe column moves each ray-plane point (along the line where the plane meets the pixel's row).
+
+    rays (N,3) unit camera rays, points_cam (N,3) their points, plane (4,) ``(n, d)``, ray_du (N,3)
+    ``dr/du`` per px, column_sigma_px the column's 1-sigma (px), a scalar or (N,).
+    """
+    r = np.asarray(rays, dtype=np.float64)
+    n, d = plane[:3], float(plane[3])
+    nr = r @ n
+    dr = np.asarray(ray_du, dtype=np.float64)
+    # (d/(n·r)) (dr - r (n·dr)/(n·r)): the ray's own scale drops out
+    dX = (d / nr)[:, None] * (dr - r * ((dr @ n) / nr)[:, None])
+    s = np.broadcast_to(np.asarray(column_sigma_px, dtype=np.float64), (len(r),))
+    return s[:, None] * dX
+
+
 def point_covariance(rays: np.ndarray, points_cam: np.ndarray, plane: np.ndarray,
                      plane_cov: np.ndarray | None, ray_du: np.ndarray | None,
-                     column_sigma_px: float | None) -> np.ndarray:
+                     column_sigma_px: float | np.ndarray | None) -> np.ndarray:
     """First-order covariance (N,3,3), mm², of ray-plane points from the plane's and the column's noise.
 
     rays (N,3) unit camera rays, points_cam (N,3) their points ``X = r d/(n·r)`` (camera frame, mm),
     plane (4,) ``(n, d)``, plane_cov (4,4) or None, ray_du (N,3) ``dr/du`` per px or None,
-    column_sigma_px the stripe centre's noise across the stripe (px) or None.
+    column_sigma_px the stripe centre's noise across the stripe (px; scalar or (N,)) or None.
     """
     r = np.asarray(rays, dtype=np.float64)
     X = np.asarray(points_cam, dtype=np.float64)
-    n, d = plane[:3], float(plane[3])
+    n = plane[:3]
     nr = r @ n                                           # (N,)
     C = np.zeros((len(r), 3, 3))
     if plane_cov is not None:
@@ -134,12 +162,34 @@ def point_covariance(rays: np.ndarray, points_cam: np.ndarray, plane: np.ndarray
         J[:, :, :3] = -X[:, :, None] * r[:, None, :] / nr[:, None, None]
         J[:, :, 3] = r / nr[:, None]
         C += J @ plane_cov @ J.transpose(0, 2, 1)
-    if ray_du is not None and column_sigma_px:
-        dr = np.asarray(ray_du, dtype=np.float64)
-        # (d/(n·r)) (dr - r (n·dr)/(n·r)): the ray's own scale drops out
-        dX = (d / nr)[:, None] * (dr - r * ((dr @ n) / nr)[:, None])
-        C += (column_sigma_px ** 2) * dX[:, :, None] * dX[:, None, :]
+    if ray_du is not None and column_sigma_px is not None and np.any(np.asarray(column_sigma_px) > 0):
+        v = column_noise_vectors(r, X, plane, ray_du, column_sigma_px)
+        C += v[:, :, None] * v[:, None, :]
     return C
+
+
+def turntable_covariance(turntable: Turntable, points_cam: np.ndarray, step: int | float,
+                         point_cov: np.ndarray | None, axis_cov: np.ndarray | None) -> np.ndarray:
+    """Covariance (N,3,3) mm², turntable frame, of ``turntable.camera_to_object(points_cam, step)`` from
+    the turntable's own uncertainty: ``point_cov`` (3,3) mm² of its axis point and ``axis_cov`` (3,3) of
+    its unit axis (camera frame), either None. Jacobian by central differences over the 6 numbers; the
+    axis is renormalised, so its covariance's radial part drops out."""
+    X = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    C6 = np.zeros((6, 6))
+    if point_cov is not None:
+        C6[:3, :3] = np.asarray(point_cov, dtype=np.float64).reshape(3, 3)
+    if axis_cov is not None:
+        C6[3:, 3:] = np.asarray(axis_cov, dtype=np.float64).reshape(3, 3)
+    J = np.empty((len(X), 3, 6))
+    for i in range(6):
+        h = 1e-4 if i < 3 else 1e-7
+        out = []
+        for sgn in (1.0, -1.0):
+            pt, ax = turntable.point.copy(), turntable.axis.copy()
+            (pt if i < 3 else ax)[i % 3] += sgn * h
+            out.append(replace(turntable, point=pt, axis=ax).camera_to_object(X, step))
+        J[:, :, i] = (out[0] - out[1]) / (2.0 * h)
+    return J @ C6 @ J.transpose(0, 2, 1)
 
 
 def worst_sigma(cov: np.ndarray) -> np.ndarray:
@@ -157,8 +207,11 @@ class TriangulatedPoints:
     pixel: (M,2) float64 ``(u, v)`` px of the stripe samples (pixel-centre convention).
     sigma: (M,) float64 mm worst-direction standard deviation, or None without uncertainty.
     kept: (N,) bool over the input pixels: which ones gave a point.
-    covariance: (M,3,3) float64 mm², each point's covariance in the turntable frame (the frame of
+    covariance: (M,3,3) float64 mm², each point's total covariance in the turntable frame (the frame of
     ``positions``), or None without uncertainty.
+    noise: (M,3) float64 mm, turntable frame, the per-point (independent) part of ``covariance`` as a
+    vector ``σ_u dX/du`` (its covariance is ``noise noiseᵀ``; the rest of ``covariance`` is shared by
+    the points of one calibration), or None without stripe noise.
     """
 
     positions: np.ndarray
@@ -167,6 +220,7 @@ class TriangulatedPoints:
     sigma: np.ndarray | None
     kept: np.ndarray
     covariance: np.ndarray | None = None
+    noise: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -186,6 +240,10 @@ class Triangulator:
         self.min_cos = float(min_cos)
         self.with_sigma = bool(with_sigma)
         self._planes: dict[tuple[int, int], tuple[np.ndarray, np.ndarray | None, float | None]] = {}
+        tt = (rig.uncertainty or {}).get("turntable") or {} if self.with_sigma else {}
+        self._tt_cov = (tt.get("point_cov"), tt.get("axis_cov"))
+        if all(c is None for c in self._tt_cov):
+            self._tt_cov = None
 
     def laser_uncertainty(self, laser_id: int) -> dict | None:
         """The rig's ``uncertainty.lasers[id]`` block, or None."""
@@ -209,23 +267,42 @@ class Triangulator:
             self._planes[key] = (laser.plane_at_step(laser_step), cov, s_px)
         return self._planes[key]
 
-    def triangulate(self, pixels: np.ndarray, laser_id: int, laser_step: int,
-                    turntable_step: int) -> TriangulatedPoints:
+    def triangulate(self, pixels: np.ndarray, laser_id: int, laser_step: int, turntable_step: int,
+                    column_sigma_px: np.ndarray | None = None) -> TriangulatedPoints:
         """Points of stripe pixels (N,2) ``(u, v)`` seen with laser ``laser_id`` at ``laser_step`` and the
-        table at ``turntable_step``: turntable frame at step 0, mm (see :class:`TriangulatedPoints`)."""
+        table at ``turntable_step``: turntable frame at step 0, mm (see :class:`TriangulatedPoints`).
+
+        ``column_sigma_px`` (N,) the 1-sigma of each pixel's column (the extractor's
+        ``centre_sigma``); without it the rig's ``stripe_sigma_px`` is used for every pixel.
+        """
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-        plane, cov, s_px = self.plane(laser_id, laser_step)
+        plane, cov, s_rig = self.plane(laser_id, laser_step)
         rays = pixel_rays(self.model, px)
         pts, valid = triangulate_rays(rays, plane, self.min_cos)
         pts, rays, pxk = pts[valid], rays[valid], px[valid]
-        sigma = cov_obj = None
-        obj = self.rig.turntable.camera_to_object(pts, turntable_step)
-        if cov is not None or s_px:
-            du = ray_column_derivative(self.model, pxk) if s_px else None
-            cov_cam = point_covariance(rays, pts, plane, cov, du, s_px)
-            sigma = worst_sigma(cov_cam)
-            # the covariance turns with the points: L, the linear part of camera → object frame
-            c0 = self.rig.turntable.camera_to_object(np.zeros((1, 3)), turntable_step)
-            L = (self.rig.turntable.camera_to_object(np.eye(3), turntable_step) - c0).T
-            cov_obj = L @ cov_cam @ L.T
-        return TriangulatedPoints(obj, pts, pxk, sigma, valid, cov_obj)
+        turntable = self.rig.turntable
+        obj = turntable.camera_to_object(pts, turntable_step)
+        if not self.with_sigma:
+            return TriangulatedPoints(obj, pts, pxk, None, valid)
+        s_px = None
+        if column_sigma_px is not None:
+            s_px = np.asarray(column_sigma_px, dtype=np.float64).reshape(-1)
+            if len(s_px) != len(px):
+                raise ValueError(f"column_sigma_px has {len(s_px)} values for {len(px)} pixels")
+            s_px = s_px[valid]
+        elif s_rig:
+            s_px = s_rig
+        if cov is None and s_px is None and self._tt_cov is None:
+            return TriangulatedPoints(obj, pts, pxk, None, valid)
+        # the covariance turns with the points: L, the linear part of camera → object frame
+        c0 = turntable.camera_to_object(np.zeros((1, 3)), turntable_step)
+        L = (turntable.camera_to_object(np.eye(3), turntable_step) - c0).T
+        cov_obj = L @ point_covariance(rays, pts, plane, cov, None, None) @ L.T
+        noise = None
+        if s_px is not None:
+            du = ray_column_derivative(self.model, pxk)
+            noise = column_noise_vectors(rays, pts, plane, du, s_px) @ L.T
+            cov_obj = cov_obj + noise[:, :, None] * noise[:, None, :]
+        if self._tt_cov is not None:
+            cov_obj = cov_obj + turntable_covariance(turntable, pts, turntable_step, *self._tt_cov)
+        return TriangulatedPoints(obj, pts, pxk, worst_sigma(cov_obj), valid, cov_obj, noise)

@@ -50,6 +50,8 @@ def test_laser_and_turntable_against_truth(sim_captures, tmp_path, capsys):
     axis_err = math.degrees(math.acos(min(1.0, tt.axis @ tt_true.axis)))
     d = tt.point - tt_true.point
     assert axis_err < 0.05 and axis_err < 3 * unc["turntable"]["axis_sigma_deg"]
+    for k in ("axis_cov", "point_cov"):  # given the camera (what reconstruct uses) and with its share
+        assert np.trace(np.array(unc["turntable"][k])) <= np.trace(np.array(unc["turntable"][f"{k}_with_camera"]))
     assert np.linalg.norm(d - (d @ tt_true.axis) * tt_true.axis) < 0.1
     assert abs(d @ tt_true.axis) < 0.2  # the table surface, from the board's base height
     assert tt.direction == tt_true.direction

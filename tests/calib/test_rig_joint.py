@@ -95,7 +95,10 @@ def test_joint_no_worse_than_separate_and_honest(joint_sim):
     assert np.array(lu["plane_cov"]).shape == (4, 4) and 0 < lu["stripe_sigma_px"] < 0.2
     # given the camera, the plane is known better than with the camera's share
     assert np.trace(np.array(lu["plane_cov"])) < np.trace(np.array(lu["plane_cov_with_camera"]))
-    assert np.array(joint.uncertainty["turntable"]["axis_cov"]).shape == (3, 3)
+    tu = joint.uncertainty["turntable"]
+    assert np.array(tu["axis_cov"]).shape == (3, 3)
+    for k in ("axis_cov", "point_cov"):  # the turntable likewise, given the camera and with its share
+        assert np.trace(np.array(tu[k])) < np.trace(np.array(tu[f"{k}_with_camera"]))
     assert joint.turntable.direction == truth.turntable.direction
     assert e_joint["turntable_point_along_mm"] < 0.2  # the table surface, from the board's base height
     import json

@@ -16,6 +16,7 @@ from acquire.sim.objects import load_object
 from calib.errors import FabScanError
 from reconstruct.accuracy import (
     _rotation_from_tilt,
+    ScanInput,
     accuracy_report,
     choose_reference,
     fit_cylinder,
@@ -215,6 +216,35 @@ def test_truth_errors_and_calibration_honesty(truth_dir):
     assert np.hypot(rep.fit.dims["x0_mm"], rep.fit.dims["y0_mm"]) == pytest.approx(np.hypot(6.0, 4.0), abs=0.01)
     assert (rep.fit.dims["x0_mm"], rep.fit.dims["y0_mm"]) == pytest.approx(truth.t[:2], abs=0.01)
     assert rep.fit.dims["tilt_deg"] == pytest.approx(1.2, abs=0.02)
+
+
+def test_honesty_checks_the_per_point_and_shared_parts_apart(truth_dir):
+    """Points with independent noise (0.04 mm) and one shared error (the whole surface 0.03 mm out, as a
+    laser-plane offset does): each part of the prediction is checked against its own observed part."""
+    truth = load_truth(truth_dir)
+    rng = np.random.default_rng(8)
+    mesh = truth.mesh
+    pts, face = trimesh.sample.sample_surface(mesh, 20_000, seed=2)
+    side = (pts[:, 2] > 1.0) & (np.abs(mesh.face_normals[face][:, 2]) < 0.9)
+    pts, nrm = np.asarray(pts)[side], mesh.face_normals[face][side]
+    noise, shared = 0.04, 0.03
+    pts = pts + nrm * (rng.normal(0, noise, len(pts)) + shared)[:, None]
+    sig_n = np.full(len(pts), noise)
+    sig = np.hypot(sig_n, shared)
+    scan = ScanInput(pts, sig, sigma_noise=sig_n)
+    h = accuracy_report(scan, OBJECTS / "cone.toml", truth=truth).honesty
+    assert h.per_point.ratio == pytest.approx(1.0, abs=0.05)
+    assert h.per_point.observed_rms_mm == pytest.approx(noise, rel=0.05)
+    assert h.shared.observed_rms_mm == pytest.approx(shared, abs=0.003)
+    assert h.shared.predicted_rms_mm == pytest.approx(shared, rel=1e-6)
+    assert h.shared.ratio == pytest.approx(1.0, abs=0.1)
+    d = h.to_dict()
+    assert d["per_point"]["part"] == "per point" and d["shared"]["part"] == "shared"
+    # a per-point part predicted at half its size is caught, the shared part's check is unchanged
+    h2 = accuracy_report(ScanInput(pts, np.hypot(sig_n / 2, shared), sigma_noise=sig_n / 2), OBJECTS / "cone.toml",
+                         truth=truth).honesty
+    assert h2.per_point.ratio == pytest.approx(2.0, abs=0.1)
+    assert h2.shared.ratio == pytest.approx(1.0, abs=0.1)
 
 
 def test_mesh_input_and_cli(tmp_path, truth_dir, capsys):

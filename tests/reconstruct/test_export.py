@@ -25,7 +25,7 @@ def cloud():
     nrm = rng.normal(size=(n, 3))
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     return PointCloud(p, normals=nrm, colors=rng.integers(0, 256, (n, 3), dtype=np.uint8),
-                      sigma=rng.uniform(0.01, 0.3, n), frame=rng.integers(0, 800, n), laser=rng.integers(0, 2, n),
+                      sigma=rng.uniform(0.01, 0.3, n), sigma_noise=rng.uniform(0.005, 0.01, n), frame=rng.integers(0, 800, n), laser=rng.integers(0, 2, n),
                       pixel=rng.uniform(0, 1280, (n, 2)))
 
 
@@ -40,8 +40,9 @@ def test_ply_points_round_trip_through_trimesh(tmp_path, cloud, ascii):
     np.testing.assert_allclose(loaded.vertices, cloud.positions, atol=F32)
     np.testing.assert_array_equal(loaded.colors[:, :3], cloud.colors)
     data = loaded.metadata["_ply_raw"]["vertex"]["data"]
-    raw = {k: np.asarray(data[k]).ravel() for k in ("sigma", "nx", "ny", "nz", "frame", "laser", "pixel_u", "pixel_v")}
+    raw = {k: np.asarray(data[k]).ravel() for k in ("sigma", "sigma_noise", "nx", "ny", "nz", "frame", "laser", "pixel_u", "pixel_v")}
     np.testing.assert_allclose(raw["sigma"], cloud.sigma, rtol=1e-6)
+    np.testing.assert_allclose(raw["sigma_noise"], cloud.sigma_noise, rtol=1e-5)  # ASCII keeps ~7 digits
     np.testing.assert_allclose(np.c_[raw["nx"], raw["ny"], raw["nz"]], cloud.normals, atol=1e-6)
     np.testing.assert_array_equal(raw["frame"], cloud.frame)
     np.testing.assert_array_equal(raw["laser"], cloud.laser)
@@ -57,6 +58,7 @@ def test_pcd_round_trip(tmp_path, cloud, ascii):
     np.testing.assert_allclose(np.c_[got["x"], got["y"], got["z"]], cloud.positions, atol=F32)
     np.testing.assert_array_equal(got["colors"], cloud.colors)
     np.testing.assert_allclose(got["sigma"], cloud.sigma, rtol=1e-6)
+    np.testing.assert_allclose(got["sigma_noise"], cloud.sigma_noise, rtol=1e-6)
     np.testing.assert_allclose(np.c_[got["normal_x"], got["normal_y"], got["normal_z"]], cloud.normals, atol=1e-6)
     np.testing.assert_array_equal(got["frame"], cloud.frame)
 

@@ -12,8 +12,9 @@ import pytest
 
 from calib.camera_model import pinhole_model, project
 from calib.rig import Laser, LaserAxis, Rig, Turntable, rotation_about_axis
-from reconstruct.triangulate import (Triangulator, plane_covariance_at_step, point_covariance, pixel_rays,
-                                     ray_column_derivative, triangulate_rays, worst_sigma)
+from reconstruct.triangulate import (Triangulator, column_noise_vectors, plane_covariance_at_step,
+                                     point_covariance, pixel_rays, ray_column_derivative, triangulate_rays,
+                                     turntable_covariance, worst_sigma)
 
 SHARED = Path(__file__).parents[2].parent / "shared" / "data"
 
@@ -210,3 +211,60 @@ def test_point_covariance_turns_into_the_turntable_frame():
     for k in range(2):
         w, v = np.linalg.eigh(C[k])
         assert abs(abs(v[:, -1] @ turned[k]) / np.linalg.norm(turned[k]) - 1) < 1e-9
+
+
+def test_turntable_covariance_matches_monte_carlo():
+    """The turntable axis' point and direction covariances carried into object-frame points, against
+    re-transforming the same camera-frame points with sampled turntables (axis renormalised)."""
+    rng = np.random.default_rng(4)
+    tt = Turntable(point=[0.5, 51.4, 303.0], axis=[-0.0104, -0.9888, -0.1490])
+    X = np.array([[30.0, 10.0, 290.0], [-20.0, -40.0, 310.0], [5.0, 0.0, 260.0]])
+    Bp = rng.normal(size=(3, 3)) * 0.05
+    Ba = rng.normal(size=(3, 3)) * 2e-4
+    Pc, Ac = Bp @ Bp.T, Ba @ Ba.T
+    for step in (0, 1130):
+        C = turntable_covariance(tt, X, step, Pc, Ac)
+        samples = []
+        for _ in range(4000):
+            t2 = Turntable(tt.point + Bp @ rng.normal(size=3), tt.axis + Ba @ rng.normal(size=3),
+                           tt.steps_per_revolution, tt.direction)
+            samples.append(t2.camera_to_object(X, step))
+        samples = np.array(samples)
+        for j in range(len(X)):
+            emp = np.cov(samples[:, j].T)
+            np.testing.assert_allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(C[j])), rtol=0.1)
+    # no covariance given, none added
+    assert np.allclose(turntable_covariance(tt, X, 5, None, None), 0.0)
+
+
+def test_triangulator_keeps_the_per_point_part_apart():
+    """Total covariance = shared (plane + turntable) + the per-point noise vector's outer product; a
+    per-pixel column sigma replaces the rig's stripe_sigma_px and scales the noise vector."""
+    model = pinhole_model(1000.0, 1000.0, 320.0, 240.0, (640, 480))
+    n = np.array([0.8, 0.0, 0.6])
+    plane = np.r_[n, 300.0]
+    px = np.array([[400.0, 200.0], [300.0, 300.0], [350.0, 100.0]])
+    tt = Turntable(point=[0.0, 50.0, 300.0], axis=[0.1, -1.0, 0.05])
+    unc = {"lasers": {"0": {"plane_cov": np.diag([0, 0, 0, 0.02**2]).tolist(), "stripe_sigma_px": 0.1}},
+           "turntable": {"point_cov": (np.eye(3) * 0.01**2).tolist(), "axis_cov": (np.eye(3) * 1e-8).tolist()}}
+    tri = Triangulator(_rig(plane, tt, uncertainty=unc), model)
+    a = tri.triangulate(px, 0, 0, 300)
+    b = tri.triangulate(px, 0, 0, 300, column_sigma_px=np.array([0.1, 0.2, 0.05]))
+    np.testing.assert_allclose(np.linalg.norm(b.noise, axis=1) / np.linalg.norm(a.noise, axis=1), [1, 2, 0.5],
+                               rtol=1e-9)
+    shared_a = a.covariance - a.noise[:, :, None] * a.noise[:, None, :]
+    shared_b = b.covariance - b.noise[:, :, None] * b.noise[:, None, :]
+    np.testing.assert_allclose(shared_a, shared_b, atol=1e-15)
+    # the shared part is the plane's plus the turntable's, turned into the object frame
+    rays = pixel_rays(model, px)
+    c0 = tt.camera_to_object(np.zeros((1, 3)), 300)
+    L = (tt.camera_to_object(np.eye(3), 300) - c0).T
+    plane_part = L @ point_covariance(rays, a.points_cam, plane, np.diag([0, 0, 0, 0.02**2]), None, None) @ L.T
+    tt_part = turntable_covariance(tt, a.points_cam, 300, np.eye(3) * 0.01**2, np.eye(3) * 1e-8)
+    np.testing.assert_allclose(shared_a, plane_part + tt_part, atol=1e-12)
+    # the noise vector is sigma_u dX/du, turned the same way
+    du = ray_column_derivative(model, px)
+    np.testing.assert_allclose(b.noise, column_noise_vectors(rays, b.points_cam, plane, du, [0.1, 0.2, 0.05]) @ L.T,
+                               atol=1e-12)
+    with pytest.raises(ValueError, match="column_sigma_px has 2 values for 3 pixels"):
+        tri.triangulate(px, 0, 0, 300, column_sigma_px=np.array([0.1, 0.2]))
