@@ -36,8 +36,9 @@ def test_shipped_scenes_load(path):
     R, t = scene.object.T_table_obj
     v = np.asarray(object_mesh(scene.object.object).vertices) @ R.T + t
     assert abs(v[:, 2].min()) < 1e-9
-    # FabScan geometry: the turntable axis is roughly -y in the camera, the lasers ~30 deg off the optical axis
-    assert scene.turntable.axis @ [0, -1, 0] > 0.95
+    # FabScan geometry: the turntable axis is roughly -y in the camera (the camera looks down at up to
+    # ~25 deg to see the object's top), the lasers ~30 deg off the optical axis
+    assert scene.turntable.axis @ [0, -1, 0] > 0.9
     for src in scene.lasers:
         n, d = src.laser.plane[:3], src.laser.plane[3]
         assert abs(n @ src.source_cam - d) < 1e-9  # the plane holds its source

@@ -24,11 +24,10 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     dims = {d["name"]: d for d in acc["dimensions"]}
     assert abs(dims["bottom_radius_mm"]["fitted"] - 40.0) < 0.1
     assert abs(dims["top_radius_mm"]["fitted"] - 20.0) < 0.1
-    # the top cap is unseen at the quick preset, so the height is where the side's points end, a
-    # lower bound: the partly lit last row at the rim is dropped (it sat high), which at 640x480
-    # (0.4 mm a row) ends the side 0.4 mm low; the 0.1 mm is not reached yet
-    assert dims["height_mm"]["note"].startswith("lower bound")
-    assert 79.5 < dims["height_mm"]["fitted"] < 80.2
+    # the camera looks down on the table, so the top cap gets points and the height is measured
+    assert acc["fit"]["top_seen"] and not dims["height_mm"]["note"]
+    assert abs(dims["height_mm"]["fitted"] - 80.0) < 0.1
+    assert acc["truth"]["points_to_truth"]["rms_mm"] < 0.1
     assert (out / "accuracy-points" / "accuracy.html").stat().st_size > 10_000
     mesh = trimesh.load(out / "reconstruction" / "mesh.stl")
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
