@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import median_filter
 
 from calib.errors import FabScanError
 
@@ -58,6 +59,12 @@ class LaserLine:
     saturated:  bool, the laser frame is clipped at 255 at the stripe centre.
     noise_sigma: robust noise of the difference image, DN, as used for the detection threshold.
     threshold:  the detection threshold on the peak, DN.
+    centre_sigma: float64 1-sigma uncertainty of ``cols`` from the row's Gaussian fit, px: the
+                residual mean square of the fit (RSS / (n - 3) over the n samples it used, floored at
+                noise_sigma^2) times the centre-centre element of (J^T J)^-1 at the solution. It is
+                the stripe-centre noise of the row's 3D point (random error only: it does not know
+                of a stripe shape that is not Gaussian beyond what the residual shows, nor of speckle
+                that moves the whole profile).
     """
 
     rows: np.ndarray
@@ -68,6 +75,7 @@ class LaserLine:
     saturated: np.ndarray
     noise_sigma: float
     threshold: float
+    centre_sigma: np.ndarray
 
     def __len__(self) -> int:
         return int(self.rows.size)
@@ -93,6 +101,7 @@ class LaserCandidates:
     saturated:  bool, the laser frame is clipped at the candidate's centre.
     valid:      bool, the candidate exists.
     noise_sigma, threshold: as in :class:`LaserLine`.
+    centre_sigma: float64 1-sigma uncertainty of ``cols``, px, as in :class:`LaserLine`.
     """
 
     cols: np.ndarray
@@ -103,6 +112,7 @@ class LaserCandidates:
     valid: np.ndarray
     noise_sigma: float
     threshold: float
+    centre_sigma: np.ndarray
 
     @property
     def rows(self) -> np.ndarray:
@@ -254,15 +264,35 @@ def estimate_noise_sigma(
     neg = cv2.subtract(
         np.ascontiguousarray(background_channel[::step]), np.ascontiguousarray(laser_channel[::step])
     )
-    hist = np.bincount(neg.reshape(-1), minlength=256).astype(np.float64)
-    if hist.sum() == 0:
+    return _noise_sigma_of(neg)
+
+
+def _frame_noise_sigma(laser: np.ndarray, background: np.ndarray, channel: int | None) -> float:
+    """:func:`estimate_noise_sigma` of the laser's channel on the rows of :func:`_noise_row_step`; a
+    colour pair's sampled rows are differenced whole (contiguous), then the channel is taken."""
+    h, w = laser.shape[:2]
+    step = _noise_row_step(h, w)
+    if laser.ndim == 3 and laser.shape[2] > 1:
+        c = 2 if channel is None else int(channel)
+        neg = cv2.subtract(np.ascontiguousarray(background[::step]), np.ascontiguousarray(laser[::step]))
+        return _noise_sigma_of(cv2.extractChannel(neg, c))
+    lc, bc = laser_channel_pair(laser, background, channel)
+    return estimate_noise_sigma(lc, bc, step)
+
+
+def _noise_sigma_of(neg: np.ndarray) -> float:
+    """The noise sigma (DN) from a uint8 sample of the saturating background - laser difference."""
+    neg = np.ascontiguousarray(neg)
+    if neg.size == 0:
         return _MIN_NOISE_SIGMA
-    v2 = np.arange(256, dtype=np.float64) ** 2
-    sigma = float(np.sqrt(2.0 * (hist @ v2) / hist.sum()))
-    if sigma > 0:
-        clipped = np.minimum(v2, (5.0 * sigma) ** 2)
-        sigma = float(np.sqrt(2.0 * (hist @ clipped) / hist.sum()))
-    return max(sigma, _MIN_NOISE_SIGMA)
+    sigma = np.sqrt(2.0 * cv2.norm(neg, cv2.NORM_L2SQR) / neg.size)
+    clip = 5.0 * sigma
+    if sigma > 0 and cv2.minMaxLoc(neg)[1] > clip:
+        # Changes of the scene: values beyond 5 sigma count as 5 sigma (second pass).
+        v = neg.reshape(-1).astype(np.float64)
+        np.minimum(v, clip, out=v)
+        sigma = np.sqrt(2.0 * float(v @ v) / neg.size)
+    return max(float(sigma), _MIN_NOISE_SIGMA)
 
 
 def _threshold(noise_sigma: float, noise_k: float, min_peak: float | None) -> float:
@@ -284,6 +314,7 @@ class _Fit:
     rms: np.ndarray  # RMS residual of the fit, DN
     saturated: np.ndarray
     ok: np.ndarray
+    centre_sigma: np.ndarray  # 1-sigma of cols from the fit, px
 
 
 def fit_stripe_centres(
@@ -311,79 +342,76 @@ def fit_stripe_centres(
 
 
 def _fit(
-    lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, half_window: int, iterations: int
+    lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, half_window: int, iterations: int,
+    noise_sigma: float = _MIN_NOISE_SIGMA,
+) -> _Fit:
+    """The fit of :func:`fit_stripe_centres`, all of it on (2r+1, N) windows: one column per peak, so
+    that a per-peak value broadcasts along contiguous memory (numpy's fast case)."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate rows: not ok
+        return _fit_windows(lc, bc, rows, c0, half_window, iterations, noise_sigma)
+
+
+def _fit_windows(
+    lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, half_window: int, iterations: int,
+    noise_sigma: float,
 ) -> _Fit:
     h, w = lc.shape
     r = max(2, int(half_window))
-    k = np.arange(-r, r + 1, dtype=np.int32)
-    c0 = c0.astype(np.int32)
-    rows = rows.astype(np.int32)
-    idx = c0[:, None] + k[None, :]
+    kw = 2 * r + 1
+    c0 = c0.astype(np.intp)
+    rows = rows.astype(np.intp)
     if rows.size and int(c0.min()) >= r and int(c0.max()) < w - r:
-        inside = np.ones(idx.shape, bool)  # no window crosses the border (the usual case)
+        # No window crosses the border (the usual case): rows of a strided view of all windows.
+        ls = np.ascontiguousarray(_windows(lc, kw)[rows, c0 - r].T)
+        bs = np.ascontiguousarray(_windows(bc, kw)[rows, c0 - r].T)
+        inside = None
     else:
+        idx = c0[None, :] + np.arange(-r, r + 1)[:, None]
         inside = (idx >= 0) & (idx < w)
         np.clip(idx, 0, w - 1, out=idx)
-    lflat, lrs, lcs, loff = _flat_view(lc)
-    bflat, brs, bcs, boff = _flat_view(bc)
-    lidx = (rows * lrs)[:, None] + idx * lcs
-    ls = np.take(lflat, lidx + loff if loff else lidx)
-    if (brs, bcs) == (lrs, lcs):  # the same layout: one index array serves both frames
-        bs = np.take(bflat, lidx + boff if boff else lidx)
-    else:
-        bs = np.take(bflat, (rows * brs + boff)[:, None] + idx * bcs)
-    y = ls.astype(np.float32)
+        ls, bs = lc[rows[None, :], idx], bc[rows[None, :], idx]
+    y = ls.astype(np.float32)  # (K, N), C order
     y -= bs
-    sat = ls == SATURATED_DN
-    sat &= inside
-    usable = ~sat
-    usable &= inside
+    usable = ls != SATURATED_DN
+    if inside is not None:
+        usable &= inside
+    all_usable = bool(usable.all())
 
-    # Start, where the stripe is whole and unclipped: log-parabola through the 3 samples around the
-    # peak (exact for a sampled Gaussian).
-    ym, y0, yp = (np.maximum(y[:, r + j], 0.5) for j in (-1, 0, 1))
-    lm, l0, lp = np.log(ym), np.log(y0), np.log(yp)
-    curv = lm - 2.0 * l0 + lp
-    simple = (curv < -1e-3) & usable[:, r - 1] & usable[:, r] & usable[:, r + 1]
-    curv_s = np.where(simple, curv, -1.0)
-    mu = np.where(simple, np.clip(0.5 * (lm - lp) / curv_s, -1.0, 1.0), 0.0).astype(np.float32)
-    sig = np.sqrt(-1.0 / curv_s).astype(np.float32)
-    amp = np.exp(l0 - 0.25 * (lm - lp) * mu).astype(np.float32)
-    # Wide stripes: least-squares log-parabola over 5 samples, far less noisy than 3.
-    ymm, ypp = np.maximum(y[:, r - 2], 0.5), np.maximum(y[:, r + 2], 0.5)
-    wide = simple & usable[:, r - 2] & usable[:, r + 2] & (np.minimum(ymm, ypp) > 0.3 * y0)
-    if wide.any():
-        lmm, lpp = np.log(ymm), np.log(ypp)
-        b5 = (2.0 * (lpp - lmm) + (lp - lm)) / 10.0
-        c5 = (2.0 * (lmm + lpp) - (lm + lp) - 2.0 * l0) / 14.0
-        a5 = (-3.0 * (lmm + lpp) + 12.0 * (lm + lp) + 17.0 * l0) / 35.0
-        wide &= c5 < -1e-4
-        c5 = np.where(wide, c5, -1.0)
-        mu5 = np.clip(-b5 / (2.0 * c5), -1.5, 1.5)
-        mu = np.where(wide, mu5, mu).astype(np.float32)
-        sig = np.where(wide, np.sqrt(-0.5 / c5), sig).astype(np.float32)
-        amp = np.where(wide, np.exp(a5 - b5 * b5 / (4.0 * c5)), amp).astype(np.float32)
-    hard = np.nonzero(~simple)[0]
-    if hard.size:
-        # Clipped plateau, cut by the border, or flat top: Guo's weighted log-parabola over the
-        # connected top of the peak (> 20 % of it), weights y^2, saturated samples left out.
-        mu_h, sig_h, amp_h = _guo_start(y[hard], sat[hard], inside[hard], usable[hard], r)
-        mu[hard], sig[hard], amp[hard] = mu_h, sig_h, amp_h
-    np.clip(mu, -r + 1.0, r - 1.0, out=mu)
-    np.clip(sig, 0.4, float(r), out=sig)
-    np.clip(amp, 1.0, 8.0 * SATURATED_DN, out=amp)
+    # Start: Guo's weighted log-parabola over the connected top of the peak (> 20 % of it), weights
+    # y^2, clipped samples left out: exact for a sampled Gaussian, whole, clipped or cut by the border.
+    mu, sig, amp = _guo_start(y, usable, inside, r)
+    _clamp(mu, -r + 1.0, r - 1.0)
+    _clamp(sig, 0.4, float(r))
+    _clamp(amp, 1.0, 8.0 * SATURATED_DN)
 
     # Gauss-Newton least squares of A exp(-(u-mu)^2/(2 s^2)) on the signed difference over
     # +-3 sigma (+1 px): unbiased, and near the Cramer-Rao bound under white noise. The samples
     # beyond that never enter the fit, so the window is cut to the rows' reach.
-    mu, sig, amp, rms, nfit = _gauss_newton_windows(y, usable, mu, sig, amp, r, iterations)
+    mu, sig, amp, rms, nfit, var_mu = _gauss_newton_windows(
+        y, None if all_usable else usable, mu, sig, amp, r, iterations, float(noise_sigma) ** 2
+    )
 
-    col = c0.astype(np.float64) + mu
+    col = c0 + mu
     # A stripe wider than the window (scattering skirts on plaster) is kept: its centre is sound.
     ok = np.isfinite(col) & (nfit >= 3)
-    centre = np.clip(np.rint(col).astype(np.int32), 0, w - 1)
-    saturated = np.take(lflat, rows * lrs + loff + centre * lcs) == SATURATED_DN
-    return _Fit(col, amp.astype(np.float64), sig.astype(np.float64), rms.astype(np.float64), saturated, ok)
+    at = np.nan_to_num(np.rint(mu), nan=0.0).astype(np.intp)
+    at += r  # the window's sample at the centre (|mu| <= r - 0.5)
+    np.minimum(np.maximum(at, 0, out=at), kw - 1, out=at)
+    saturated = ls[at, np.arange(at.size)] == SATURATED_DN
+    return _Fit(col, amp, sig, rms, saturated, ok, np.sqrt(var_mu))
+
+
+def _powers_t(r: int) -> np.ndarray:
+    """(5, 2r+1) float32: u^0 .. u^4 for u = -r .. r."""
+    u = np.arange(-r, r + 1, dtype=np.float32)
+    return np.ascontiguousarray((u[:, None] ** np.arange(5, dtype=np.float32)[None, :]).T)
+
+
+def _windows(channel: np.ndarray, size: int) -> np.ndarray:
+    """(H, W - size + 1, size) read-only strided view: element [y, x, j] is channel[y, x + j]."""
+    h, w = channel.shape
+    rs, cs = channel.strides
+    return np.lib.stride_tricks.as_strided(channel, (h, w - size + 1, size), (rs, cs, cs), writeable=False)
 
 
 _CONVERGED_PX = 0.05
@@ -391,151 +419,183 @@ _CONVERGED_PX = 0.05
 
 
 def _gauss_newton_windows(
-    y: np.ndarray, usable: np.ndarray, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, r: int,
-    iterations: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Gauss-Newton on the window the rows need, at most +-r; returns mu, sig, amp, rms, nfit.
+    y: np.ndarray, usable: np.ndarray | None, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, r: int,
+    iterations: int, noise_var: float,
+) -> tuple[np.ndarray, ...]:
+    """Gauss-Newton on the window the rows need, at most +-r; returns mu, sig, amp, rms, nfit, var_mu.
 
     A row's fit uses the samples within 3 sigma + 1 px of its centre, i.e. up to |mu| + 3 sigma + 1 px
     from the peak at the start values; the largest of that over the rows is the window of the whole
     frame (one pass, no per-row split; a sigma that grows during the fit loses only the far tail). A
     frame of narrow stripes, the usual case, is fitted on +-9 px instead of +-12 at sigma 2.
+    y, usable: (2r+1, N) windows (a column per peak) and the samples that may enter the fit (None:
+    all).
     """
-    if mu.size == 0:
-        return _gauss_newton(y, usable, mu, sig, amp, r, r, iterations)
-    need = float(np.max(np.abs(mu) + 3.0 * sig)) + 1.0
-    rw = min(max(int(np.ceil(need)), 3), r)
-    cols = slice(r - rw, r + rw + 1)
-    return _gauss_newton(y[:, cols], usable[:, cols], mu, sig, amp, rw, r, iterations)
+    rw = r
+    if mu.size:
+        need = float(np.max(np.abs(mu) + 3.0 * sig)) + 1.0
+        rw = min(max(int(np.ceil(need)), 3), r)
+    band = slice(r - rw, r + rw + 1)
+    return _gauss_newton(
+        y[band], None if usable is None else usable[band], mu, sig, amp, rw, r, iterations, noise_var
+    )
 
 
 def _gauss_newton(
-    y: np.ndarray, usable: np.ndarray, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, rw: int,
-    r: int, iterations: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Up to ``iterations`` Gauss-Newton steps on (N, 2rw+1) windows; converged rows stop early."""
-    dot = _rowdot
-    u = np.arange(-rw, rw + 1, dtype=np.float32)[None, :]
-    usable_f = usable.astype(np.float32)
-    ones = np.ones(2 * rw + 1, np.float32)
+    y: np.ndarray, usable: np.ndarray | None, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, rw: int,
+    r: int, iterations: int, noise_var: float,
+) -> tuple[np.ndarray, ...]:
+    """Up to ``iterations`` Gauss-Newton steps on (2rw+1, N) windows; converged rows stop early.
+
+    Returns mu, sig, amp, rms, nfit and var_mu, each (N,) float64.
+
+    The Jacobian of the model ``A g``, ``g = exp(-(u - mu)^2 / (2 s^2))``, has the columns g,
+    (A/s^2) g d and (A/s^3) g d^2 (d = u - mu). They span the same space as g, g u, g u^2, whose
+    normal equations (the Hankel matrix of the moments sum g^2 u^k, k = 0..4, and sum g res u^k,
+    k = 0..2), the sample count and the RSS come from one matrix product with the fixed powers of u;
+    the step in (A, mu, s) follows by a change of basis, g (c0 + c1 u + c2 u^2) =
+    g (c0' + c1' d + c2' d^2) with c1' = c1 + 2 mu c2, c2' = c2. var_mu (px^2) is the variance of
+    mu: the row's residual mean square (RSS / (n - 3) after the last step, floored at noise_var)
+    times the mu-mu element of (J^T J)^-1 of the last step.
+    """
+    kw = 2 * rw + 1
+    powers_t = _powers_t(rw)
+    u = powers_t[1][:, None]
     n = mu.size
-    rms = np.zeros(n, np.float32)
-    nfit = np.zeros(n, np.float32)
+    rms = np.zeros(n)
+    nfit = np.zeros(n)
+    var_mu = np.zeros(n)
     active = None  # None: all rows
     for _ in range(max(1, int(iterations))):
         if active is None:
-            yv, uf, m0, s0, a0 = y, usable_f, mu, sig, amp
+            yv, uv, m0, s0, a0 = y, usable, mu, sig, amp
         else:
-            yv, uf, m0, s0, a0 = y[active], usable_f[active], mu[active], sig[active], amp[active]
-        d = u - m0[:, None]
-        d2 = d * d
-        inv_s2 = 1.0 / (s0 * s0)
+            yv, m0, s0, a0 = y[:, active], mu[active], sig[active], amp[active]
+            uv = None if usable is None else usable[:, active]
+        na = m0.size
+        e = u - m0.astype(np.float32)
+        e *= e
         reach = 3.0 * s0 + 1.0
-        fw = uf * (d2 <= (reach * reach)[:, None])
-        g = np.exp(d2 * (-0.5 * inv_s2)[:, None])
+        fw = np.less_equal(e, (reach * reach).astype(np.float32))
+        if uv is not None:
+            fw &= uv
+        w = np.empty((4, kw, na), np.float32)  # g^2, g res, in the fit, res^2
+        w[2] = fw
+        e *= (-0.5 / (s0 * s0)).astype(np.float32)
+        g = np.exp(e, out=e)
         g *= fw
-        m = g * a0[:, None]
-        res = yv * fw
-        res -= m
-        jm = m * d
-        jm *= inv_s2[:, None]
-        js = jm * d
-        js *= (1.0 / s0)[:, None]
-        da, dm, ds, det3 = _solve3_sym(
-            dot(g, g), dot(g, jm), dot(g, js), dot(jm, jm), dot(jm, js), dot(js, js),
-            dot(g, res), dot(jm, res), dot(js, res),
-        )
-        step_ok = det3 > 0
-        nf = fw @ ones
-        rms_a = np.sqrt(dot(res, res) / np.maximum(nf, 1.0))
-        step_m = np.where(step_ok, np.clip(dm, -1.0, 1.0), 0.0)
-        m1 = np.clip(m0 + step_m, -r + 0.5, r - 0.5)
-        s1 = np.clip(s0 + np.where(step_ok, np.clip(ds, -0.5 * s0, s0), 0.0), 0.4, float(r))
-        a1 = np.clip(a0 + np.where(step_ok, da, 0.0), 1.0, 8.0 * SATURATED_DN)
+        res = np.multiply(yv, fw, out=w[3])
+        res -= g * a0.astype(np.float32)
+        np.multiply(g, g, out=w[0])
+        np.multiply(g, res, out=w[1])
+        res *= res
+        mom = (powers_t @ w).astype(np.float64)  # (4, 5, N)
+        g0, g1, g2, g3, g4 = mom[0]
+        r0, r1, r2 = mom[1, :3]
+        nf, rss = mom[2, 0], mom[3, 0]
+        # The symmetric Hankel system [[g0 g1 g2] [g1 g2 g3] [g2 g3 g4]] c = r.
+        c0, c1, c2, ok, inv11, inv12, inv22 = _solve3_ldl(g0, g1, g2, g2, g3, g4, r0, r1, r2)
+        scale = s0 * s0 / a0
+        mc2 = m0 * c2
+        # The change of basis: dA = c0', dmu = c1' s^2/A, ds = c2' s^3/A.
+        dm = (c1 + 2.0 * mc2) * scale
+        _clamp(dm, -1.0, 1.0)
+        ds = c2 * (scale * s0)
+        np.minimum(np.maximum(ds, -0.5 * s0, out=ds), s0, out=ds)
+        da = c0 + m0 * (c1 + mc2)
+        mse = np.maximum((rss - c0 * r0 - c1 * r1 - c2 * r2) / np.maximum(nf - 3.0, 1.0), noise_var)
+        vm = inv11 + m0 * (4.0 * inv12 + 4.0 * m0 * inv22)
+        vm *= mse
+        vm *= scale * scale
+        vm[~ok] = np.inf
+        m1 = _clamp(m0 + dm, -r + 0.5, r - 0.5)
+        s1 = _clamp(s0 + ds, 0.4, float(r))
+        a1 = _clamp(a0 + da, 1.0, 8.0 * SATURATED_DN)
+        rms_a = np.sqrt(rss / np.maximum(nf, 1.0))
+        moving = np.abs(dm) >= _CONVERGED_PX
         if active is None:
-            mu, sig, amp = m1.astype(np.float32), s1.astype(np.float32), a1.astype(np.float32)
-            rms, nfit = rms_a.astype(np.float32), nf
-            moving = np.abs(step_m) >= _CONVERGED_PX
-            active = np.nonzero(moving)[0]
+            mu, sig, amp, rms, nfit, var_mu = m1, s1, a1, rms_a, nf, vm
+            active = np.flatnonzero(moving)
         else:
             mu[active], sig[active], amp[active] = m1, s1, a1
-            rms[active], nfit[active] = rms_a, nf
-            active = active[np.abs(step_m) >= _CONVERGED_PX]
+            rms[active], nfit[active], var_mu[active] = rms_a, nf, vm
+            active = active[moving]
         if active.size == 0:
             break
-    return mu, sig, amp, rms, nfit
+    return mu, sig, amp, rms, nfit, var_mu
 
 
-def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot product of two (N,K) arrays (einsum fuses the product and the sum)."""
-    return np.einsum("nk,nk->n", a, b)
-
-
-def _flat_view(channel: np.ndarray) -> tuple[np.ndarray, int, int, int]:
-    """A 1-D base array and the row stride, column stride and offset of a channel view, in elements."""
-    base = channel
-    while isinstance(base.base, np.ndarray):
-        base = base.base
-    if (
-        base.dtype == np.uint8 and base.flags.c_contiguous
-        and channel.strides[0] >= 0 and channel.strides[1] >= 0
-    ):
-        offset = channel.__array_interface__["data"][0] - base.__array_interface__["data"][0]
-        if 0 <= offset < base.size:
-            return base.reshape(-1), channel.strides[0], channel.strides[1], int(offset)
-    flat = np.ascontiguousarray(channel)
-    return flat.reshape(-1), flat.shape[1], 1, 0
+def _clamp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """x clipped to [lo, hi] in place (np.clip's checks cost more than the work on ~1000 values)."""
+    return np.minimum(np.maximum(x, lo, out=x), hi, out=x)
 
 
 def _guo_start(
-    y: np.ndarray, sat: np.ndarray, inside: np.ndarray, usable: np.ndarray, r: int
+    y: np.ndarray, usable: np.ndarray, inside: np.ndarray | None, r: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Start values (mu, sigma, amplitude) from a weighted log-parabola; exact without noise."""
-    k = np.arange(-r, r + 1, dtype=np.float64)[None, :]
-    centre_y = y[:, r]
-    top = ((y > 0.2 * centre_y[:, None]) | sat) & inside
-    right = np.cumprod(top[:, r:], axis=1, dtype=np.uint8).astype(bool)
-    left = np.cumprod(top[:, r::-1], axis=1, dtype=np.uint8).astype(bool)[:, ::-1]
-    connected = np.concatenate([left[:, :-1], right], axis=1)
-    region = connected & usable & (y > 0)
-    yl = np.where(region, y, 1.0).astype(np.float64)
-    wt = np.where(region, yl * yl, 0.0)
-    lny = np.log(yl)
-    powers = k[0][:, None] ** np.arange(5)[None, :]  # (K,5): 1, k, k^2, k^3, k^4
-    s0, s1, s2, s3, s4 = (wt @ powers).T  # the weighted moments in one product
-    t0, t1, t2 = ((wt * lny) @ powers[:, :3]).T
-    a, b, c, det = _solve3_sym(s0, s1, s2, s2, s3, s4, t0, t1, t2)
-    good = (det > 0) & (c < 0) & (np.count_nonzero(region, axis=1) >= 3)
+    """Start values (mu, sigma, amplitude), (N,) float64 each, from Guo's weighted log-parabola.
+
+    y: (2r+1, N) float32 signed difference around each peak (row r of the window); usable: the
+    samples that are neither clipped nor outside the image; inside: the samples inside it (None: all).
+    The parabola is fitted to log y, weights y^2, over the connected top of the peak (the run of
+    samples above 20 % of the peak through it, clipped ones part of the run but not of the fit):
+    exact for a sampled Gaussian, whole, clipped at 255 or cut by the border.
+    """
+    kw, n = y.shape
+    top = y > 0.2 * y[r]
+    top |= ~usable
+    if inside is not None:
+        top &= inside
+    region = top  # the run through the peak, outward one sample at a time
+    for j in range(r + 1, kw):
+        region[j] &= region[j - 1]
+    for j in range(r - 1, -1, -1):
+        region[j] &= region[j + 1]
+    region &= usable
+    region &= y > 0
+    w = np.empty((3, kw, n), np.float32)  # weights y^2, y^2 log y, in the region
+    w[2] = region
+    np.multiply(y, y, out=w[0])
+    w[0] *= w[2]
+    np.multiply(w[0], np.log(np.maximum(y, 0.5)), out=w[1])
+    mom = (_powers_t(r) @ w).astype(np.float64)  # (3, 5, N)
+    s0, s1, s2, s3, s4 = mom[0]
+    t0, t1, t2 = mom[1, :3]
+    count, first = mom[2, 0], mom[2, 1]
+    a, b, c, ok, _, _, _ = _solve3_ldl(s0, s1, s2, s2, s3, s4, t0, t1, t2)
+    good = ok & (c < 0) & (count >= 3)
     c_safe = np.where(good, c, -0.5)
-    mu = np.where(good, -b / (2.0 * c_safe), 0.0)
-    sig = np.sqrt(-0.5 / c_safe)
-    amp = np.exp(np.clip(a - b * b / (4.0 * c_safe), -50, 50))
-    # Degenerate log-parabola: centroid and extent of the connected top.
-    n_top = np.maximum(np.count_nonzero(connected, axis=1), 1)
-    centroid = (connected @ k[0]) / n_top
-    mu = np.where(good, mu, centroid)
-    sig = np.where(good, sig, np.maximum(n_top / 2.355, 0.7))
-    amp = np.where(good, amp, np.maximum(centre_y, 1.0))
+    mu = np.where(good, -b / (2.0 * c_safe), first / np.maximum(count, 1.0))
+    sig = np.where(good, np.sqrt(-0.5 / c_safe), np.maximum(count / 2.355, 0.7))
+    amp = np.where(good, np.exp(np.minimum(a - b * b / (4.0 * c_safe), 50.0)), np.maximum(y[r], 1.0))
     return mu, sig, amp
 
 
-def _solve3_sym(
+def _solve3_ldl(
     a11: np.ndarray, a12: np.ndarray, a13: np.ndarray, a22: np.ndarray, a23: np.ndarray,
     a33: np.ndarray, b1: np.ndarray, b2: np.ndarray, b3: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Solve many symmetric 3x3 systems at once (Cramer); returns x1, x2, x3, det (zeros if singular)."""
-    c11 = a22 * a33 - a23 * a23
-    c12 = a13 * a23 - a12 * a33
-    c13 = a12 * a23 - a13 * a22
-    c22 = a11 * a33 - a13 * a13
-    c23 = a12 * a13 - a11 * a23
-    c33 = a11 * a22 - a12 * a12
-    det = a11 * c11 + a12 * c12 + a13 * c13
-    inv = np.where(det != 0, 1.0 / np.where(det != 0, det, 1.0), 0.0)
-    x1 = (c11 * b1 + c12 * b2 + c13 * b3) * inv
-    x2 = (c12 * b1 + c22 * b2 + c23 * b3) * inv
-    x3 = (c13 * b1 + c23 * b2 + c33 * b3) * inv
-    return x1, x2, x3, det
+) -> tuple[np.ndarray, ...]:
+    """Solve many symmetric 3x3 systems at once by A = L D L^T (fewer array operations than Cramer's
+    rule, which at ~1000 systems is what costs). Returns x1, x2, x3, ok (A positive definite; x is 0
+    where not) and the (2,2), (2,3), (3,3) elements of A^-1."""
+    i1 = 1.0 / a11
+    l21 = a12 * i1
+    l31 = a13 * i1
+    d2 = a22 - l21 * a12
+    i2 = 1.0 / d2
+    l32 = (a23 - l31 * a12) * i2
+    d3 = a33 - l31 * a13 - l32 * l32 * d2
+    inv33 = 1.0 / d3
+    ok = (a11 > 0) & (d2 > 0) & (d3 > 0)
+    z2 = b2 - l21 * b1
+    x3 = (b3 - l31 * b1 - l32 * z2) * inv33
+    x2 = z2 * i2 - l32 * x3
+    x1 = b1 * i1 - l21 * x2 - l31 * x3
+    inv23 = -l32 * inv33
+    inv22 = i2 - l32 * inv23
+    if not ok.all():
+        x1, x2, x3 = (np.where(ok, x, 0.0) for x in (x1, x2, x3))
+    return x1, x2, x3, ok, inv22, inv23, inv33
 
 
 def _confidence(fit: _Fit, threshold: float, noise_sigma: float) -> np.ndarray:
@@ -579,7 +639,35 @@ def laser_candidates(
     """
     if int(k) < 1:
         raise LaserLineInputError(f"k must be at least 1, got {k}")
-    k = int(k)
+    h = _check_frame("laser", laser).shape[0]
+    ranked = _ranked_candidates(
+        laser, background, channel, int(k), mask, min_peak, noise_k, min_separation, half_window,
+        iterations,
+    )
+    return _candidate_table(h, int(k), ranked)
+
+
+@dataclass(frozen=True)
+class _Ranked:
+    """Candidates as flat (M,) arrays, rows ascending and strongest first within a row."""
+
+    rows: np.ndarray
+    rank: np.ndarray  # 0 = the strongest candidate of its row
+    cols: np.ndarray
+    peak: np.ndarray
+    width: np.ndarray
+    centre_sigma: np.ndarray
+    confidence: np.ndarray
+    saturated: np.ndarray
+    multi: bool  # some row has more than one candidate
+    noise_sigma: float
+    threshold: float
+
+
+def _ranked_candidates(
+    laser: np.ndarray, background: np.ndarray, channel: int | None, k: int, mask: np.ndarray | None,
+    min_peak: float | None, noise_k: float, min_separation: int, half_window: int, iterations: int,
+) -> _Ranked:
     lc, bc = laser_channel_pair(laser, background, channel)
     h, w = lc.shape
     mask = _check_mask(mask, (h, w))
@@ -587,58 +675,137 @@ def laser_candidates(
     if min_peak is not None:
         min_peak = _check_positive("min_peak", min_peak, allow_zero=True)
     sep = max(1, int(min_separation))
-    diff = _difference(laser, background, channel)
-    if mask is not None:
-        diff = np.where(mask, diff, np.uint8(0))
-    sigma = estimate_noise_sigma(lc, bc)
+    sigma = _frame_noise_sigma(laser, background, channel)
     thr = _threshold(sigma, noise_k, min_peak)
-
-    rr, cc = _local_maxima(diff, sep, thr)
-    vals = diff[rr, cc]
-    order = np.lexsort((-vals.astype(np.int32), rr))
-    rr, cc = rr[order], cc[order]
-    first = np.searchsorted(rr, rr, side="left")
-    rank = np.arange(rr.size) - first
-    keep = rank < k + 2  # slack for duplicates on one plateau
-    rr, cc = rr[keep], cc[keep]
-
-    out_cols = np.full((h, k), np.nan)
-    out_peak = np.full((h, k), np.nan)
-    out_width = np.full((h, k), np.nan)
-    out_conf = np.zeros((h, k))
-    out_sat = np.zeros((h, k), bool)
-    out_valid = np.zeros((h, k), bool)
-    if rr.size:
-        fit = _fit(lc, bc, rr, cc, half_window, iterations)
-        conf = _confidence(fit, thr, sigma)
-        good = fit.ok & (fit.peak > 0.5 * thr)
-        rr2 = rr[good]
-        cols, peak, width = fit.cols[good], fit.peak[good], fit.width[good]
-        conf, sat = conf[good], fit.saturated[good]
-        order = np.lexsort((-peak, rr2))
-        rr2, cols, peak, width, conf, sat = (a[order] for a in (rr2, cols, peak, width, conf, sat))
-        # Greedy duplicate removal within a row, strongest first: k+2 passes over candidates, not rows.
-        first = np.searchsorted(rr2, rr2, side="left")
-        rank = np.arange(rr2.size) - first
-        alive = np.ones(rr2.size, bool)
+    rr, cc, vals = _candidate_pixels(laser, background, channel, mask, thr, sep)
+    # Rows ascending; a row with several candidates (rare: reflections, a second surface) ranks them.
+    multi = rr.size > 1 and bool(np.any(rr[1:] == rr[:-1]))
+    if multi:
+        order = np.argsort(rr * 256 + (255 - vals.astype(np.intp)), kind="stable")
+        rr, cc = rr[order], cc[order]
+        rank = np.arange(rr.size) - np.searchsorted(rr, rr, side="left")
+        keep = rank < k + 2  # slack for duplicates on one plateau
+        rr, cc = rr[keep], cc[keep]
+    if rr.size == 0:
+        z = np.zeros(0)
+        return _Ranked(rr, rr, z, z, z, z, z, np.zeros(0, bool), False, sigma, thr)
+    fit = _fit(lc, bc, rr, cc, half_window, iterations, sigma)
+    conf = _confidence(fit, thr, sigma)
+    good = fit.ok & (fit.peak > 0.5 * thr)
+    fields = [fit.cols, fit.peak, fit.width, fit.centre_sigma, conf, fit.saturated]
+    if not good.all():
+        rr = rr[good]
+        fields = [a[good] for a in fields]
+    rank = np.zeros(rr.size, np.intp)
+    if multi:
+        # Strongest (fitted peak) first; greedy duplicate removal within a row: k+2 passes over
+        # candidates, not rows.
+        order = np.argsort(rr * 4096.0 + (2048.0 - fields[1]), kind="stable")
+        rr = rr[order]
+        fields = [a[order] for a in fields]
+        cols = fields[0]
+        rank = np.arange(rr.size) - np.searchsorted(rr, rr, side="left")
+        alive = np.ones(rr.size, bool)
         for j in range(1, int(rank.max(initial=0)) + 1):
-            at_j = np.nonzero(rank == j)[0]
+            at_j = np.flatnonzero(rank == j)
             for i in range(1, j + 1):
                 prev = at_j - i
                 dup = alive[prev] & (np.abs(cols[at_j] - cols[prev]) < sep)
                 alive[at_j[dup]] = False
-        rr2, cols, peak, width, conf, sat = (a[alive] for a in (rr2, cols, peak, width, conf, sat))
-        first = np.searchsorted(rr2, rr2, side="left")
-        rank = np.arange(rr2.size) - first
+        rr = rr[alive]
+        rank = np.arange(rr.size) - np.searchsorted(rr, rr, side="left")
         sel = rank < k
-        rr2, rank = rr2[sel], rank[sel]
-        out_cols[rr2, rank] = cols[sel]
-        out_peak[rr2, rank] = peak[sel]
-        out_width[rr2, rank] = width[sel]
-        out_conf[rr2, rank] = conf[sel]
-        out_sat[rr2, rank] = sat[sel]
-        out_valid[rr2, rank] = True
-    return LaserCandidates(out_cols, out_peak, out_width, out_conf, out_sat, out_valid, sigma, thr)
+        rr, rank = rr[sel], rank[sel]
+        fields = [a[alive][sel] for a in fields]
+        multi = bool(np.any(rank > 0))
+    return _Ranked(rr, rank, *fields, multi, sigma, thr)
+
+
+def _candidate_table(h: int, k: int, ranked: _Ranked) -> LaserCandidates:
+    """The (H, k) arrays of :class:`LaserCandidates` from the flat ranked candidates."""
+    cols, peak, width, csig = np.full((4, h, k), np.nan)
+    conf = np.zeros((h, k))
+    sat = np.zeros((h, k), bool)
+    valid = np.zeros((h, k), bool)
+    at = (ranked.rows, ranked.rank)
+    cols[at], peak[at], width[at], csig[at] = ranked.cols, ranked.peak, ranked.width, ranked.centre_sigma
+    conf[at], sat[at], valid[at] = ranked.confidence, ranked.saturated, True
+    return LaserCandidates(cols, peak, width, conf, sat, valid, ranked.noise_sigma, ranked.threshold, csig)
+
+
+_DENSE_FRACTION = 1 / 16
+"""When more than this fraction of the pixels is above the threshold (a change of the scene's lighting,
+not a stripe) the local maxima are found on the whole frame (:func:`_local_maxima`) instead of per pixel."""
+
+
+def _candidate_pixels(
+    laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None,
+    thr: float, sep: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row, column and value (uint8 DN) of the pixels of the difference that are above thr and the
+    maximum of their row within +-sep, of a flat top the first pixel only; rows ascending.
+
+    A pixel is kept when it is brighter than each of the sep pixels to its left and at least as bright
+    as each of the sep to its right. Only the pixels above the threshold (a few per row across a
+    stripe) are tested, each against its neighbours one offset at a time, so the work follows the
+    stripe, not the frame.
+    """
+    diff, above = _difference_banded(laser, background, channel, mask, float(np.floor(thr)))
+    h, w = diff.shape
+    pts = cv2.findNonZero(above)
+    if pts is None:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0, np.uint8)
+    if pts.shape[0] > _DENSE_FRACTION * h * w:
+        rr, cc = _local_maxima(diff, sep, thr)
+        return rr, cc, diff[rr, cc]
+    pts = pts.reshape(-1, 2)
+    col = pts[:, 0].astype(np.intp)
+    pad = 0
+    if int(col.min()) < sep or int(col.max()) >= w - sep:
+        # Near the image's edge a neighbour beyond it (or in the next row) must not count: pad with 0.
+        pad = sep
+        diff = cv2.copyMakeBorder(diff, 0, 0, pad, pad, cv2.BORDER_CONSTANT, value=0)
+        w += 2 * pad
+        col += pad
+    flat = diff.reshape(-1)
+    pos = pts[:, 1].astype(np.intp) * w + col
+    value = flat[pos]
+    for j in range(1, sep + 1):
+        keep = value > flat[pos - j]
+        keep &= value >= flat[pos + j]
+        pos, value = pos[keep], value[keep]
+    rows = pos // w
+    return rows, pos - rows * w - pad, value
+
+
+def _difference_banded(
+    laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None, level: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_difference` (zero outside the mask) and its binary image ``> level`` (uint8 0/255); a
+    colour pair in bands of ~_BAND_BYTES, each thresholded while it is in the cache."""
+    if not (laser.ndim == 3 and laser.shape[2] > 1) or not (
+        laser.flags.c_contiguous and background.flags.c_contiguous
+    ):
+        diff = _difference(laser, background, channel)
+        if mask is not None:
+            diff = np.where(mask, diff, np.uint8(0))
+        return diff, cv2.threshold(diff, level, 255, cv2.THRESH_BINARY)[1]
+    h, w, n = laser.shape
+    c = 2 if channel is None else int(channel)
+    band = max(1, min(h, _BAND_BYTES // max(1, w * n)))
+    diff = np.empty((h, w), np.uint8)
+    above = np.empty((h, w), np.uint8)
+    tmp = np.empty((band, w, n), np.uint8)
+    for y0 in range(0, h, band):
+        y1 = min(h, y0 + band)
+        t = tmp[: y1 - y0]
+        d = diff[y0:y1]
+        cv2.subtract(laser[y0:y1], background[y0:y1], dst=t)
+        cv2.extractChannel(t, c, dst=d)
+        if mask is not None:
+            d[~mask[y0:y1]] = 0
+        cv2.threshold(d, level, 255, cv2.THRESH_BINARY, dst=above[y0:y1])
+    return diff, above
 
 
 def _local_maxima(diff: np.ndarray, sep: int, thr: float) -> tuple[np.ndarray, np.ndarray]:
@@ -709,27 +876,36 @@ def extract_laser_line(
             laser, background, channel, mask, min_peak, noise_k, int(min_run), max_jump,
             half_window, iterations,
         )
-    cand = laser_candidates(
-        laser, background, channel=channel, k=int(candidates), mask=mask, min_peak=min_peak,
-        noise_k=noise_k, half_window=half_window, iterations=iterations,
+    h = _check_frame("laser", laser).shape[0]
+    ranked = _ranked_candidates(
+        laser, background, channel, int(candidates), mask, min_peak, noise_k, 4, half_window,
+        iterations,
     )
-    h = cand.cols.shape[0]
-    strongest = cand.cols[:, 0]
-    detected = cand.valid[:, 0]
-    if not detected.any():
-        return _empty(cand.noise_sigma, cand.threshold)
-    jump = max_jump if max_jump is not None else 3.0 + 2.0 * float(np.nanmedian(cand.width[:, 0]))
-    reference = _track_reference(strongest, detected, int(track_rows))
-    near = cand.valid & (np.abs(cand.cols - reference[:, None]) <= jump)
-    has_near = near.any(axis=1)
-    pick = np.where(has_near, np.argmax(near, axis=1), 0)
-    ar = np.arange(h)
-    cols = cand.cols[ar, pick]
-    conf = cand.confidence[ar, pick] * np.where(has_near, 1.0, 0.5)
-    line_rows = ar[detected]
+    first = ranked.rank == 0
+    line_rows = ranked.rows[first]
+    if line_rows.size == 0:
+        return _empty(ranked.noise_sigma, ranked.threshold)
+    jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(ranked.width[first])
+    detected = np.zeros(h, bool)
+    detected[line_rows] = True
+    strongest = np.zeros(h)
+    strongest[line_rows] = ranked.cols[first]
+    reference = _track_reference(strongest, detected, int(track_rows))[line_rows]
+    fields = (ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated, ranked.centre_sigma)
+    if ranked.multi:
+        # The first candidate near the expected column (strongest first), else the strongest.
+        cand = _candidate_table(h, int(candidates), ranked)
+        near = cand.valid[line_rows] & (np.abs(cand.cols[line_rows] - reference[:, None]) <= jump)
+        has_near = near.any(axis=1)
+        pick = np.where(has_near, np.argmax(near, axis=1), 0)
+        table = (cand.cols, cand.peak, cand.width, cand.confidence, cand.saturated, cand.centre_sigma)
+        cols, peak, width, conf, sat, csig = (a[line_rows, pick] for a in table)
+    else:  # one candidate per row (the usual case): nothing to choose
+        cols, peak, width, conf, sat, csig = fields
+        has_near = np.abs(cols - reference) <= jump
+    conf = conf * np.where(has_near, 1.0, 0.5)
     return _finish(
-        line_rows, cols[detected], cand.peak[ar, pick][detected], cand.width[ar, pick][detected],
-        conf[detected], cand.saturated[ar, pick][detected], cand.noise_sigma, cand.threshold,
+        line_rows, cols, peak, width, conf, sat, csig, ranked.noise_sigma, ranked.threshold,
         int(min_run), jump,
     )
 
@@ -746,51 +922,57 @@ def _single_peak(
     if min_peak is not None:
         min_peak = _check_positive("min_peak", min_peak, allow_zero=True)
     c0, top = _row_peaks(laser, background, channel, mask)
-    sigma = estimate_noise_sigma(lc, bc, _noise_row_step(h, w))
+    sigma = _frame_noise_sigma(laser, background, channel)
     thr = _threshold(sigma, noise_k, min_peak)
     rows = np.nonzero(top > thr)[0]
     if rows.size == 0:
         return _empty(sigma, thr)
-    fit = _fit(lc, bc, rows, c0[rows], half_window, iterations)
+    fit = _fit(lc, bc, rows, c0[rows], half_window, iterations, sigma)
     conf = _confidence(fit, thr, sigma)
     good = fit.ok & (fit.peak > 0.5 * thr)
     jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(fit.width[good]) if good.any() else 3.0
     return _finish(
         rows[good], fit.cols[good], fit.peak[good], fit.width[good], conf[good],
-        fit.saturated[good], sigma, thr, min_run, jump,
+        fit.saturated[good], fit.centre_sigma[good], sigma, thr, min_run, jump,
     )
 
 
 def _track_reference(cols: np.ndarray, detected: np.ndarray, half: int) -> np.ndarray:
     """(H,) expected stripe column: running median over +-half rows of the interpolated track."""
     h = cols.size
-    rows = np.arange(h)
-    filled = np.interp(rows, rows[detected], cols[detected])
+    if detected.all():
+        filled = cols
+    else:
+        rows = np.arange(h)
+        filled = np.interp(rows, rows[detected], cols[detected])
     if half < 1 or h < 3:
         return filled
-    padded = np.pad(filled, half, mode="edge")
-    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
-    return np.median(windows, axis=1)
+    return median_filter(filled, size=2 * half + 1, mode="nearest")
 
 
 def _finish(
     rows: np.ndarray, cols: np.ndarray, peak: np.ndarray, width: np.ndarray, conf: np.ndarray,
-    saturated: np.ndarray, sigma: float, thr: float, min_run: int, jump: float,
+    saturated: np.ndarray, centre_sigma: np.ndarray, sigma: float, thr: float, min_run: int,
+    jump: float,
 ) -> LaserLine:
     """Drop runs of consecutive rows shorter than min_run (speckle) and the dim end rows of each run
     (see :func:`_dim_run_ends`), then pack the result. min_run 1 keeps everything."""
     if min_run > 1 and rows.size:
-        linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= jump)
-        run_id = np.concatenate([[0], np.cumsum(~linked)])
+        linked = rows[1:] - rows[:-1] == 1
+        linked &= np.abs(cols[1:] - cols[:-1]) <= jump
+        run_id = np.zeros(rows.size, np.intp)
+        np.cumsum(~linked, out=run_id[1:])
         keep = np.bincount(run_id)[run_id] >= min_run
         keep &= ~_dim_run_ends(run_id, peak)
-        rows, cols, peak, width, conf, saturated = (
-            a[keep] for a in (rows, cols, peak, width, conf, saturated)
-        )
+        if not keep.all():
+            rows, cols, peak, width, conf, saturated, centre_sigma = (
+                a[keep] for a in (rows, cols, peak, width, conf, saturated, centre_sigma)
+            )
+    f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
     return LaserLine(
-        rows.astype(np.int64), cols.astype(np.float64), peak.astype(np.float64),
-        width.astype(np.float64), np.clip(conf, 0.0, 1.0).astype(np.float64),
-        saturated.astype(bool), float(sigma), float(thr),
+        np.asarray(rows, dtype=np.int64), f64(cols), f64(peak), f64(width),
+        _clamp(f64(conf).copy(), 0.0, 1.0), np.asarray(saturated, dtype=bool), float(sigma),
+        float(thr), f64(centre_sigma),
     )
 
 
@@ -835,7 +1017,7 @@ def _median(x: np.ndarray) -> float:
 
 def _empty(sigma: float, thr: float) -> LaserLine:
     z = np.zeros(0)
-    return LaserLine(np.zeros(0, np.int64), z, z, z, z, np.zeros(0, bool), float(sigma), float(thr))
+    return LaserLine(np.zeros(0, np.int64), z, z, z, z, np.zeros(0, bool), float(sigma), float(thr), z)
 
 
 # ----------------------------------------------------------------------------------------------
