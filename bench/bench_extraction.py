@@ -9,7 +9,8 @@ Accuracy: synthetic 640x480 stripes, pixel-integrated Gaussian profile, sigma 1/
 and curved; noise "low" = read 1 DN + photon variance 0.05 x signal, "high" = read 2 DN + photon
 variance 0.5 x signal (both frames, 8-bit). Errors against the true centre of every row.
 "bias" = mean error, "rms" = RMS error, "lock" = RMS over 10 sub-pixel phase bins of the mean error
-(pixel locking), "crb" = per-row Cramer-Rao bound of an unbiased estimator for these stripes.
+(pixel locking), "crb" = per-row Cramer-Rao bound of an unbiased estimator for these stripes,
+"err/csig" = RMS over the rows of error / centre_sigma (1 = the reported per-row sigma is honest).
 """
 
 from __future__ import annotations
@@ -61,13 +62,14 @@ def crb_px(sigma: float, peaks: np.ndarray, read: float, gain: float) -> float:
 
 def accuracy(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -> dict:
     h, w = 480, 640
-    ours, horus, phase, peaks = [], [], [], []
+    ours, horus, phase, peaks, z = [], [], [], [], []
     for _ in range(frames):
         x0 = track(rng, h, w)
         pk = rng.uniform(60, 250, h)
         laser, background = synthetic_stripe_pair(x0, w, sigma=sigma, peak=pk, rng=rng, **noise)
         line = extract_laser_line(laser, background)
         ours.append(line.cols - x0[line.rows])
+        z.append(ours[-1] / line.centre_sigma)
         phase.append((x0[line.rows] + 0.5) % 1.0)
         peaks.append(pk)
         rows, cols = horus_laser_line(laser, background)
@@ -86,6 +88,7 @@ def accuracy(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -
         "ours": (float(e.mean()), rms(e), lock(e, ph), e.size),
         "horus": (float(eh.mean()), rms(eh), lock(eh, phh), eh.size),
         "crb": crb_px(sigma, np.concatenate(peaks), noise["read_noise"], noise["shot_gain"]),
+        "z": rms(np.concatenate(z)),
         "rows": frames * h,
     }
 
@@ -121,8 +124,8 @@ def main() -> None:
     console.print(speed)
 
     acc = Table(title="Accuracy (px) on synthetic stripes, 640x480, every row; default mode vs Horus")
-    for col in ("noise", "sigma", "~crb", "ours bias", "ours rms", "ours lock", "Horus bias",
-                "Horus rms", "Horus lock", "rms ratio"):
+    for col in ("noise", "sigma", "~crb", "ours bias", "ours rms", "ours lock", "err/csig",
+                "Horus bias", "Horus rms", "Horus lock", "rms ratio"):
         acc.add_column(col, justify="right")
     frames = 2 if quick else 6
     for noise_name, noise in NOISE.items():
@@ -131,7 +134,7 @@ def main() -> None:
             o, hz = r["ours"], r["horus"]
             acc.add_row(
                 noise_name, f"{sigma:.0f}", f"{r['crb']:.4f}",
-                f"{o[0]:+.4f}", f"{o[1]:.4f}", f"{o[2]:.4f}",
+                f"{o[0]:+.4f}", f"{o[1]:.4f}", f"{o[2]:.4f}", f"{r['z']:.3f}",
                 f"{hz[0]:+.4f}", f"{hz[1]:.4f}", f"{hz[2]:.4f}", f"{hz[1] / o[1]:.1f}x",
             )
     console.print(acc)

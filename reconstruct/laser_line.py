@@ -25,6 +25,7 @@ subtracted. Everything works on numpy arrays and has no hidden state.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -183,42 +184,6 @@ def _difference(laser: np.ndarray, background: np.ndarray, channel: int | None) 
 _BAND_BYTES = 1 << 20
 """Colour frames are differenced in bands of about this many bytes, each band's peaks found while it
 is in cache (a whole-frame BGR difference is ~3.7 MB at 1280x960)."""
-
-
-def _row_peaks(
-    laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
-    """(H,) column of the first maximum of each row of the difference and its value (uint8 DN).
-
-    The same as ``_difference(...).argmax(axis=1)`` (with the mask applied), but a colour frame is
-    processed band by band so the 3-channel difference never leaves the cache.
-    """
-    if not (laser.ndim == 3 and laser.shape[2] > 1) or not (
-        laser.flags.c_contiguous and background.flags.c_contiguous
-    ):
-        diff = _difference(laser, background, channel)
-        if mask is not None:
-            diff = np.where(mask, diff, np.uint8(0))
-        c0 = diff.argmax(axis=1)
-        return c0, diff[np.arange(diff.shape[0]), c0]
-    h, w, n = laser.shape
-    c = 2 if channel is None else int(channel)
-    band = max(1, min(h, _BAND_BYTES // max(1, w * n)))
-    c0 = np.empty(h, np.intp)
-    top = np.empty(h, np.uint8)
-    tmp = np.empty((band, w, n), np.uint8)
-    ch = np.empty((band, w), np.uint8)
-    for y0 in range(0, h, band):
-        y1 = min(h, y0 + band)
-        t, d = tmp[: y1 - y0], ch[: y1 - y0]
-        cv2.subtract(laser[y0:y1], background[y0:y1], dst=t)
-        cv2.extractChannel(t, c, dst=d)
-        if mask is not None:
-            d = np.where(mask[y0:y1], d, np.uint8(0))
-        am = d.argmax(axis=1)
-        c0[y0:y1] = am
-        top[y0:y1] = d[np.arange(y1 - y0), am]
-    return c0, top
 
 
 def _noise_row_step(h: int, w: int) -> int:
@@ -394,17 +359,20 @@ def _fit_windows(
     col = c0 + mu
     # A stripe wider than the window (scattering skirts on plaster) is kept: its centre is sound.
     ok = np.isfinite(col) & (nfit >= 3)
-    at = np.nan_to_num(np.rint(mu), nan=0.0).astype(np.intp)
+    at = np.rint(mu).astype(np.intp)  # (a NaN, not ok anyway, becomes a valid index below)
     at += r  # the window's sample at the centre (|mu| <= r - 0.5)
     np.minimum(np.maximum(at, 0, out=at), kw - 1, out=at)
     saturated = ls[at, np.arange(at.size)] == SATURATED_DN
     return _Fit(col, amp, sig, rms, saturated, ok, np.sqrt(var_mu))
 
 
+@functools.lru_cache(maxsize=64)
 def _powers_t(r: int) -> np.ndarray:
-    """(5, 2r+1) float32: u^0 .. u^4 for u = -r .. r."""
+    """(5, 2r+1) float32, read-only: u^0 .. u^4 for u = -r .. r."""
     u = np.arange(-r, r + 1, dtype=np.float32)
-    return np.ascontiguousarray((u[:, None] ** np.arange(5, dtype=np.float32)[None, :]).T)
+    out = np.ascontiguousarray((u[:, None] ** np.arange(5, dtype=np.float32)[None, :]).T)
+    out.flags.writeable = False
+    return out
 
 
 def _windows(channel: np.ndarray, size: int) -> np.ndarray:
@@ -464,7 +432,6 @@ def _gauss_newton(
     n = mu.size
     rms = np.zeros(n)
     nfit = np.zeros(n)
-    var_mu = np.zeros(n)
     active = None  # None: all rows
     for _ in range(max(1, int(iterations))):
         if active is None:
@@ -479,22 +446,25 @@ def _gauss_newton(
         fw = np.less_equal(e, (reach * reach).astype(np.float32))
         if uv is not None:
             fw &= uv
-        w = np.empty((4, kw, na), np.float32)  # g^2, g res, in the fit, res^2
+        first = active is None  # the variance comes from the first step (the last for ~all rows)
+        w = np.empty((6 if first else 4, kw, na), np.float32)  # g^2, g res, in fit, res^2, g^3, g
         w[2] = fw
         e *= (-0.5 / (s0 * s0)).astype(np.float32)
-        g = np.exp(e, out=e)
+        g = np.exp(e, out=w[5] if first else e)
         g *= fw
         res = np.multiply(yv, fw, out=w[3])
         res -= g * a0.astype(np.float32)
         np.multiply(g, g, out=w[0])
+        if first:
+            np.multiply(w[0], g, out=w[4])
         np.multiply(g, res, out=w[1])
         res *= res
-        mom = (powers_t @ w).astype(np.float64)  # (4, 5, N)
+        mom = (powers_t @ w).astype(np.float64)  # (6 or 4, 5, N)
         g0, g1, g2, g3, g4 = mom[0]
         r0, r1, r2 = mom[1, :3]
         nf, rss = mom[2, 0], mom[3, 0]
         # The symmetric Hankel system [[g0 g1 g2] [g1 g2 g3] [g2 g3 g4]] c = r.
-        c0, c1, c2, ok, inv11, inv12, inv22 = _solve3_ldl(g0, g1, g2, g2, g3, g4, r0, r1, r2)
+        c0, c1, c2, ok, inv = _solve3_ldl(g0, g1, g2, g2, g3, g4, r0, r1, r2, full=True)
         scale = s0 * s0 / a0
         mc2 = m0 * c2
         # The change of basis: dA = c0', dmu = c1' s^2/A, ds = c2' s^3/A.
@@ -503,26 +473,84 @@ def _gauss_newton(
         ds = c2 * (scale * s0)
         np.minimum(np.maximum(ds, -0.5 * s0, out=ds), s0, out=ds)
         da = c0 + m0 * (c1 + mc2)
-        mse = np.maximum((rss - c0 * r0 - c1 * r1 - c2 * r2) / np.maximum(nf - 3.0, 1.0), noise_var)
-        vm = inv11 + m0 * (4.0 * inv12 + 4.0 * m0 * inv22)
-        vm *= mse
-        vm *= scale * scale
-        vm[~ok] = np.inf
+        if first:
+            parts = _variance_parts(mom, inv, ok, m0, a0, scale, c0, c1, c2)
         m1 = _clamp(m0 + dm, -r + 0.5, r - 0.5)
         s1 = _clamp(s0 + ds, 0.4, float(r))
         a1 = _clamp(a0 + da, 1.0, 8.0 * SATURATED_DN)
         rms_a = np.sqrt(rss / np.maximum(nf, 1.0))
         moving = np.abs(dm) >= _CONVERGED_PX
-        if active is None:
-            mu, sig, amp, rms, nfit, var_mu = m1, s1, a1, rms_a, nf, vm
+        if first:
+            mu, sig, amp, rms, nfit = m1, s1, a1, rms_a, nf
             active = np.flatnonzero(moving)
         else:
             mu[active], sig[active], amp[active] = m1, s1, a1
-            rms[active], nfit[active], var_mu[active] = rms_a, nf, vm
+            rms[active], nfit[active] = rms_a, nf
             active = active[moving]
         if active.size == 0:
             break
-    return mu, sig, amp, rms, nfit, var_mu
+    return mu, sig, amp, rms, nfit, _centre_variance(parts, noise_var)
+
+
+def _variance_parts(
+    mom: np.ndarray, inv: tuple[np.ndarray, ...], ok: np.ndarray, mu: np.ndarray, amp: np.ndarray,
+    scale: np.ndarray, c0: np.ndarray, c1: np.ndarray, c2: np.ndarray,
+) -> np.ndarray:
+    """(5, N): per row, the variance of mu per unit of background noise variance and per unit of
+    photon gain, the residual sum of squares after the step, and its expectation per unit of each.
+
+    The noise variance of a sample is v0 + gain x the model's value (photon noise). The unweighted
+    least squares then has Cov(c) = G^-1 (v0 G + gain Q) G^-1, Q the Hankel matrix of q_k =
+    A sum g^3 u^k; c1' = e.c with e = (0, 1, 2 mu), so var(c1') = v0 e.a + gain a.Q.a, a = G^-1 e,
+    and var(mu) = var(c1') (s^2/A)^2. E[RSS] = v0 (n - 3) + gain (sum of the model - tr(G^-1 Q)).
+    """
+    inv00, inv01, inv02, inv11, inv12, inv22 = inv
+    q0, q1, q2, q3, q4 = amp * mom[4]
+    a_0 = inv01 + 2.0 * mu * inv02
+    a_1 = inv11 + 2.0 * mu * inv12
+    a_2 = inv12 + 2.0 * mu * inv22
+    s2 = scale * scale
+    parts = np.empty((5, mu.size))
+    parts[0] = (a_1 + 2.0 * mu * a_2) * s2
+    parts[1] = a_0 * (a_0 * q0 + 2.0 * (a_1 * q1 + a_2 * q2)) + a_1 * (a_1 * q2 + 2.0 * a_2 * q3)
+    parts[1] += a_2 * a_2 * q4
+    parts[1] *= s2
+    r0, r1, r2 = mom[1, :3]
+    parts[2] = mom[3, 0] - c0 * r0 - c1 * r1 - c2 * r2
+    parts[3] = mom[2, 0] - 3.0
+    parts[4] = amp * mom[5, 0] - (
+        inv00 * q0 + 2.0 * inv01 * q1 + (2.0 * inv02 + inv11) * q2 + 2.0 * inv12 * q3 + inv22 * q4
+    )
+    parts[:2, ~ok] = np.inf
+    return parts
+
+
+_PRIOR_DOF = 10.0
+"""Weight (in degrees of freedom) of the frame's noise model against one row's own residuals."""
+
+
+def _centre_variance(parts: np.ndarray, noise_var: float) -> np.ndarray:
+    """(N,) variance of each row's centre, px^2, from the (5, N) parts of :func:`_gauss_newton`.
+
+    The noise of a sample is noise_var (the background's, measured) + gain x the stripe's value
+    (photon noise); the gain is what makes the rows' residuals what they are, pooled over the frame
+    (least squares over all rows, >= 0). A row whose residuals exceed what that model expects
+    (a stripe that is not Gaussian, speckle) has its variance scaled up by their ratio, shrunk toward
+    1 with _PRIOR_DOF degrees of freedom (a row's own ~6-20 alone would make sigma too noisy to
+    divide by, and the ratio of error to sigma too wide); it never falls below what the background
+    noise alone gives.
+    """
+    p1, p2, rss, e1, e2 = parts
+    use = np.isfinite(p1) & (e1 > 0) & (e2 > 0)
+    if not use.any():
+        return p1 * noise_var
+    excess = float(np.sum(rss[use]) - noise_var * np.sum(e1[use]))
+    gain = max(excess / float(np.sum(e2[use])), 0.0)
+    expected = noise_var * e1 + gain * np.maximum(e2, 0.0)  # E[RSS] of the row under the model
+    dof = np.maximum(e1, 0.0)
+    ratio = (dof * (rss / np.maximum(expected, 1e-12)) + _PRIOR_DOF) / (dof + _PRIOR_DOF)
+    floor = noise_var * p1  # the background noise alone
+    return np.maximum((floor + gain * p2) * ratio, floor)
 
 
 def _clamp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -551,29 +579,32 @@ def _guo_start(
         region[j] &= region[j - 1]
     for j in range(r - 1, -1, -1):
         region[j] &= region[j + 1]
+    w = np.empty((4, kw, n), np.float32)  # weights y^2, y^2 log y, in the region, in the run
+    w[3] = region
     region &= usable
     region &= y > 0
-    w = np.empty((3, kw, n), np.float32)  # weights y^2, y^2 log y, in the region
     w[2] = region
     np.multiply(y, y, out=w[0])
     w[0] *= w[2]
     np.multiply(w[0], np.log(np.maximum(y, 0.5)), out=w[1])
-    mom = (_powers_t(r) @ w).astype(np.float64)  # (3, 5, N)
+    mom = (_powers_t(r) @ w).astype(np.float64)  # (4, 5, N)
     s0, s1, s2, s3, s4 = mom[0]
     t0, t1, t2 = mom[1, :3]
-    count, first = mom[2, 0], mom[2, 1]
-    a, b, c, ok, _, _, _ = _solve3_ldl(s0, s1, s2, s2, s3, s4, t0, t1, t2)
+    count, run, run_first = mom[2, 0], mom[3, 0], mom[3, 1]
+    a, b, c, ok = _solve3_ldl(s0, s1, s2, s2, s3, s4, t0, t1, t2)[:4]
     good = ok & (c < 0) & (count >= 3)
     c_safe = np.where(good, c, -0.5)
-    mu = np.where(good, -b / (2.0 * c_safe), first / np.maximum(count, 1.0))
-    sig = np.where(good, np.sqrt(-0.5 / c_safe), np.maximum(count / 2.355, 0.7))
+    # Degenerate log-parabola (e.g. a plateau with < 3 samples beside it): centroid and extent of
+    # the run, clipped samples included.
+    mu = np.where(good, -b / (2.0 * c_safe), run_first / np.maximum(run, 1.0))
+    sig = np.where(good, np.sqrt(-0.5 / c_safe), np.maximum(run / 2.355, 0.7))
     amp = np.where(good, np.exp(np.minimum(a - b * b / (4.0 * c_safe), 50.0)), np.maximum(y[r], 1.0))
     return mu, sig, amp
 
 
 def _solve3_ldl(
     a11: np.ndarray, a12: np.ndarray, a13: np.ndarray, a22: np.ndarray, a23: np.ndarray,
-    a33: np.ndarray, b1: np.ndarray, b2: np.ndarray, b3: np.ndarray,
+    a33: np.ndarray, b1: np.ndarray, b2: np.ndarray, b3: np.ndarray, full: bool = False,
 ) -> tuple[np.ndarray, ...]:
     """Solve many symmetric 3x3 systems at once by A = L D L^T (fewer array operations than Cramer's
     rule, which at ~1000 systems is what costs). Returns x1, x2, x3, ok (A positive definite; x is 0
@@ -595,7 +626,14 @@ def _solve3_ldl(
     inv22 = i2 - l32 * inv23
     if not ok.all():
         x1, x2, x3 = (np.where(ok, x, 0.0) for x in (x1, x2, x3))
-    return x1, x2, x3, ok, inv22, inv23, inv33
+    if not full:
+        return x1, x2, x3, ok, inv22, inv23, inv33
+    # A^-1 = L^-T D^-1 L^-1; the third row of L^-1 is (l21 l32 - l31, -l32, 1).
+    m31 = l21 * l32 - l31
+    inv13 = m31 * inv33
+    inv12 = -l21 * i2 + inv13 * -l32
+    inv11 = i1 + l21 * l21 * i2 + m31 * inv13
+    return x1, x2, x3, ok, (inv11, inv12, inv13, inv22, inv23, inv33)
 
 
 def _confidence(fit: _Fit, threshold: float, noise_sigma: float) -> np.ndarray:
@@ -915,25 +953,16 @@ def _single_peak(
     min_peak: float | None, noise_k: float, min_run: int, max_jump: float | None,
     half_window: int, iterations: int,
 ) -> LaserLine:
-    lc, bc = laser_channel_pair(laser, background, channel)
-    h, w = lc.shape
-    mask = _check_mask(mask, (h, w))
-    noise_k = _check_positive("noise_k", noise_k)
-    if min_peak is not None:
-        min_peak = _check_positive("min_peak", min_peak, allow_zero=True)
-    c0, top = _row_peaks(laser, background, channel, mask)
-    sigma = _frame_noise_sigma(laser, background, channel)
-    thr = _threshold(sigma, noise_k, min_peak)
-    rows = np.nonzero(top > thr)[0]
-    if rows.size == 0:
-        return _empty(sigma, thr)
-    fit = _fit(lc, bc, rows, c0[rows], half_window, iterations, sigma)
-    conf = _confidence(fit, thr, sigma)
-    good = fit.ok & (fit.peak > 0.5 * thr)
-    jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(fit.width[good]) if good.any() else 3.0
+    """The strongest candidate of each row, no continuity vote; runs shorter than min_run dropped."""
+    ranked = _ranked_candidates(
+        laser, background, channel, 1, mask, min_peak, noise_k, 4, half_window, iterations
+    )
+    if ranked.rows.size == 0:
+        return _empty(ranked.noise_sigma, ranked.threshold)
+    jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(ranked.width)
     return _finish(
-        rows[good], fit.cols[good], fit.peak[good], fit.width[good], conf[good],
-        fit.saturated[good], fit.centre_sigma[good], sigma, thr, min_run, jump,
+        ranked.rows, ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated,
+        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump,
     )
 
 

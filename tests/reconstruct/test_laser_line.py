@@ -97,6 +97,49 @@ def test_single_peak_path_bias_and_rms(sigma: float) -> None:
     assert rms(e) < 0.05
 
 
+# The bench's noise settings: "low" is REALISTIC; "high" has 2 DN read noise and 10x the photon noise.
+BENCH_NOISE = {"low": REALISTIC, "high": dict(read_noise=2.0, shot_gain=0.5)}
+
+
+@pytest.mark.parametrize("noise", ["low", "high"])
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
+def test_centre_sigma_matches_the_observed_error(sigma: float, noise: str) -> None:
+    # centre_sigma is each 3D point's stripe noise downstream, so error / centre_sigma must have an
+    # RMS of ~1 over all rows (1440 rows: the RMS itself is known to ~2 %). With photon noise the
+    # variance is highest on the stripe's flanks, where the centre is decided: the plain recipe (the
+    # row's residual mean square times (J^T J)^-1_mu,mu) reads 1.19-1.28 here, and fails.
+    rng = np.random.default_rng(200 + int(10 * sigma) + len(noise))
+    z, found = [], 0
+    for _ in range(6):
+        x0 = random_track(rng)
+        laser, background = synthetic_stripe_pair(
+            x0, W, sigma=sigma, peak=rng.uniform(60, 250, H), rng=rng, **BENCH_NOISE[noise]
+        )
+        line = extract_laser_line(laser, background)
+        found += len(line)
+        assert np.all(np.isfinite(line.centre_sigma)) and np.all(line.centre_sigma > 0)
+        z.append((line.cols - x0[line.rows]) / line.centre_sigma)
+    assert found >= 6 * H - 3
+    ratio = rms(np.concatenate(z))
+    assert 0.85 <= ratio <= 1.2, f"RMS of error / centre_sigma = {ratio:.3f}"
+
+
+def test_centre_sigma_in_candidates_and_both_paths() -> None:
+    rng = np.random.default_rng(21)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=2.0, peak=150.0, rng=rng, **REALISTIC)
+    cand = laser_candidates(laser, background)
+    assert np.all(np.isfinite(cand.centre_sigma[cand.valid]))
+    assert np.all(np.isnan(cand.centre_sigma[~cand.valid]))
+    slow, fast = extract_laser_line(laser, background), extract_laser_line(laser, background, candidates=1)
+    np.testing.assert_array_equal(slow.rows, fast.rows)
+    np.testing.assert_allclose(slow.centre_sigma, fast.centre_sigma, rtol=1e-6)
+    np.testing.assert_allclose(slow.centre_sigma, cand.centre_sigma[slow.rows, 0], rtol=1e-12)
+    # A brighter stripe is located better (sigma ~ noise / peak).
+    dim = extract_laser_line(*synthetic_stripe_pair(x0, W, sigma=2.0, peak=60.0, rng=rng, **REALISTIC))
+    assert np.median(dim.centre_sigma) > 1.5 * np.median(slow.centre_sigma)
+
+
 def test_colour_bands_give_the_grey_result(monkeypatch: pytest.MonkeyPatch) -> None:
     # Colour frames are differenced in bands; with bands of 7 rows (the last one short) the result
     # must be exactly that of the laser channel given as a grey frame, with and without a mask.
