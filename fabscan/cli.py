@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     sc.add_argument("--reference", type=Path, help="a datasets/objects/*.toml to measure the scan against")
     sc.add_argument("--board", help="calibration board, e.g. chessboard:9x6:15mm (real scanner)")
     sc.add_argument("--camera", help="camera index or device path (real scanner)")
+    sc.add_argument("--size", metavar="WxH", help="camera image size, e.g. 1280x960 (real scanner)")
     sc.add_argument("--resolution", help="scan resolution: lowest, low, normal, high, higher, overkill")
     sc.add_argument("--scene", help="simulated scene (with --device sim)")
     sc.add_argument("--preset", default="full", choices=("full", "small"), help="simulator preset")
@@ -59,6 +60,7 @@ def _acquirer(args: argparse.Namespace):
             argv += ["--preset", args.preset] + (["--scene", args.scene] if args.scene else [])
         else:
             argv += (["--camera", args.camera] if args.camera else []) + (["--board", args.board] if args.board else [])
+            argv += ["--size", args.size] if args.size else []
         if kind == "scan" and args.resolution:
             argv += ["--resolution", args.resolution]
         rc = acquire_main(argv)
