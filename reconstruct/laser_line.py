@@ -3,16 +3,22 @@
 The stripe of a line laser is roughly vertical in the image, so it crosses each image row
 once. For every row this module finds where, to a fraction of a pixel:
 
-1. background subtraction in the laser's colour channel (saturating, uint8) over the whole image;
-2. the integer peak of each row (``argmax``), or the top-K local maxima of each row;
-3. a sub-pixel fit at those peaks only: a weighted log-parabola (Guo's Gaussian fit) as a start,
-   refined by Gauss-Newton least squares of a Gaussian ``A exp(-(c - mu)^2 / (2 sigma^2))`` on the
-   signed (not clipped) difference. There is no threshold-to-zero inside the fit, so the centre is
-   unbiased for Gaussian-like stripes; samples clipped at 255 in the laser frame and samples outside
-   the image are left out of the fit, so saturated stripes give the centre of the plateau and stripes
-   cut by the image border keep their true centre;
-4. detection: a row has a stripe when its peak exceeds ``noise_k`` times a robust estimate of the
-   noise of the difference image (or a user minimum);
+1. background subtraction in the laser's colour channel (saturating, uint8) over the whole image
+   (a colour pair in bands that stay in the cache);
+2. detection: the pixels above ``noise_k`` times a robust estimate of the noise of the difference
+   image (or a user minimum) that are the maximum of their row within +-4 px: the candidate peaks
+   (usually one per row), strongest first;
+3. a sub-pixel fit at those peaks only: a weighted log-parabola (Guo's Gaussian fit) over the top of
+   the peak as a start, refined by Gauss-Newton least squares of a Gaussian
+   ``A exp(-(c - mu)^2 / (2 sigma^2))`` on the signed (not clipped) difference. There is no
+   threshold-to-zero inside the fit, so the centre is unbiased for Gaussian-like stripes; samples
+   clipped at 255 in the laser frame and samples outside the image are left out of the fit, so
+   saturated stripes give the centre of the plateau and stripes cut by the image border keep their
+   true centre;
+4. the centre's 1-sigma (``centre_sigma``) from the same fit: the variance of the least-squares
+   centre under the frame's noise model (background noise plus photon noise that grows with the
+   stripe, its gain fitted to the residuals of all rows), scaled up for a row whose own residuals
+   say it fits worse than that;
 5. continuity: a candidate is kept when it follows the stripe of the neighbouring rows; short
    isolated runs of rows (speckle) are dropped, and a reflection that outshines the stripe in a few
    rows loses to the candidate that continues the stripe.
@@ -181,9 +187,9 @@ def _difference(laser: np.ndarray, background: np.ndarray, channel: int | None) 
     return cv2.subtract(np.ascontiguousarray(lc), np.ascontiguousarray(bc))
 
 
-_BAND_BYTES = 1 << 20
-"""Colour frames are differenced in bands of about this many bytes, each band's peaks found while it
-is in cache (a whole-frame BGR difference is ~3.7 MB at 1280x960)."""
+_BAND_BYTES = 1 << 18
+"""Colour frames are differenced in bands of about this many bytes, each band thresholded while it is
+in the cache (a whole-frame BGR difference is ~3.7 MB at 1280x960; 256 kB bands measured fastest)."""
 
 
 def _noise_row_step(h: int, w: int) -> int:
@@ -296,8 +302,9 @@ def fit_stripe_centres(
     rows, cols: (N,) integer row and column of a local maximum of the difference (a peak).
     half_window: the fit looks at columns cols-half_window .. cols+half_window (px); it must
         cover a saturated plateau and 3 sigma of flank.
-    iterations: at most this many Gauss-Newton iterations after the closed-form start (1 is nearly as
-        good, 2 is safe); a row whose step moved its centre by less than 0.05 px stops there.
+    iterations: 1: one Gauss-Newton step of centre, width and amplitude from Guo's start; n > 1: up
+        to n - 1 more Newton steps of the centre for the rows whose step moved it by 0.05 px or more
+        (~0.5 % of the rows; the others' next step is far below their noise).
     Returns (col, peak, width, ok, saturated), each (N,): sub-pixel column (px, pixel-centre
     convention), Gaussian amplitude (DN), Gaussian sigma (px), whether the fit converged to a
     plausible stripe, and whether the laser frame is clipped at the centre.
@@ -376,9 +383,19 @@ def _powers_t(r: int) -> np.ndarray:
 
 
 def _windows(channel: np.ndarray, size: int) -> np.ndarray:
-    """(H, W - size + 1, size) read-only strided view: element [y, x, j] is channel[y, x + j]."""
+    """(H, W - size + 1, size) strided view (not to be written): [y, x, j] is channel[y, x + j]."""
     h, w = channel.shape
     rs, cs = channel.strides
+    root = channel
+    while isinstance(root.base, np.ndarray):
+        root = root.base
+    if root.flags.c_contiguous and rs >= 0 and cs >= 0:
+        # A view of the frame's own buffer (np.ndarray is ~10x cheaper to call than as_strided).
+        offset = channel.__array_interface__["data"][0] - root.__array_interface__["data"][0]
+        if 0 <= offset < root.nbytes:
+            return np.ndarray(
+                (h, w - size + 1, size), np.uint8, buffer=root, offset=offset, strides=(rs, cs, cs)
+            )
     return np.lib.stride_tricks.as_strided(channel, (h, w - size + 1, size), (rs, cs, cs), writeable=False)
 
 
@@ -413,82 +430,85 @@ def _gauss_newton(
     y: np.ndarray, usable: np.ndarray | None, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, rw: int,
     r: int, iterations: int, noise_var: float,
 ) -> tuple[np.ndarray, ...]:
-    """Up to ``iterations`` Gauss-Newton steps on (2rw+1, N) windows; converged rows stop early.
+    """One Gauss-Newton step of all three parameters on (2rw+1, N) windows, then up to
+    ``iterations - 1`` Newton steps of the centre alone for the rows whose centre moved by 0.05 px or
+    more (from Guo's start ~0.5 % of the rows; the others' next step is far below their noise).
 
-    Returns mu, sig, amp, rms, nfit and var_mu, each (N,) float64.
+    Returns mu, sig, amp, rms (of the residual at the start, DN), nfit (samples in the fit) and
+    var_mu (px^2, see :func:`_centre_variance`), each (N,) float64.
 
     The Jacobian of the model ``A g``, ``g = exp(-(u - mu)^2 / (2 s^2))``, has the columns g,
     (A/s^2) g d and (A/s^3) g d^2 (d = u - mu). They span the same space as g, g u, g u^2, whose
     normal equations (the Hankel matrix of the moments sum g^2 u^k, k = 0..4, and sum g res u^k,
     k = 0..2), the sample count and the RSS come from one matrix product with the fixed powers of u;
     the step in (A, mu, s) follows by a change of basis, g (c0 + c1 u + c2 u^2) =
-    g (c0' + c1' d + c2' d^2) with c1' = c1 + 2 mu c2, c2' = c2. var_mu (px^2) is the variance of
-    mu: the row's residual mean square (RSS / (n - 3) after the last step, floored at noise_var)
-    times the mu-mu element of (J^T J)^-1 of the last step.
+    g (c0' + c1' d + c2' d^2) with c1' = c1 + 2 mu c2, c2' = c2.
     """
     kw = 2 * rw + 1
     powers_t = _powers_t(rw)
     u = powers_t[1][:, None]
     n = mu.size
-    rms = np.zeros(n)
-    nfit = np.zeros(n)
-    active = None  # None: all rows
-    for _ in range(max(1, int(iterations))):
-        if active is None:
-            yv, uv, m0, s0, a0 = y, usable, mu, sig, amp
-        else:
-            yv, m0, s0, a0 = y[:, active], mu[active], sig[active], amp[active]
-            uv = None if usable is None else usable[:, active]
-        na = m0.size
-        e = u - m0.astype(np.float32)
-        e *= e
-        reach = 3.0 * s0 + 1.0
-        fw = np.less_equal(e, (reach * reach).astype(np.float32))
-        if uv is not None:
-            fw &= uv
-        first = active is None  # the variance comes from the first step (the last for ~all rows)
-        w = np.empty((6 if first else 4, kw, na), np.float32)  # g^2, g res, in fit, res^2, g^3, g
-        w[2] = fw
-        e *= (-0.5 / (s0 * s0)).astype(np.float32)
-        g = np.exp(e, out=w[5] if first else e)
-        g *= fw
-        res = np.multiply(yv, fw, out=w[3])
-        res -= g * a0.astype(np.float32)
-        np.multiply(g, g, out=w[0])
-        if first:
-            np.multiply(w[0], g, out=w[4])
-        np.multiply(g, res, out=w[1])
-        res *= res
-        mom = (powers_t @ w).astype(np.float64)  # (6 or 4, 5, N)
-        g0, g1, g2, g3, g4 = mom[0]
-        r0, r1, r2 = mom[1, :3]
-        nf, rss = mom[2, 0], mom[3, 0]
-        # The symmetric Hankel system [[g0 g1 g2] [g1 g2 g3] [g2 g3 g4]] c = r.
-        c0, c1, c2, ok, inv = _solve3_ldl(g0, g1, g2, g2, g3, g4, r0, r1, r2, full=True)
-        scale = s0 * s0 / a0
-        mc2 = m0 * c2
-        # The change of basis: dA = c0', dmu = c1' s^2/A, ds = c2' s^3/A.
-        dm = (c1 + 2.0 * mc2) * scale
-        _clamp(dm, -1.0, 1.0)
-        ds = c2 * (scale * s0)
-        np.minimum(np.maximum(ds, -0.5 * s0, out=ds), s0, out=ds)
-        da = c0 + m0 * (c1 + mc2)
-        if first:
-            parts = _variance_parts(mom, inv, ok, m0, a0, scale, c0, c1, c2)
-        m1 = _clamp(m0 + dm, -r + 0.5, r - 0.5)
-        s1 = _clamp(s0 + ds, 0.4, float(r))
-        a1 = _clamp(a0 + da, 1.0, 8.0 * SATURATED_DN)
-        rms_a = np.sqrt(rss / np.maximum(nf, 1.0))
-        moving = np.abs(dm) >= _CONVERGED_PX
-        if first:
-            mu, sig, amp, rms, nfit = m1, s1, a1, rms_a, nf
-            active = np.flatnonzero(moving)
-        else:
-            mu[active], sig[active], amp[active] = m1, s1, a1
-            rms[active], nfit[active] = rms_a, nf
-            active = active[moving]
-        if active.size == 0:
+    e = u - mu.astype(np.float32)
+    e *= e
+    reach = 3.0 * sig + 1.0
+    fw = np.less_equal(e, (reach * reach).astype(np.float32))
+    if usable is not None:
+        fw &= usable
+    w = np.empty((6, kw, n), np.float32)  # g^2, g res, in the fit, res^2, g^3, g
+    w[2] = fw
+    e *= (-0.5 / (sig * sig)).astype(np.float32)
+    g = np.exp(e, out=w[5])
+    g *= fw
+    res = np.multiply(y, fw, out=w[3])
+    res -= g * amp.astype(np.float32)
+    np.multiply(g, g, out=w[0])
+    np.multiply(w[0], g, out=w[4])
+    np.multiply(g, res, out=w[1])
+    res *= res
+    mom = (powers_t @ w).astype(np.float64)  # (6, 5, N)
+    g0, g1, g2, g3, g4 = mom[0]
+    r0, r1, r2 = mom[1, :3]
+    nfit, rss = mom[2, 0], mom[3, 0]
+    # The symmetric Hankel system [[g0 g1 g2] [g1 g2 g3] [g2 g3 g4]] c = r.
+    c0, c1, c2, ok, inv = _solve3_ldl(g0, g1, g2, g2, g3, g4, r0, r1, r2, full=True)
+    scale = sig * sig / amp
+    mc2 = mu * c2
+    # The change of basis: dA = c0', dmu = c1' s^2/A, ds = c2' s^3/A.
+    dm = (c1 + 2.0 * mc2) * scale
+    _clamp(dm, -1.0, 1.0)
+    ds = c2 * (scale * sig)
+    np.minimum(np.maximum(ds, -0.5 * sig, out=ds), sig, out=ds)
+    da = c0 + mu * (c1 + mc2)
+    parts = _variance_parts(mom, inv, ok, mu, amp, scale, c0, c1, c2)
+    rms = np.sqrt(rss / np.maximum(nfit, 1.0))
+    moving = np.flatnonzero(np.abs(dm) >= _CONVERGED_PX)
+    mu = _clamp(mu + dm, -r + 0.5, r - 0.5)
+    sig = _clamp(sig + ds, 0.4, float(r))
+    amp = _clamp(amp + da, 1.0, 8.0 * SATURATED_DN)
+    for _ in range(max(1, int(iterations)) - 1):
+        if moving.size == 0:
             break
+        # The few rows whose first step moved the centre by 0.05 px or more (the start was off):
+        # Newton steps on the centre alone; amplitude and width are nearly uncorrelated with it.
+        m0, s0, a0 = mu[moving], sig[moving], amp[moving]
+        d = u - m0.astype(np.float32)
+        d2 = d * d
+        reach = 3.0 * s0 + 1.0
+        fw = np.less_equal(d2, (reach * reach).astype(np.float32))
+        if usable is not None:
+            fw &= usable[:, moving]
+        d2 *= (-0.5 / (s0 * s0)).astype(np.float32)
+        model = np.exp(d2, out=d2)
+        model *= fw
+        model *= a0.astype(np.float32)
+        res = y[:, moving] * fw
+        res -= model
+        model *= d  # the derivative by mu, times s^2
+        step = np.einsum("kn,kn->n", model, res) / np.maximum(np.einsum("kn,kn->n", model, model), 1e-30)
+        step *= s0 * s0
+        _clamp(step, -1.0, 1.0)
+        mu[moving] = _clamp(m0 + step, -r + 0.5, r - 0.5)
+        moving = moving[np.abs(step) >= _CONVERGED_PX]
     return mu, sig, amp, rms, nfit, _centre_variance(parts, noise_var)
 
 
