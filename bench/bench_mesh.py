@@ -7,15 +7,17 @@ below the lower limit (0.5 mm), plus table points and scattered outliers that th
 Each method runs in its own fresh process (spawn) so its peak memory (peak resident set above the
 resident set once the libraries and the points are loaded) is its own.
 
-The bunny (``--objects ...,bunny``) is a real simulated scan instead: the cached 200-step 1280x960 capture
-of bench/bench_reconstruct.py ($FABSCAN_BENCH_CACHE/bunny-full-200, simulated there if missing),
-reconstructed once with its true rig (truth/rig.json) into points (filtered, PCA normals, ~61k points),
-and meshed with the methods below, with and without the camera viewpoints; distances to its true mesh
-(truth/object.ply) over mesh samples above z = 3 mm (the bottom cap is the table plane, where the bunny's
-underside is not), Hausdorff both ways over that band. The true mesh has five small holes in its
+Two simulated scans follow (``bunny`` and ``cone400``): the cached captures of bench/bench_reconstruct.py
+($FABSCAN_BENCH_CACHE/bunny-full-200, 200 steps, and cone-full-400, 400 steps, 1280x960; simulated there
+if missing), reconstructed once with their true rigs (truth/rig.json) into points (filtered, PCA normals
+away from the axis: ~61k and ~170k points), and meshed by the methods below with and without the camera
+viewpoints. Distances are to the true mesh (truth/object.ply, turntable frame) over mesh samples above
+z = 3 mm (the bottom cap is the table plane, where the bunny's underside and the tilted cone's base are
+not), Hausdorff both ways over that band; "seen mean" is the mean over mesh samples within 1 mm of a
+scanned point, and "seen" that share of the area. The bunny's true mesh has five small holes in its
 underside, so its volume (the reference of "vol err") is approximate.
 
-Run: ``uv run python bench/bench_mesh.py [--points 450000] [--objects cone,ridged,blob,bunny] [--quick]``
+Run: ``uv run python bench/bench_mesh.py [--points 450000] [--objects cone,ridged,blob,bunny,cone400] [--quick]``
 """
 
 from __future__ import annotations
@@ -181,7 +183,7 @@ def m_axis_s025(cloud, depth, viewpoints=None):
     return m_ours(cloud, depth, None, 0.25)
 
 
-# (label, method, depth; None = auto); the bunny runs BUNNY_METHODS, the solids METHODS
+# (label, method, depth; None = auto); the scans run SCAN_METHODS, the solids METHODS
 METHODS = [
     ("gpytoolbox PSR d9, raw", m_psr_raw, 9),
     ("PSR d9 Dirichlet + clip", m_psr_dirichlet_clip, 9),
@@ -193,7 +195,7 @@ METHODS = [
     ("ours: PSR d10 s0.25 + clip", m_ours, 10),
     ("ours: auto depth (default)", m_ours, None),
 ]
-BUNNY_METHODS = [
+SCAN_METHODS = [
     ("previous: axis normals d8 s10", m_previous, 8),
     ("axis normals d9 s10", m_previous, 9),
     ("axis normals d9 s0.25", m_axis_s025, 9),
@@ -265,18 +267,19 @@ def measure(v, f, truth_volume, tsamp, truth_pts_for_h, z_min=None):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=450_000)
-    ap.add_argument("--objects", default="cone,ridged,blob,bunny")
+    ap.add_argument("--objects", default="cone,ridged,blob,bunny,cone400")
     ap.add_argument("--quick", action="store_true", help="only the default method")
     args = ap.parse_args()
     methods = [m for m in METHODS if m[2] is None] if args.quick else METHODS
     rng = np.random.default_rng(2024)
     head = (f"{'object':<7} {'method':<32} {'time s':>7} {'peak MB':>8} {'watert.':>7} {'winding':>7} "
-            f"{'bnd.edges':>9} {'bodies':>6} {'genus':>5} {'vol err %':>9} {'mean mm':>8} {'RMS mm':>7} {'Haus. mm':>8}")
+            f"{'bnd.edges':>9} {'bodies':>6} {'genus':>5} {'vol err %':>9} {'mean mm':>8} {'RMS mm':>7} {'Haus. mm':>8}"
+            f" {'seen':>5} {'seen mean':>9}")
     print(head)
     print("-" * len(head))
     for name in args.objects.split(","):
-        if name == "bunny":
-            bench_bunny([m for m in BUNNY_METHODS if m[2] is None] if args.quick else BUNNY_METHODS)
+        if name in SCANS:
+            bench_scan(name, [m for m in SCAN_METHODS if m[2] is None] if args.quick else SCAN_METHODS)
             continue
         truth = OBJECTS[name]()
         raw = scan_of(truth, args.points, rng)
@@ -301,14 +304,19 @@ def main() -> int:
     return 0
 
 
-def _row(name, label, dt, peak, chk, s):
+def _row(name, label, dt, peak, chk, s, tail=""):
     print(f"{name:<7} {label:<32} {dt:7.2f} {peak:8.0f} {chk.watertight!s:>7} {chk.winding_consistent!s:>7} "
           f"{chk.boundary_edges:>9} {chk.n_bodies:>6} {chk.genus!s:>5} {s['vol']:>+9.2f} {s['mean']:>8.3f} "
-          f"{s['rms']:>7.3f} {('>=' if s['haus'] >= HAUSDORFF_CAP else '') + format(s['haus'], '.2f'):>8}", flush=True)
+          f"{s['rms']:>7.3f} {('>=' if s['haus'] >= HAUSDORFF_CAP else '') + format(s['haus'], '.2f'):>8}{tail}",
+          flush=True)
 
 
-def bench_bunny(methods) -> None:
-    """The bunny's simulated scan: points from the pipeline (true rig), meshed by each method."""
+SCANS = {"bunny": "bunny-full-200", "cone400": "cone-full-400"}
+
+
+def bench_scan(name: str, methods) -> None:
+    """A simulated scan (bench_reconstruct's cached capture): points from the pipeline with the true rig,
+    meshed by each method; distances over the mesh above the table band."""
     import json
     import os
 
@@ -318,9 +326,9 @@ def bench_bunny(methods) -> None:
     from reconstruct.mesh import camera_viewpoints
     from reconstruct.scan import ReconstructOptions, open_scan, reconstruct_capture
 
-    cap = capture("bunny-full-200")
+    cap = capture(SCANS[name])
     rig = cap / "truth" / "rig.json"
-    out = CACHE / "out" / "bunny-points"
+    out = CACHE / "out" / f"{name}-points"
     t = time.perf_counter()
     res = reconstruct_capture(cap, rig, out, ReconstructOptions(mesh=False, progress=False,
                                                                 workers=os.cpu_count() or 1))
@@ -335,16 +343,21 @@ def bench_bunny(methods) -> None:
     p, fi = trimesh.sample.sample_surface(truth, 1_000_000, seed=7)
     tsamp = (cKDTree(p), p, truth.face_normals[fi])
     hpts = p[p[:, 2] > band][::10]
-    print(f"bunny   {len(cloud)} points from the 200-step capture ({t_points:.1f} s, points only), "
+    seen_tree = cKDTree(cloud.positions)
+    print(f"{name:<7} {len(cloud)} points from {cap.name} ({t_points:.1f} s, points only), "
           f"auto depth {poisson_depth_for(cloud.positions)}; true volume ~{abs(truth.volume):.0f} mm³; "
-          f"distances over mesh samples above z = {band} mm")
+          f"distances over mesh samples above z = {band} mm; last columns: seen share, seen mean mm")
     for label, fn, depth in methods:
         v, f, dt, peak, err = run_method(fn, cloud, depth, viewpoints)
         if err:
-            print(f"{'bunny':<7} {label:<32} {dt:7.2f} {peak:8.0f}  failed: {err}")
+            print(f"{name:<7} {label:<32} {dt:7.2f} {peak:8.0f}  failed: {err}")
             continue
         chk, s = measure(v, f, abs(truth.volume), tsamp, hpts, z_min=band)
-        _row("bunny", label, dt, peak, chk, s)
+        q, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, f, process=False), 100_000, seed=3)
+        q = q[q[:, 2] > band]
+        seen = seen_tree.query(q, distance_upper_bound=1.0)[0] < 1.0
+        d_seen = point_to_surface(q[seen], *tsamp)
+        _row(name, label, dt, peak, chk, s, f" {seen.mean():>5.2f} {d_seen.mean():>9.3f}")
 
 
 if __name__ == "__main__":

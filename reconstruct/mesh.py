@@ -51,7 +51,7 @@ __all__ = [
 
 MIN_POINTS = 100  # below this Poisson has nothing to fit
 WELD_MM = 1e-4  # PoissonRecon leaves vertex clusters ~1e-5 mm apart; float32 at 100 mm resolves ~8e-6 mm
-SCREENING_WEIGHT = 0.25  # bench/bench_mesh.py: 10 -> 0.25 halves the bunny's error; the solids barely move
+SCREENING_WEIGHT = 0.25  # bench/bench_mesh.py: 10 -> 0.25 takes the bunny from 0.30 to 0.17 mm; solids < 0.03
 
 
 @dataclass(frozen=True)
@@ -184,9 +184,10 @@ def poisson_depth_for(positions: np.ndarray, sigma_mm: float | None = None, *, c
     """Octree depth for screened Poisson so that a cell is about `cells_per_spacing` median point
     spacings (and not finer than 1.5 x the point noise `sigma_mm`), at most `max_depth`. positions (N,3) mm.
 
-    Measured with the light screening (bench/bench_mesh.py): 60k-450k points on an 80 mm object give
-    depth 9, which is more accurate than 8 on the bunny and the three solids; depth 10 is no better and
-    takes 2-10x as long and 300+ MB, hence the cap.
+    Measured with the light screening (bench/bench_mesh.py): the simulated bunny (61k points) and cones
+    (170k-450k) get depth 9, the ridged cylinder and the blob 8; at this screening 9 is more accurate than
+    8 on the bunny and the cones. Depth 10 is at most a little better, at 1.3-17x the time and up to
+    600 MB, hence the cap.
     """
     p = np.asarray(positions, dtype=np.float64)
     extent = 1.1 * float(np.ptp(p, axis=0).max())  # PoissonRecon's default box is 1.1 x the bounding cube
