@@ -184,8 +184,11 @@ def run_demo(
                 figs["against the true surface"] = (f"RMS {rep.truth.points.rms_mm:.3f} mm, mean {rep.truth.points.mean_mm:+.3f} mm, "
                                                     f"Hausdorff {rep.truth.hausdorff_points_mm:.3f} mm")
             if rep.honesty is not None:
-                figs["observed / predicted error"] = (f"{rep.honesty.rms_ratio:.2f} (RMS ratio; 1 = honest), "
-                                                      f"{rep.honesty.within_2sigma:.0%} within 2 sigma")
+                h = rep.honesty
+                figs["observed / predicted error"] = (
+                    f"{h.rms_error_ratio:.2f} (RMS {h.observed_rms_mm:.4f} mm observed, {h.predicted_rms_mm:.4f} mm "
+                    f"predicted; 1 = honest); RMS(error/σ) {h.rms_ratio:.2f}, robust {h.robust_ratio:.2f}, "
+                    f"{h.within_2sigma:.0%} within 2 sigma")
                 for part in (rep.honesty.per_point, rep.honesty.shared):
                     if part is not None:
                         figs[f"observed / predicted, {part.part} part"] = (

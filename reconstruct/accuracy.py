@@ -823,6 +823,10 @@ class Honesty:
                when the calibration is over-confident.
     robust_ratio: 1.4826 MAD(error / sigma): the same, blind to gross outliers.
     within_2sigma: fraction of points with |error| < 2 sigma (0.954 for honest Gaussian sigmas).
+    predicted_rms_mm, observed_rms_mm: RMS of the predicted sigmas and of the observed errors (mm), and
+    rms_error_ratio their ratio: how the scan's error compares with the error it was predicted to have
+    (RMS(error/sigma) weighs each point by its own sigma, so a few points with a too-small sigma
+    dominate it; this ratio does not).
     per_point, shared: the two parts of sigma checked apart (:class:`HonestyPart`), when the points
                carry their per-point part (``sigma_noise``); ``shared`` needs the truth.
     Sigma is taken as the standard deviation of the point along the surface normal.
@@ -835,6 +839,8 @@ class Honesty:
     within_2sigma: float
     median_sigma_mm: float
     observed_rms_mm: float
+    predicted_rms_mm: float = float("nan")
+    rms_error_ratio: float = float("nan")
     per_point: HonestyPart | None = None
     shared: HonestyPart | None = None
 
@@ -883,7 +889,8 @@ def honesty(error_mm: np.ndarray, sigma_mm: np.ndarray, against: str, *,
     z = e / s
     return Honesty(against, int(e.size), float(np.sqrt(np.mean(z * z))), robust_sigma(z) if against == "truth"
                    else float(1.4826 * np.median(np.abs(z))), float(np.mean(np.abs(z) < 2)),
-                   float(np.median(s)), float(np.sqrt(np.mean(e * e))), per_point, shared)
+                   float(np.median(s)), float(np.sqrt(np.mean(e * e))), float(np.sqrt(np.mean(s * s))),
+                   float(np.sqrt(np.mean(e * e) / np.mean(s * s))), per_point, shared)
 
 
 @dataclass(frozen=True)

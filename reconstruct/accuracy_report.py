@@ -121,9 +121,10 @@ def format_report(report: AccuracyReport) -> str:
         parts.append(s)
     if report.honesty is not None:
         h = report.honesty
-        parts.append(f"honesty (against the {h.against}): RMS(error/σ) = {h.rms_ratio:.2f}, robust {h.robust_ratio:.2f}, "
-                     f"{100 * h.within_2sigma:.1f}% within 2σ (95.4% if honest); median predicted σ "
-                     f"{_f(h.median_sigma_mm, 4)} mm, observed RMS {_f(h.observed_rms_mm, 4)} mm")
+        parts.append(f"honesty (against the {h.against}): observed RMS error {_f(h.observed_rms_mm, 4)} mm against "
+                     f"predicted RMS σ {_f(h.predicted_rms_mm, 4)} mm, ratio {h.rms_error_ratio:.2f}; RMS(error/σ) = "
+                     f"{h.rms_ratio:.2f}, robust {h.robust_ratio:.2f}, {100 * h.within_2sigma:.1f}% within 2σ "
+                     f"(95.4% if honest)")
         for part in (h.per_point, h.shared):
             if part is not None:
                 parts.append(f"  {part.part} part: observed RMS {_f(part.observed_rms_mm, 4)} mm, predicted RMS σ "
@@ -411,7 +412,8 @@ def report_html(report: AccuracyReport) -> str:
     if report.truth is not None:
         cards.append((f"{_f(report.truth.points.rms_mm)} mm", "RMS error against the truth"))
     if report.honesty is not None:
-        cards.append((f"{report.honesty.rms_ratio:.2f}", f"honesty RMS(error/σ) vs {report.honesty.against} (1 = honest)"))
+        cards.append((f"{report.honesty.rms_error_ratio:.2f}", f"observed / predicted RMS error vs the {report.honesty.against} "
+                      f"(1 = honest; RMS(error/σ) {report.honesty.rms_ratio:.2f})"))
     body = [
         f"<h1>Accuracy: {html.escape(ref.name or ref.type)}</h1>",
         f"<div class='small'>{html.escape(str(report.scan.path or 'points'))} · {len(report.scan.points)} "
@@ -453,7 +455,9 @@ def report_html(report: AccuracyReport) -> str:
                      ["against", h.against], ["points", str(h.n)], ["RMS(error / σ)  (1 = honest)", f"{h.rms_ratio:.3f}"],
                      ["robust (1.4826 MAD)", f"{h.robust_ratio:.3f}"],
                      ["within 2σ (95.4% if honest)", f"{100 * h.within_2sigma:.1f}%"],
-                     ["median predicted σ (mm)", _f(h.median_sigma_mm, 4)], ["observed RMS error (mm)", _f(h.observed_rms_mm, 4)]]
+                     ["median predicted σ (mm)", _f(h.median_sigma_mm, 4)], ["observed RMS error (mm)", _f(h.observed_rms_mm, 4)],
+                     ["predicted RMS σ (mm)", _f(h.predicted_rms_mm, 4)],
+                     ["observed RMS / predicted RMS (1 = honest)", f"{h.rms_error_ratio:.3f}"]]
                      + [[f"{p.part} part: observed RMS / predicted RMS σ (mm); RMS(observed/σ)",
                          f"{_f(p.observed_rms_mm, 4)} / {_f(p.predicted_rms_mm, 4)}; {p.ratio:.3f}"]
                         for p in (h.per_point, h.shared) if p is not None]),

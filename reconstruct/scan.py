@@ -264,7 +264,9 @@ class _Worker:
             del laser_img
             t2 = time.perf_counter()
             px = np.c_[line.cols, line.rows.astype(np.float64)]
-            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step)
+            # each row's own centre uncertainty is the point's stripe noise (wide, slanted or dim
+            # stripes are noisier than the calibration's average, stripe_sigma_px)
+            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=line.centre_sigma)
             t3 = time.perf_counter()
             sec["decode"] += t1 - t0
             sec["extract"] += t2 - t1

@@ -273,7 +273,8 @@ class Triangulator:
         table at ``turntable_step``: turntable frame at step 0, mm (see :class:`TriangulatedPoints`).
 
         ``column_sigma_px`` (N,) the 1-sigma of each pixel's column (the extractor's
-        ``centre_sigma``); without it the rig's ``stripe_sigma_px`` is used for every pixel.
+        ``centre_sigma``); without it the rig's ``stripe_sigma_px`` is used for every pixel. Points get
+        a sigma only where the rig carries uncertainty (of this laser or of the turntable).
         """
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
         plane, cov, s_rig = self.plane(laser_id, laser_step)
@@ -282,7 +283,8 @@ class Triangulator:
         pts, rays, pxk = pts[valid], rays[valid], px[valid]
         turntable = self.rig.turntable
         obj = turntable.camera_to_object(pts, turntable_step)
-        if not self.with_sigma:
+        if not self.with_sigma or (cov is None and not s_rig and self._tt_cov is None):
+            # a rig without uncertainty: a sigma from the stripe alone would pass for the whole error
             return TriangulatedPoints(obj, pts, pxk, None, valid)
         s_px = None
         if column_sigma_px is not None:
@@ -292,8 +294,6 @@ class Triangulator:
             s_px = s_px[valid]
         elif s_rig:
             s_px = s_rig
-        if cov is None and s_px is None and self._tt_cov is None:
-            return TriangulatedPoints(obj, pts, pxk, None, valid)
         # the covariance turns with the points: L, the linear part of camera → object frame
         c0 = turntable.camera_to_object(np.zeros((1, 3)), turntable_step)
         L = (turntable.camera_to_object(np.eye(3), turntable_step) - c0).T

@@ -208,10 +208,13 @@ def test_truth_errors_and_calibration_honesty(truth_dir):
     assert t.hausdorff_points_mm == pytest.approx(np.abs(err).max(), abs=0.002)
     assert rep.honesty.against == "truth"
     assert rep.honesty.rms_ratio == pytest.approx(1.0, abs=0.05)
+    assert rep.honesty.rms_error_ratio == pytest.approx(1.0, abs=0.05)
+    assert rep.honesty.predicted_rms_mm == pytest.approx(0.05)
     assert rep.honesty.within_2sigma == pytest.approx(0.954, abs=0.01)
     # an over-confident calibration (predicts half the error) is caught
     over = accuracy_report(pts, OBJECTS / "cone.toml", sigma=np.full(len(pts), 0.025), truth=truth)
     assert over.honesty.rms_ratio == pytest.approx(2.0, abs=0.1)
+    assert over.honesty.rms_error_ratio == pytest.approx(2.0, abs=0.1)
     # the fit finds the scene's placement (6, -4 mm in the scene's world frame; the truth's base centre)
     assert np.hypot(rep.fit.dims["x0_mm"], rep.fit.dims["y0_mm"]) == pytest.approx(np.hypot(6.0, 4.0), abs=0.01)
     assert (rep.fit.dims["x0_mm"], rep.fit.dims["y0_mm"]) == pytest.approx(truth.t[:2], abs=0.01)
