@@ -504,7 +504,9 @@ def _gauss_newton(
         res = y[:, moving] * fw
         res -= model
         model *= d  # the derivative by mu, times s^2
-        step = np.einsum("kn,kn->n", model, res) / np.maximum(np.einsum("kn,kn->n", model, model), 1e-30)
+        res *= model
+        model *= model
+        step = res.sum(axis=0) / np.maximum(model.sum(axis=0), 1e-30)
         step *= s0 * s0
         _clamp(step, -1.0, 1.0)
         mu[moving] = _clamp(m0 + step, -r + 0.5, r - 0.5)
@@ -562,10 +564,12 @@ def _centre_variance(parts: np.ndarray, noise_var: float) -> np.ndarray:
     """
     p1, p2, rss, e1, e2 = parts
     use = np.isfinite(p1) & (e1 > 0) & (e2 > 0)
-    if not use.any():
-        return p1 * noise_var
-    excess = float(np.sum(rss[use]) - noise_var * np.sum(e1[use]))
-    gain = max(excess / float(np.sum(e2[use])), 0.0)
+    if not use.all():
+        if not use.any():
+            return p1 * noise_var
+        rss, e1, e2 = rss[use], e1[use], e2[use]
+    gain = max((float(rss.sum()) - noise_var * float(e1.sum())) / float(e2.sum()), 0.0)
+    p1, p2, rss, e1, e2 = parts
     expected = noise_var * e1 + gain * np.maximum(e2, 0.0)  # E[RSS] of the row under the model
     dof = np.maximum(e1, 0.0)
     ratio = (dof * (rss / np.maximum(expected, 1e-12)) + _PRIOR_DOF) / (dof + _PRIOR_DOF)
