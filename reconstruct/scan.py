@@ -542,7 +542,7 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
          t_start: float) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
-    from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan
+    from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan, orient_normals_to_viewpoints
 
     with _Progress(options.progress) as progress:
         raw, stats = triangulate_capture(scan, options, progress)
@@ -561,6 +561,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         task = progress.task("normals", None, f"{len(cloud):,} points")
         k_normals = normal_neighbours(cloud, scan)
         cloud = estimate_normals(cloud, k=k_normals)
+        viewpoints = None if cloud.frame is None else camera_viewpoints(  # the camera that saw each point
+            scan.rig.turntable, np.array([f.turntable_step for f in scan.capture.frames])[cloud.frame])
+        flipped = 0
+        if viewpoints is not None:  # outward = towards the camera that saw it, also where a surface faces the axis
+            normals, flipped = orient_normals_to_viewpoints(cloud.positions, cloud.normals, viewpoints)
+            cloud = replace(cloud, normals=normals)
         if cloud.covariance is not None and cloud.normals is not None:
             # each point's sigma along its surface normal: the direction an error moves the surface
             n = cloud.normals
@@ -582,8 +588,6 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             t = time.perf_counter()
             task = progress.task("mesh", None, "screened Poisson")
             attempts = []
-            viewpoints = None if cloud.frame is None else camera_viewpoints(  # the camera that saw each point
-                scan.rig.turntable, np.array([f.turntable_step for f in scan.capture.frames])[cloud.frame])
             for depth in _mesh_depths(cloud, options):
                 mesh = mesh_turntable_scan(cloud, depth=depth, viewpoints=viewpoints)
                 attempts.append({"depth": mesh.depth, "ok": mesh.check.ok, "problems": mesh.check.problems()})
@@ -596,7 +600,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             mesh_info.update({"check": asdict(check), "ok": check.ok, "problems": check.problems(),
                               "summary": check.summary(), "depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm,
                               "z_top_mm": mesh.z_top_mm, "bottom_closed_on_table": mesh.z_bottom_mm == 0.0,
-                              "seconds": mesh.seconds, "normals_flipped_to_camera": mesh.normals_flipped,
+                              "seconds": mesh.seconds, "normals_flipped_to_camera": flipped,
                               "written": False})
             if check.ok:
                 mesh_name, ascii_mesh = MESH_FORMATS[options.mesh_format]
@@ -619,7 +623,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                    "colours": cloud.colors is not None, "sigma": cloud.sigma is not None},
         "counts": counts,
         "filters": fstats["filters"],
-        "normals": {"method": "PCA, oriented away from the turntable axis", "neighbours": k_normals},
+        "normals": {"method": "PCA, oriented towards the camera that saw each point (away from the turntable "
+                               "axis without frames)", "neighbours": k_normals, "flipped_to_camera": flipped},
         "sigma": None if cloud.sigma is None else {
             "kind": "1-sigma along the estimated surface normal, mm (sqrt(nᵀ C n) of the point covariance C: "
                     "laser plane and turntable axis covariances, shared by all points, and the stripe "
