@@ -41,17 +41,19 @@ import numpy as np
 from calib.camera_model import unproject
 from calib.errors import FormatError
 from calib.pose import intersect_rays_plane
-from calib.rig import Laser, LaserAxis, Rig, Turntable
+from calib.rig import Laser, LaserAxis, Rig, Turntable, rotation_about_axis
 
 __all__ = [
     "DEFAULT_MIN_COS",
     "pixel_rays",
     "ray_column_derivative",
+    "pixel_rays_and_column_derivative",
     "triangulate_rays",
     "plane_covariance_at_step",
     "point_covariance",
     "column_noise_vectors",
     "turntable_covariance",
+    "turntable_jacobian_parts",
     "worst_sigma",
     "TriangulatedPoints",
     "Triangulator",
@@ -68,11 +70,21 @@ def pixel_rays(model, pixels: np.ndarray) -> np.ndarray:
     return unproject(model, np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
 
 
-def ray_column_derivative(model, pixels: np.ndarray, du_px: float = _DU_PX) -> np.ndarray:
-    """``dr/du`` (N,3), per px: how the unit ray of pixels (N,2) turns when the column ``u`` moves."""
+def pixel_rays_and_column_derivative(model, pixels: np.ndarray, du_px: float = _DU_PX
+                                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rays (N,3) of pixels (N,2) and ``dr/du`` (N,3) per px, how each ray turns when its column
+    moves, by central differences of ``du_px`` (mrcal's analytic gradient, ``get_gradients``, is a
+    Python loop: 5x slower here)."""
     p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
     step = np.array([du_px, 0.0])
-    return (pixel_rays(model, p + step) - pixel_rays(model, p - step)) / (2.0 * du_px)
+    r3 = pixel_rays(model, np.concatenate([p, p + step, p - step]))
+    n = len(p)
+    return r3[:n], (r3[n:2 * n] - r3[2 * n:]) / (2.0 * du_px)
+
+
+def ray_column_derivative(model, pixels: np.ndarray) -> np.ndarray:
+    """``dr/du`` (N,3), per px: how the unit ray of pixels (N,2) turns when the column ``u`` moves."""
+    return pixel_rays_and_column_derivative(model, pixels)[1]
 
 
 def triangulate_rays(rays: np.ndarray, plane: np.ndarray,
@@ -168,27 +180,44 @@ def point_covariance(rays: np.ndarray, points_cam: np.ndarray, plane: np.ndarray
     return C
 
 
-def turntable_covariance(turntable: Turntable, points_cam: np.ndarray, step: int | float,
-                         point_cov: np.ndarray | None, axis_cov: np.ndarray | None) -> np.ndarray:
-    """Covariance (N,3,3) mm², turntable frame, of ``turntable.camera_to_object(points_cam, step)`` from
-    the turntable's own uncertainty: ``point_cov`` (3,3) mm² of its axis point and ``axis_cov`` (3,3) of
-    its unit axis (camera frame), either None. Jacobian by central differences over the 6 numbers; the
-    axis is renormalised, so its covariance's radial part drops out."""
-    X = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-    C6 = np.zeros((6, 6))
-    if point_cov is not None:
-        C6[:3, :3] = np.asarray(point_cov, dtype=np.float64).reshape(3, 3)
-    if axis_cov is not None:
-        C6[3:, 3:] = np.asarray(axis_cov, dtype=np.float64).reshape(3, 3)
-    J = np.empty((len(X), 3, 6))
+def turntable_jacobian_parts(turntable: Turntable) -> tuple[np.ndarray, np.ndarray]:
+    """How the camera → turntable transform at step 0, ``x_obj = M x + c``, moves with the turntable's
+    6 numbers (axis point, axis direction; camera frame): ``dM`` (6,3,3) and ``dc`` (6,3), by central
+    differences. At step s the transform is turned by a rotation that does not depend on them, so its
+    derivatives are these turned the same way."""
+    probe = np.vstack([np.zeros((1, 3)), np.eye(3)])
+    dM = np.empty((6, 3, 3))
+    dc = np.empty((6, 3))
     for i in range(6):
         h = 1e-4 if i < 3 else 1e-7
         out = []
         for sgn in (1.0, -1.0):
             pt, ax = turntable.point.copy(), turntable.axis.copy()
             (pt if i < 3 else ax)[i % 3] += sgn * h
-            out.append(replace(turntable, point=pt, axis=ax).camera_to_object(X, step))
-        J[:, :, i] = (out[0] - out[1]) / (2.0 * h)
+            out.append(replace(turntable, point=pt, axis=ax).camera_to_object(probe, 0))
+        d = (out[0] - out[1]) / (2.0 * h)  # rows: c, then M's columns plus c
+        dc[i] = d[0]
+        dM[i] = (d[1:] - d[0]).T
+    return dM, dc
+
+
+def turntable_covariance(turntable: Turntable, points_cam: np.ndarray, step: int | float,
+                         point_cov: np.ndarray | None, axis_cov: np.ndarray | None,
+                         parts: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Covariance (N,3,3) mm², turntable frame, of ``turntable.camera_to_object(points_cam, step)`` from
+    the turntable's own uncertainty: ``point_cov`` (3,3) mm² of its axis point and ``axis_cov`` (3,3) of
+    its unit axis (camera frame), either None. First order, through :func:`turntable_jacobian_parts`
+    (pass ``parts`` to reuse them); the axis is renormalised, so its covariance's radial part drops out."""
+    X = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    C6 = np.zeros((6, 6))
+    if point_cov is not None:
+        C6[:3, :3] = np.asarray(point_cov, dtype=np.float64).reshape(3, 3)
+    if axis_cov is not None:
+        C6[3:, 3:] = np.asarray(axis_cov, dtype=np.float64).reshape(3, 3)
+    dM, dc = parts if parts is not None else turntable_jacobian_parts(turntable)
+    Rz = rotation_about_axis(np.array([0.0, 0.0, 1.0]), -turntable.angle(step))
+    J0 = np.einsum("iab,nb->nai", dM, X) + dc.T[None]  # (N, 3, 6) at step 0
+    J = np.einsum("ab,nbi->nai", Rz, J0)
     return J @ C6 @ J.transpose(0, 2, 1)
 
 
@@ -244,6 +273,7 @@ class Triangulator:
         self._tt_cov = (tt.get("point_cov"), tt.get("axis_cov"))
         if all(c is None for c in self._tt_cov):
             self._tt_cov = None
+        self._tt_parts = None if self._tt_cov is None else turntable_jacobian_parts(rig.turntable)
 
     def laser_uncertainty(self, laser_id: int) -> dict | None:
         """The rig's ``uncertainty.lasers[id]`` block, or None."""
@@ -278,12 +308,16 @@ class Triangulator:
         """
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
         plane, cov, s_rig = self.plane(laser_id, laser_step)
-        rays = pixel_rays(self.model, px)
+        want_sigma = self.with_sigma and not (cov is None and not s_rig and self._tt_cov is None)
+        if want_sigma:
+            rays, ray_du = pixel_rays_and_column_derivative(self.model, px)
+        else:
+            rays, ray_du = pixel_rays(self.model, px), None
         pts, valid = triangulate_rays(rays, plane, self.min_cos)
         pts, rays, pxk = pts[valid], rays[valid], px[valid]
         turntable = self.rig.turntable
         obj = turntable.camera_to_object(pts, turntable_step)
-        if not self.with_sigma or (cov is None and not s_rig and self._tt_cov is None):
+        if not want_sigma:
             # a rig without uncertainty: a sigma from the stripe alone would pass for the whole error
             return TriangulatedPoints(obj, pts, pxk, None, valid)
         s_px = None
@@ -300,9 +334,8 @@ class Triangulator:
         cov_obj = L @ point_covariance(rays, pts, plane, cov, None, None) @ L.T
         noise = None
         if s_px is not None:
-            du = ray_column_derivative(self.model, pxk)
-            noise = column_noise_vectors(rays, pts, plane, du, s_px) @ L.T
+            noise = column_noise_vectors(rays, pts, plane, ray_du[valid], s_px) @ L.T
             cov_obj = cov_obj + noise[:, :, None] * noise[:, None, :]
         if self._tt_cov is not None:
-            cov_obj = cov_obj + turntable_covariance(turntable, pts, turntable_step, *self._tt_cov)
+            cov_obj = cov_obj + turntable_covariance(turntable, pts, turntable_step, *self._tt_cov, parts=self._tt_parts)
         return TriangulatedPoints(obj, pts, pxk, worst_sigma(cov_obj), valid, cov_obj, noise)
