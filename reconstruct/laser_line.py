@@ -327,7 +327,7 @@ def _fit_windows(
     lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, half_window: int, iterations: int,
     noise_sigma: float,
 ) -> _Fit:
-    h, w = lc.shape
+    w = lc.shape[1]
     r = max(2, int(half_window))
     kw = 2 * r + 1
     c0 = c0.astype(np.intp)
@@ -953,7 +953,9 @@ def extract_laser_line(
     strongest = np.zeros(h)
     strongest[line_rows] = ranked.cols[first]
     reference = _track_reference(strongest, detected, int(track_rows))[line_rows]
-    fields = (ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated, ranked.centre_sigma)
+    fields = (
+        ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated, ranked.centre_sigma
+    )
     if ranked.multi:
         # The first candidate near the expected column (strongest first), else the strongest.
         cand = _candidate_table(h, int(candidates), ranked)
@@ -1021,11 +1023,13 @@ def _finish(
             rows, cols, peak, width, conf, saturated, centre_sigma = (
                 a[keep] for a in (rows, cols, peak, width, conf, saturated, centre_sigma)
             )
-    f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
+    cols, peak, width, centre_sigma = (
+        np.asarray(a, dtype=np.float64) for a in (cols, peak, width, centre_sigma)
+    )
     return LaserLine(
-        np.asarray(rows, dtype=np.int64), f64(cols), f64(peak), f64(width),
-        _clamp(f64(conf).copy(), 0.0, 1.0), np.asarray(saturated, dtype=bool), float(sigma),
-        float(thr), f64(centre_sigma),
+        np.asarray(rows, dtype=np.int64), cols, peak, width,
+        _clamp(np.array(conf, dtype=np.float64), 0.0, 1.0), np.asarray(saturated, dtype=bool),
+        float(sigma), float(thr), centre_sigma,
     )
 
 
