@@ -1244,7 +1244,7 @@ def accuracy_report(points: np.ndarray | ScanInput, reference: ReferenceObject |
         if scan.mesh is not None:
             mt = deviation_stats(truth.distance(pts))  # pts are the mesh's surface samples
             samples = truth.surface_samples(truth_samples)
-            tm = deviation_stats(mesh_distance(_fine_mesh(scan.mesh), samples, candidates=32))
+            tm = deviation_stats(mesh_distance(scan.mesh, samples))
         truth_cmp = TruthComparison(deviation_stats(truth_err), truth.analytic, mt, tm)
     if sig is not None:
         split = dict(residual_mm=fit.residuals, sigma_noise_mm=sig_n, inliers=fit.inliers)
@@ -1262,22 +1262,6 @@ def accuracy_report(points: np.ndarray | ScanInput, reference: ReferenceObject |
             warnings.append("the mesh is not watertight: its volume means little")
     return AccuracyReport(ref, scan, fit, nominal, dims, deviation_stats(fit.residuals), deviation_stats(d_nom),
                           coverage, truth_cmp, hon, mesh_metrics, warnings, d_nom, truth_err)
-
-
-def _fine_mesh(mesh: Any, max_edge_mm: float = 2.0, max_faces: int = 2_000_000) -> Any:
-    """The mesh with no edge longer than ``max_edge_mm`` (for :func:`mesh_distance`, whose candidate
-    search by triangle centroids needs small triangles)."""
-    import trimesh
-
-    v, f = np.asarray(mesh.vertices, float), np.asarray(mesh.faces)
-    edges = np.linalg.norm(v[f[:, [1, 2, 0]]] - v[f], axis=2).max()
-    if edges <= max_edge_mm:
-        return mesh
-    area = float(mesh.area)
-    if area / (0.43 * max_edge_mm**2) > max_faces:  # too many: coarser
-        max_edge_mm = math.sqrt(area / (0.43 * max_faces))
-    v2, f2 = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge_mm, max_iter=20)
-    return trimesh.Trimesh(v2, f2, process=False)
 
 
 def choose_reference(points: np.ndarray, references: list[ReferenceObject | Path | str], *,

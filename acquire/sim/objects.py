@@ -169,54 +169,17 @@ def surface_distance(obj: ReferenceObject, points_obj: np.ndarray, mesh: trimesh
     return mesh_distance(mesh, q)
 
 
-def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray, candidates: int = 24) -> np.ndarray:
-    """Unsigned distance (N,) from points (N,3) to a triangle mesh (exact point-triangle distances
-    to the ``candidates`` triangles whose centroids are nearest; exact for meshes whose triangles are
-    small against the points' distance to the surface)."""
-    from scipy.spatial import cKDTree
+def mesh_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    """Unsigned distance (N,) mm from points (N,3) to a triangle mesh: exact point-to-triangle
+    distances through libigl's AABB tree (gpytoolbox ``squared_distance``)."""
+    import gpytoolbox
 
-    tri = np.asarray(mesh.triangles, dtype=float)
-    tree = cKDTree(tri.mean(axis=1))
-    k = min(candidates, len(tri))
-    _, cand = tree.query(points, k=k)
-    cand = np.asarray(cand).reshape(len(points), k)
-    d = _point_triangle_distance(np.repeat(points, k, axis=0), tri[cand.ravel()])
-    return d.reshape(len(points), k).min(axis=1)
-
-
-def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Distance (M,) from points (M,3) to triangles (M,3,3) (Ericson's closest-point regions)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = 1.0 / (va + vb + vc)
-        v, w = vb * denom, vc * denom
-        closest = a + ab * v[:, None] + ac * w[:, None]  # inside the face
-        # edges and vertices
-        t_ab = d1 / (d1 - d3)
-        t_ac = d2 / (d2 - d6)
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-    cases = [
-        ((d1 <= 0) & (d2 <= 0), a),
-        ((d3 >= 0) & (d4 <= d3), b),
-        ((d6 >= 0) & (d5 <= d6), c),
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * t_ab[:, None]),
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[:, None]),
-        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + (c - b) * t_bc[:, None]),
-    ]
-    done = np.zeros(len(p), bool)
-    out = closest.copy()
-    for mask, q in cases:
-        m = mask & ~done
-        out[m] = q[m]
-        done |= m
-    return np.linalg.norm(p - out, axis=1)
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    if len(p) == 0:
+        return np.zeros(0)
+    d2, _, _ = gpytoolbox.squared_distance(p, np.asarray(mesh.vertices, dtype=np.float64),
+                                           np.asarray(mesh.faces, dtype=np.int32), use_cpp=True)
+    return np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64).reshape(-1), 0.0))
 
 
 def _segment_distance(x: np.ndarray, y: np.ndarray, a: tuple[float, float], b: tuple[float, float]) -> np.ndarray:

@@ -102,3 +102,15 @@ def test_reference_objects_and_their_true_surface():
     side_n = np.array([h, 0.0, rb - rt]) / np.hypot(h, rb - rt)
     p_side = np.array([(rb + rt) / 2, 0.0, h / 2]) + side_n
     assert surface_distance(cone, np.array([p_side, [0.0, 0.0, h + 2.0]])) == pytest.approx([1.0, 2.0])
+
+
+def test_mesh_distance_is_exact_on_a_box():
+    import trimesh
+
+    from acquire.sim.objects import mesh_distance
+
+    box = trimesh.creation.box(extents=(20.0, 10.0, 4.0))  # few, large triangles
+    pts = np.array([[0.0, 0.0, 5.0], [13.0, 0.0, 0.0], [13.0, 8.0, 5.0], [0.0, 0.0, 0.0], [9.0, 4.0, 1.0]])
+    want = [3.0, 3.0, np.sqrt(3**2 + 3**2 + 3**2), 2.0, 1.0]  # above, beside, off a corner, inside, inside
+    np.testing.assert_allclose(mesh_distance(box, pts), want, atol=1e-9)
+    assert mesh_distance(box, np.zeros((0, 3))).shape == (0,)
