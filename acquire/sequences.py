@@ -29,12 +29,15 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from acquire.capture import KINDS, CaptureWriter, Frame, read_capture
 from acquire.device import LaserInfo, Scanner
 from calib.boards import BoardSpec
 from calib.errors import FabScanError
 
 TURNTABLE = "turntable"
+LASER_FRAMES = {"blue": 0, "green": 1, "red": 2, "colour": None}  # BGR channel a scan's laser frames keep
 
 
 @dataclass
@@ -57,6 +60,10 @@ class SequenceOptions:
     texture_light: int = 200
     board_light: int = 200
     alternate_laser_sweep: bool = True  # stepper lasers: sweep back at every other turntable position
+    # scans store their laser and background frames as the laser's colour channel only (a grey PNG):
+    # "red", "green" or "blue" — the one channel `reconstruct` reads, a third of the bytes to write
+    # and decode — or "colour" to keep the camera's frames. Texture frames always stay in colour.
+    laser_frames: str = "red"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -243,11 +250,14 @@ def run_capture(
         stored = cap.extra.get("sequence")
         if not isinstance(stored, dict):
             raise FabScanError(f"{out}: capture.json has no 'sequence' options to resume with")
-        # captures planned before the sweep alternated keep their plan
-        options = SequenceOptions.from_dict({"alternate_laser_sweep": False, **stored})
+        # captures planned before the sweep alternated keep their plan, and those from before frames were
+        # stored as the laser's channel keep their colour frames
+        options = SequenceOptions.from_dict({"alternate_laser_sweep": False, "laser_frames": "colour", **stored})
         writer = CaptureWriter.resume(out)
     else:
         options = options or SequenceOptions()
+        if options.laser_frames not in LASER_FRAMES:
+            raise FabScanError(f"laser frames '{options.laser_frames}' is not one of {', '.join(LASER_FRAMES)}")
         board_entry = None if board is None or kind == "scan" else board.to_dict()
         base = getattr(device, "board_base_mm", None)
         base = base if isinstance(base, (int, float)) else None  # a device without it (or a test double)
@@ -260,6 +270,7 @@ def run_capture(
             device=device.info(), overwrite=overwrite, sequence=options.to_dict(),
         )
     plan = plan_capture(kind, device.lasers, device.turntable_steps_per_revolution, options)
+    channel = LASER_FRAMES[options.laser_frames]
     done = writer.frames
     if len(done) > len(plan):
         raise FabScanError(f"{out}: holds {len(done)} frames, more than its plan of {len(plan)}")
@@ -320,6 +331,8 @@ def run_capture(
                 device.set_light(shot.light)
                 light = shot.light
             image = device.grab()
+            if kind == "scan" and channel is not None and shot.role in ("laser", "background") and image.ndim == 3:
+                image = np.ascontiguousarray(image[:, :, channel])
             frame = writer.add_frame(image, shot.role, shot.turntable_step, shot.laser, shot.laser_step)
             taken += 1
             if on_frame is not None:

@@ -90,6 +90,8 @@ class SimulatedCameraSource:
             self.sim.light = int(light)
             self._image = self.sim.grab()
             self.rendered[image_key(self._image)] = state
+            if self._image.ndim == 3:  # a scan keeps laser and background frames as the red channel
+                self.rendered[image_key(np.ascontiguousarray(self._image[:, :, 2]))] = state
             self._last = state
         return True, self._image.copy()
 

@@ -77,9 +77,34 @@ def test_two_lasers_scan(tmp_path):
     cap = read_capture(cap_dir)
     assert [(f.role, f.laser) for f in cap.frames[:3]] == [("background", None), ("laser", 0), ("laser", 1)]
     assert [las["id"] for las in cap.lasers] == [0, 1]
+    # laser and background frames keep only the red channel (a grey PNG), what reconstruct reads
+    assert all(cap.image(f).ndim == 2 for f in cap.frames)
     # each laser's frame shows its own line: different places in the image
-    a, b = (cap.image(f)[:, :, 2].astype(int) - cap.image(cap.frames[0])[:, :, 2] for f in cap.frames[1:3])
+    a, b = (cap.image(f).astype(int) - cap.image(cap.frames[0]) for f in cap.frames[1:3])
     assert abs(int(np.argmax(a.sum(axis=0))) - int(np.argmax(b.sum(axis=0)))) > 20
+
+
+def test_laser_frames_channel_or_colour(tmp_path):
+    """A scan stores its laser and background frames as the red channel, pixel for pixel the colour
+    frame's; texture frames stay in colour; --laser-frames colour keeps everything in colour."""
+    red, colour = tmp_path / "red", tmp_path / "colour"
+    opts = dict(scene=CONE, preset="small", seed=2, scan_positions=2)
+    simulate_capture("scan", red, **opts)
+    simulate_capture("scan", colour, laser_frames="colour", **opts)
+    a, b = read_capture(red), read_capture(colour)
+    for fa, fb in zip(a.frames, b.frames):
+        ia, ib = a.image(fa), b.image(fb)
+        assert ib.ndim == 3
+        if fa.role == "texture":
+            np.testing.assert_array_equal(ia, ib)
+        else:
+            assert ia.ndim == 2
+            np.testing.assert_array_equal(ia, ib[:, :, 2])
+    assert sum((red / f.file).stat().st_size for f in a.frames if f.role != "texture") < 0.5 * sum(
+        (colour / f.file).stat().st_size for f in b.frames if f.role != "texture")
+    with pytest.raises(FabScanError, match="laser frames 'purple' is not one of blue, green, red, colour"):
+        simulate_capture("scan", tmp_path / "bad", laser_frames="purple", **opts)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_resume_loses_and_repeats_nothing(tmp_path):
