@@ -83,6 +83,16 @@ class FirmwarePins:
         return self.last
 
 
+def open_camera_as(monkeypatch, source) -> None:
+    """``acquire --camera 0`` opens ``source`` (the virtual scanner over the firmware's pins)."""
+    def open_video_capture(src):
+        assert src == 0  # --camera 0
+        source.opened = True
+        return source
+
+    monkeypatch.setattr(camera_module, "open_video_capture", open_video_capture)
+
+
 @pytest.fixture
 def rig(firmware_build, monkeypatch):
     """A harness, the pins it drives and the camera over them; ``acquire --camera 0`` opens that camera."""
@@ -95,12 +105,7 @@ def rig(firmware_build, monkeypatch):
 
     pins = FirmwarePins(start())
     source = SimulatedCameraSource(SimScanner(CONE, preset="small"), pins)
-    def open_video_capture(src):
-        assert src == 0  # --camera 0
-        source.opened = True
-        return source
-
-    monkeypatch.setattr(camera_module, "open_video_capture", open_video_capture)
+    open_camera_as(monkeypatch, source)
     yield pins, source, start
     for h in started:
         h.stop()

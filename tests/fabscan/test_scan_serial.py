@@ -19,10 +19,9 @@ TESTS = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(TESTS / "firmware"))
 sys.path.insert(0, str(TESTS / "acquire"))
 from fabscan_harness import Harness, build_firmware  # noqa: E402
-from test_e2e_simavr import FirmwarePins  # noqa: E402
+from test_e2e_simavr import FirmwarePins, open_camera_as  # noqa: E402
 from test_hardware import SimulatedCameraSource  # noqa: E402
 
-from acquire import camera as camera_module  # noqa: E402
 from acquire.capture import read_capture  # noqa: E402
 from acquire.sim import SimScanner  # noqa: E402
 from acquire.sim.truth import write_static_truth  # noqa: E402
@@ -37,13 +36,7 @@ def scanner(monkeypatch):
     harness = Harness(build_firmware())
     pins = FirmwarePins(harness)
     source = SimulatedCameraSource(SimScanner(CONE, preset="small"), pins)
-
-    def open_video_capture(src):
-        assert src == 0  # --camera 0
-        source.opened = True
-        return source
-
-    monkeypatch.setattr(camera_module, "open_video_capture", open_video_capture)
+    open_camera_as(monkeypatch, source)
     yield harness, source
     harness.stop()
 
