@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import median_filter
+from scipy.ndimage import maximum_filter1d, median_filter
 
 from calib.errors import FabScanError
 
@@ -905,6 +905,7 @@ def extract_laser_line(
     track_rows: int = 10,
     max_jump: float | None = None,
     min_run: int = 5,
+    dim_ratio: float = 0.5,
     half_window: int = 12,
     iterations: int = 2,
 ) -> LaserLine:
@@ -923,6 +924,9 @@ def extract_laser_line(
     max_jump: largest column change (px) between neighbouring rows of one run of the stripe;
         default 3 px + 2 median stripe sigmas.
     min_run: runs of fewer consecutive rows than this are dropped as speckle (1 keeps everything).
+    dim_ratio: with min_run > 1, a row whose peak is below this fraction of the brightest row of its
+        run within +-DIM_ROWS rows is dropped (a stripe cut by a laser shadow's edge or dimmed toward
+        the laser's terminator, centred off the plane; see :func:`_dimmed_rows`); 0 keeps them.
     half_window, iterations: as in :func:`fit_stripe_centres`.
     Returns a LaserLine (positions in px, pixel-centre convention, rows of the input image).
     Raises LaserLineInputError (a ValueError) on unusable input.
@@ -933,10 +937,11 @@ def extract_laser_line(
         raise LaserLineInputError(f"min_run must be at least 1, got {min_run}")
     if max_jump is not None:
         max_jump = _check_positive("max_jump", max_jump)
+    dim_ratio = _check_positive("dim_ratio", dim_ratio, allow_zero=True)
     if int(candidates) == 1:
         return _single_peak(
             laser, background, channel, mask, min_peak, noise_k, int(min_run), max_jump,
-            half_window, iterations,
+            half_window, iterations, dim_ratio,
         )
     h = _check_frame("laser", laser).shape[0]
     ranked = _ranked_candidates(
@@ -970,14 +975,14 @@ def extract_laser_line(
     conf = conf * np.where(has_near, 1.0, 0.5)
     return _finish(
         line_rows, cols, peak, width, conf, sat, csig, ranked.noise_sigma, ranked.threshold,
-        int(min_run), jump,
+        int(min_run), jump, dim_ratio,
     )
 
 
 def _single_peak(
     laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None,
     min_peak: float | None, noise_k: float, min_run: int, max_jump: float | None,
-    half_window: int, iterations: int,
+    half_window: int, iterations: int, dim_ratio: float = 0.0,
 ) -> LaserLine:
     """The strongest candidate of each row, no continuity vote; runs shorter than min_run dropped."""
     ranked = _ranked_candidates(
@@ -988,7 +993,7 @@ def _single_peak(
     jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(ranked.width)
     return _finish(
         ranked.rows, ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated,
-        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump,
+        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump, dim_ratio,
     )
 
 
@@ -1008,10 +1013,11 @@ def _track_reference(cols: np.ndarray, detected: np.ndarray, half: int) -> np.nd
 def _finish(
     rows: np.ndarray, cols: np.ndarray, peak: np.ndarray, width: np.ndarray, conf: np.ndarray,
     saturated: np.ndarray, centre_sigma: np.ndarray, sigma: float, thr: float, min_run: int,
-    jump: float,
+    jump: float, dim_ratio: float = 0.0,
 ) -> LaserLine:
-    """Drop runs of consecutive rows shorter than min_run (speckle) and the dim end rows of each run
-    (see :func:`_dim_run_ends`), then pack the result. min_run 1 keeps everything."""
+    """Drop runs of consecutive rows shorter than min_run (speckle), the dim end rows of each run
+    (see :func:`_dim_run_ends`) and the rows much dimmer than their run nearby (see
+    :func:`_dimmed_rows`, when dim_ratio > 0), then pack the result. min_run 1 keeps everything."""
     if min_run > 1 and rows.size:
         linked = rows[1:] - rows[:-1] == 1
         linked &= np.abs(cols[1:] - cols[:-1]) <= jump
@@ -1019,6 +1025,8 @@ def _finish(
         np.cumsum(~linked, out=run_id[1:])
         keep = np.bincount(run_id)[run_id] >= min_run
         keep &= ~_dim_run_ends(run_id, peak)
+        if dim_ratio > 0:
+            keep &= ~_dimmed_rows(run_id, peak, dim_ratio)
         if not keep.all():
             rows, cols, peak, width, conf, saturated, centre_sigma = (
                 a[keep] for a in (rows, cols, peak, width, conf, saturated, centre_sigma)
@@ -1062,6 +1070,35 @@ def _dim_run_ends(run_id: np.ndarray, peak: np.ndarray) -> np.ndarray:
         if peak[b - 1] < EDGE_PEAK_RATIO * _median(peak[b - 1 - m : b - 1]):
             out[b - 1] = True
     return out
+
+
+DIM_ROWS = 10
+"""The reference of :func:`_dimmed_rows` is the brightest row of the same run within this many rows."""
+
+
+def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float) -> np.ndarray:
+    """(N,) bool: rows whose peak is below ``ratio`` times the brightest peak of their run within
+    +-DIM_ROWS rows.
+
+    The stripe dims along a run where the sheet reaches the surface only in part: in the penumbra of
+    a laser shadow (an ear between the laser and the head lets only one flank of the 0.4 mm thick
+    sheet through) or toward the laser's terminator (the irradiance falls to 0 across the sheet's
+    footprint). There the profile across the row is the sheet's Gaussian cut or weighted on one
+    side, still Gaussian-looking after the optics' blur (its fit residual is not larger), but centred
+    up to a sheet sigma off the plane: on the simulated bunny such rows are ~6 % of the points and
+    half of those > 0.2 mm off the surface. On a textured object a dark patch within DIM_ROWS rows
+    of a bright one (albedo ratio < ``ratio``) loses its rows too.
+    run_id: (N,) run index of each row, non-decreasing; peak: (N,) fitted amplitude, DN.
+    """
+    n = run_id.size
+    if n == 0:
+        return np.zeros(0, bool)
+    # Runs laid out with DIM_ROWS empty slots between them, so that one running maximum serves all.
+    at = np.arange(n) + run_id * DIM_ROWS
+    spread = np.zeros(int(at[-1]) + 1)
+    spread[at] = peak
+    ref = maximum_filter1d(spread, 2 * DIM_ROWS + 1, mode="constant")[at]
+    return peak < ratio * ref
 
 
 def _median(x: np.ndarray) -> float:

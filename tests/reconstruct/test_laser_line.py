@@ -43,7 +43,9 @@ def errors(sigma: float, frames: int, rng: np.random.Generator, **noise: float) 
         laser, background = synthetic_stripe_pair(
             x0, W, sigma=sigma, peak=rng.uniform(60, 250, H), rng=rng, **noise
         )
-        line = extract_laser_line(laser, background)
+        # Rows' peaks drawn independently over 60..250 DN: a neighbour 2-4x brighter is no shadow's
+        # edge here, so the dim-row rule is off (it drops rows, it does not move any centre).
+        line = extract_laser_line(laser, background, dim_ratio=0)
         assert len(line) == H, "a row with a clear stripe was lost"
         ours.append(line.cols - x0[line.rows])
         rows, cols = horus_laser_line(laser, background)
@@ -89,7 +91,7 @@ def test_single_peak_path_bias_and_rms(sigma: float) -> None:
         laser, background = synthetic_stripe_pair(
             x0, W, sigma=sigma, peak=rng.uniform(60, 250, H), rng=rng, **REALISTIC
         )
-        line = extract_laser_line(laser, background, candidates=1)
+        line = extract_laser_line(laser, background, candidates=1, dim_ratio=0)  # see errors()
         assert len(line) == H
         es.append(line.cols - x0[line.rows])
     e = np.concatenate(es)
@@ -115,7 +117,7 @@ def test_centre_sigma_matches_the_observed_error(sigma: float, noise: str) -> No
         laser, background = synthetic_stripe_pair(
             x0, W, sigma=sigma, peak=rng.uniform(60, 250, H), rng=rng, **BENCH_NOISE[noise]
         )
-        line = extract_laser_line(laser, background)
+        line = extract_laser_line(laser, background, dim_ratio=0)  # independent peaks: see errors()
         found += len(line)
         assert np.all(np.isfinite(line.centre_sigma)) and np.all(line.centre_sigma > 0)
         z.append((line.cols - x0[line.rows]) / line.centre_sigma)
@@ -153,8 +155,8 @@ def test_colour_bands_give_the_grey_result(monkeypatch: pytest.MonkeyPatch) -> N
     mask = np.zeros((H, W), bool)
     mask[30:200, 20:300] = True
     for kw in ({}, {"mask": mask}):
-        a = extract_laser_line(laser, background, candidates=1, **kw)
-        b = extract_laser_line(grey_l, grey_b, candidates=1, **kw)
+        a = extract_laser_line(laser, background, candidates=1, dim_ratio=0, **kw)  # see errors()
+        b = extract_laser_line(grey_l, grey_b, candidates=1, dim_ratio=0, **kw)
         np.testing.assert_array_equal(a.rows, b.rows)
         np.testing.assert_allclose(a.cols, b.cols, rtol=0, atol=1e-9)
         assert a.noise_sigma == b.noise_sigma
@@ -227,6 +229,31 @@ def test_dim_end_rows_of_a_run_are_dropped() -> None:
     assert fast.rows.min() == 51 and fast.rows.max() == 198
     everything = extract_laser_line(laser, background, min_run=1)
     assert everything.rows.min() == 50 and everything.rows.max() == 199
+
+
+def test_rows_dimmed_by_a_laser_shadow_are_dropped() -> None:
+    # A laser shadow's penumbra (simulated bunny: an ear between the laser and the head): only one
+    # flank of the sheet reaches the surface, so the row's stripe is dim and centred ~1 px off the
+    # plane's line, while looking Gaussian. Rows 120-131 mid-run, and the run's last rows fading in.
+    rng = np.random.default_rng(17)
+    x0 = np.full(H, np.nan)
+    x0[40:200] = 150.3 + 0.05 * np.arange(160)
+    peak = np.linspace(160.0, 110.0, H)  # a slow fall along the stripe (distance, incidence) is kept
+    seen = x0.copy()
+    seen[120:132] += 1.2
+    peak[120:132] = 45.0
+    seen[190:200] += np.linspace(0.4, 1.5, 10)
+    peak[190:200] = np.linspace(55.0, 15.0, 10)
+    laser, background = synthetic_stripe_pair(seen, W, sigma=1.5, peak=peak, rng=rng, **REALISTIC)
+    shadowed = np.r_[120:132, 190:200]
+    for candidates in (3, 1):
+        line = extract_laser_line(laser, background, candidates=candidates)
+        assert not np.isin(shadowed, line.rows).any()
+        assert np.setdiff1d(np.r_[40:190], np.r_[120:132]).size == np.isin(line.rows, np.r_[40:190]).sum()
+        assert np.max(np.abs(line.cols - x0[line.rows])) < 0.3
+        kept = extract_laser_line(laser, background, candidates=candidates, dim_ratio=0)
+        assert np.isin(shadowed, kept.rows).sum() >= 19  # without the rule the shifted rows stay
+        assert np.max(np.abs(kept.cols - x0[kept.rows])) > 1.0
 
 
 def test_saturated_plateau_gives_its_centre() -> None:
@@ -303,7 +330,8 @@ def test_real_ciclop_frame() -> None:
         pytest.skip(f"real data absent: {CICLOP.resolve()} (see DESIGN.md, Real data)")
     laser = cv2.imread(str(CICLOP / "laser.png"))
     background = cv2.imread(str(CICLOP / "laser_background.png"))
-    line = extract_laser_line(laser, background)  # red channel, as stored (960 wide, 1280 tall)
+    # red channel, as stored (960 wide, 1280 tall); the dim-row rule off for the continuity check
+    line = extract_laser_line(laser, background, dim_ratio=0)
     rows, cols = line.rows, line.cols
     # Looked at: the stripe crosses the bust from row ~51 (top of the helmet) to ~1123 (its base,
     # where it meets the turntable), always between columns 500 and 600; below the base the laser
@@ -317,3 +345,10 @@ def test_real_ciclop_frame() -> None:
     assert np.all((cols[on_object] > 495) & (cols[on_object] < 605))
     rest = ~on_object
     assert np.all((rows[rest] >= 1215) & (np.abs(cols[rest] - 778) < 8)), "points in the background"
+    # With it (the default): the rows 2-4x dimmer than the stripe within 10 rows go, 30 of the 1072
+    # on the bust (the helmet's brim rows ~238-267 and ~525-532, where the stripe slides sideways over
+    # a surface turning away from the laser, and the last rows at the base), nothing else changes.
+    default = extract_laser_line(laser, background)
+    assert np.isin(default.rows, rows).all()
+    np.testing.assert_array_equal(default.cols, cols[np.isin(rows, default.rows)])
+    assert 0 < np.setdiff1d(obj_rows, default.rows).size <= 40
