@@ -893,6 +893,11 @@ def _local_maxima(diff: np.ndarray, sep: int, thr: float) -> tuple[np.ndarray, n
     return pts[:, 1].astype(np.intp), pts[:, 0].astype(np.intp)
 
 
+RECONSTRUCT_DIM_RATIO = 0.5
+"""The ``dim_ratio`` `reconstruct` extracts with: rows dimmer than half their run's brightest within
+``DIM_ROWS`` rows are not triangulated (simulated bunny, true rig: 0.085 -> 0.054 mm RMS; docs/reconstruct.md)."""
+
+
 def extract_laser_line(
     laser: np.ndarray,
     background: np.ndarray,
@@ -905,7 +910,7 @@ def extract_laser_line(
     track_rows: int = 10,
     max_jump: float | None = None,
     min_run: int = 5,
-    dim_ratio: float = 0.5,
+    dim_ratio: float = 0.0,
     half_window: int = 12,
     iterations: int = 2,
 ) -> LaserLine:
@@ -926,7 +931,9 @@ def extract_laser_line(
     min_run: runs of fewer consecutive rows than this are dropped as speckle (1 keeps everything).
     dim_ratio: with min_run > 1, a row whose peak is below this fraction of the brightest row of its
         run within +-DIM_ROWS rows is dropped (a stripe cut by a laser shadow's edge or dimmed toward
-        the laser's terminator, centred off the plane; see :func:`_dimmed_rows`); 0 keeps them.
+        the laser's terminator, centred off the plane; see :func:`_dimmed_rows`); 0 (the default: the
+        stripe is found in every row it crosses) keeps them. `reconstruct` drops them
+        (:data:`RECONSTRUCT_DIM_RATIO`) before triangulating.
     half_window, iterations: as in :func:`fit_stripe_centres`.
     Returns a LaserLine (positions in px, pixel-centre convention, rows of the input image).
     Raises LaserLineInputError (a ValueError) on unusable input.

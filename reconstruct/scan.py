@@ -34,7 +34,7 @@ from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
 from calib.fileformat import write_json_atomic
 from calib.rig import Rig, read_rig
-from reconstruct.laser_line import extract_laser_line
+from reconstruct.laser_line import RECONSTRUCT_DIM_RATIO, extract_laser_line
 from reconstruct.pointcloud import (PointCloud, cylinder_roi_mask, estimate_normals, lower_limit_mask,
                                     merge_clouds, statistical_outlier_mask)
 from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator
@@ -71,7 +71,8 @@ class ReconstructOptions:
     statistical outlier removal (None: off). workers: parallel workers (default: CPU count);
     parallel: ``thread`` or ``process``. colour: sample the nearest texture frame. sigma: per-point
     standard deviation where the rig has uncertainty. min_cos: rays with ``|n·r|`` below it are dropped.
-    extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line`.
+    extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line` (default: drop rows
+    dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`).
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
     """
 
@@ -90,7 +91,7 @@ class ReconstructOptions:
     sigma: bool = True
     min_cos: float = DEFAULT_MIN_COS
     mesh_depth: int | None = None
-    extract: dict[str, Any] = field(default_factory=dict)
+    extract: dict[str, Any] = field(default_factory=lambda: {"dim_ratio": RECONSTRUCT_DIM_RATIO})
     progress: bool | None = None
 
     def check(self) -> None:

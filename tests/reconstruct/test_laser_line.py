@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from reconstruct.laser_line import (
+    RECONSTRUCT_DIM_RATIO,
     LaserLineInputError,
     estimate_noise_sigma,
     extract_laser_line,
@@ -247,7 +248,7 @@ def test_rows_dimmed_by_a_laser_shadow_are_dropped() -> None:
     laser, background = synthetic_stripe_pair(seen, W, sigma=1.5, peak=peak, rng=rng, **REALISTIC)
     shadowed = np.r_[120:132, 190:200]
     for candidates in (3, 1):
-        line = extract_laser_line(laser, background, candidates=candidates)
+        line = extract_laser_line(laser, background, candidates=candidates, dim_ratio=RECONSTRUCT_DIM_RATIO)
         assert not np.isin(shadowed, line.rows).any()
         assert np.setdiff1d(np.r_[40:190], np.r_[120:132]).size == np.isin(line.rows, np.r_[40:190]).sum()
         assert np.max(np.abs(line.cols - x0[line.rows])) < 0.3
@@ -330,8 +331,8 @@ def test_real_ciclop_frame() -> None:
         pytest.skip(f"real data absent: {CICLOP.resolve()} (see DESIGN.md, Real data)")
     laser = cv2.imread(str(CICLOP / "laser.png"))
     background = cv2.imread(str(CICLOP / "laser_background.png"))
-    # red channel, as stored (960 wide, 1280 tall); the dim-row rule off for the continuity check
-    line = extract_laser_line(laser, background, dim_ratio=0)
+    # red channel, as stored (960 wide, 1280 tall); the extractor's default finds every row
+    line = extract_laser_line(laser, background)
     rows, cols = line.rows, line.cols
     # Looked at: the stripe crosses the bust from row ~51 (top of the helmet) to ~1123 (its base,
     # where it meets the turntable), always between columns 500 and 600; below the base the laser
@@ -345,10 +346,10 @@ def test_real_ciclop_frame() -> None:
     assert np.all((cols[on_object] > 495) & (cols[on_object] < 605))
     rest = ~on_object
     assert np.all((rows[rest] >= 1215) & (np.abs(cols[rest] - 778) < 8)), "points in the background"
-    # With it (the default): the rows 2-4x dimmer than the stripe within 10 rows go, 30 of the 1072
+    # With reconstruct's dim-row rule: the rows 2-4x dimmer than the stripe within 10 rows go, 30 of the 1072
     # on the bust (the helmet's brim rows ~238-267 and ~525-532, where the stripe slides sideways over
     # a surface turning away from the laser, and the last rows at the base), nothing else changes.
-    default = extract_laser_line(laser, background)
+    default = extract_laser_line(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO)
     assert np.isin(default.rows, rows).all()
     np.testing.assert_array_equal(default.cols, cols[np.isin(rows, default.rows)])
     assert 0 < np.setdiff1d(obj_rows, default.rows).size <= 40
