@@ -611,7 +611,7 @@ class DeviationStats:
     n_outliers: int
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+        return _fields_dict(self)
 
 
 def deviation_stats(d: np.ndarray) -> DeviationStats:
@@ -810,7 +810,7 @@ class HonestyPart:
     ratio: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+        return _fields_dict(self)
 
 
 @dataclass(frozen=True)
@@ -845,8 +845,7 @@ class Honesty:
     shared: HonestyPart | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        d = {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.__dict__.items()
-             if k not in ("per_point", "shared")}
+        d = _fields_dict(self, skip=("per_point", "shared"))
         return d | {"within_2sigma_expected": 0.9545,
                     "per_point": self.per_point.to_dict() if self.per_point else None,
                     "shared": self.shared.to_dict() if self.shared else None}
@@ -984,6 +983,11 @@ class AccuracyReport:
 
 def _finite_or_none(v: float | None) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _fields_dict(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A dataclass's fields for JSON, non-finite floats as None."""
+    return {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in obj.__dict__.items() if k not in skip}
 
 
 def _jsonable(x: Any) -> Any:
