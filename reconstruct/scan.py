@@ -590,7 +590,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             task = progress.task("mesh", None, "screened Poisson")
             attempts = []
             for depth in _mesh_depths(cloud, options):
-                mesh = mesh_turntable_scan(cloud, depth=depth, viewpoints=viewpoints)
+                mesh = mesh_turntable_scan(cloud, depth=depth)  # normals already face their cameras
                 attempts.append({"depth": mesh.depth, "ok": mesh.check.ok, "problems": mesh.check.problems()})
                 if mesh.check.ok:
                     break
