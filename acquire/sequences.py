@@ -217,6 +217,13 @@ class CaptureSummary:
     resumed_from: int = 0
 
 
+def _laser_channel(options: SequenceOptions, out: Path) -> int | None:
+    """The BGR channel a scan's laser and background frames keep (None: colour); a one-line error else."""
+    if options.laser_frames not in LASER_FRAMES:
+        raise FabScanError(f"{out}: laser frames '{options.laser_frames}' is not one of {', '.join(LASER_FRAMES)}")
+    return LASER_FRAMES[options.laser_frames]
+
+
 def run_capture(
     kind: str,
     device: Scanner,
@@ -253,11 +260,11 @@ def run_capture(
         # captures planned before the sweep alternated keep their plan, and those from before frames were
         # stored as the laser's channel keep their colour frames
         options = SequenceOptions.from_dict({"alternate_laser_sweep": False, "laser_frames": "colour", **stored})
+        channel = _laser_channel(options, out)
         writer = CaptureWriter.resume(out)
     else:
         options = options or SequenceOptions()
-        if options.laser_frames not in LASER_FRAMES:
-            raise FabScanError(f"laser frames '{options.laser_frames}' is not one of {', '.join(LASER_FRAMES)}")
+        channel = _laser_channel(options, out)
         board_entry = None if board is None or kind == "scan" else board.to_dict()
         base = getattr(device, "board_base_mm", None)
         base = base if isinstance(base, (int, float)) else None  # a device without it (or a test double)
@@ -270,7 +277,6 @@ def run_capture(
             device=device.info(), overwrite=overwrite, sequence=options.to_dict(),
         )
     plan = plan_capture(kind, device.lasers, device.turntable_steps_per_revolution, options)
-    channel = LASER_FRAMES[options.laser_frames]
     done = writer.frames
     if len(done) > len(plan):
         raise FabScanError(f"{out}: holds {len(done)} frames, more than its plan of {len(plan)}")

@@ -105,6 +105,14 @@ def test_laser_frames_channel_or_colour(tmp_path):
     with pytest.raises(FabScanError, match="laser frames 'purple' is not one of blue, green, red, colour"):
         simulate_capture("scan", tmp_path / "bad", laser_frames="purple", **opts)
     assert not (tmp_path / "bad").exists()
+    # a hand-edited capture.json is refused on resume with the same message, nothing taken
+    doc = json.loads((red / "capture.json").read_text())
+    doc["sequence"]["laser_frames"] = "purple"
+    (red / "capture.json").write_text(json.dumps(doc))
+    n = len(doc["frames"])
+    with pytest.raises(FabScanError, match="laser frames 'purple' is not one of"):
+        simulate_capture("scan", red, resume=True, **opts)
+    assert len(read_capture(red).frames) == n
 
 
 def test_resume_loses_and_repeats_nothing(tmp_path):
