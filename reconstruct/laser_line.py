@@ -72,6 +72,8 @@ class LaserLine:
                 the stripe-centre noise of the row's 3D point (random error only: it does not know
                 of a stripe shape that is not Gaussian beyond what the residual shows, nor of speckle
                 that moves the whole profile).
+    dimmed:     bool, the row is one that ``dim_ratio`` / ``dim_extend`` would drop, kept because
+                ``flag_dimmed`` was asked (all False otherwise); None when built by hand.
     """
 
     rows: np.ndarray
@@ -83,6 +85,7 @@ class LaserLine:
     noise_sigma: float
     threshold: float
     centre_sigma: np.ndarray
+    dimmed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.rows.size)
@@ -897,6 +900,11 @@ RECONSTRUCT_DIM_RATIO = 0.5
 """The ``dim_ratio`` `reconstruct` extracts with: rows dimmer than half their run's brightest within
 ``DIM_ROWS`` rows are not triangulated (simulated bunny, true rig: 0.085 -> 0.054 mm RMS; docs/reconstruct.md)."""
 
+RECONSTRUCT_DIM_EXTEND = 0.65
+"""The ``dim_extend`` `reconstruct` extracts with: a dimmed row's neighbours in its run go with it while
+they stay below 0.65 of the brightest nearby (the penumbra's shoulder; simulated bunny, true rig:
+0.054 -> 0.048 mm RMS, 5 % fewer points; docs/reconstruct.md). Chosen on that scene."""
+
 
 def extract_laser_line(
     laser: np.ndarray,
@@ -911,6 +919,8 @@ def extract_laser_line(
     max_jump: float | None = None,
     min_run: int = 5,
     dim_ratio: float = 0.0,
+    dim_extend: float | None = None,
+    flag_dimmed: bool = False,
     half_window: int = 12,
     iterations: int = 2,
 ) -> LaserLine:
@@ -934,6 +944,12 @@ def extract_laser_line(
         the laser's terminator, centred off the plane; see :func:`_dimmed_rows`); 0 (the default: the
         stripe is found in every row it crosses) keeps them. `reconstruct` drops them
         (:data:`RECONSTRUCT_DIM_RATIO`) before triangulating.
+    dim_extend: with dim_ratio > 0, the rows next to a dropped one in its run are dropped too while
+        their peak stays below this fraction of the same reference (hysteresis: a penumbra fades over
+        a few rows, and its shoulder above dim_ratio is still off the plane); None or <= dim_ratio:
+        no extension. `reconstruct` uses :data:`RECONSTRUCT_DIM_EXTEND`.
+    flag_dimmed: keep the rows that dim_ratio / dim_extend would drop and mark them in ``dimmed``
+        (`reconstruct` meshes them but leaves them out of the points file).
     half_window, iterations: as in :func:`fit_stripe_centres`.
     Returns a LaserLine (positions in px, pixel-centre convention, rows of the input image).
     Raises LaserLineInputError (a ValueError) on unusable input.
@@ -945,10 +961,15 @@ def extract_laser_line(
     if max_jump is not None:
         max_jump = _check_positive("max_jump", max_jump)
     dim_ratio = _check_positive("dim_ratio", dim_ratio, allow_zero=True)
+    if dim_extend is not None:
+        dim_extend = _check_positive("dim_extend", dim_extend, allow_zero=True)
+        if dim_extend >= 1.0:
+            raise LaserLineInputError(f"dim_extend must be below 1 (a fraction of the peak nearby), got {dim_extend}")
+    dim = (dim_ratio, dim_ratio if dim_extend is None else max(dim_ratio, dim_extend), bool(flag_dimmed))
     if int(candidates) == 1:
         return _single_peak(
             laser, background, channel, mask, min_peak, noise_k, int(min_run), max_jump,
-            half_window, iterations, dim_ratio,
+            half_window, iterations, dim,
         )
     h = _check_frame("laser", laser).shape[0]
     ranked = _ranked_candidates(
@@ -982,14 +1003,14 @@ def extract_laser_line(
     conf = conf * np.where(has_near, 1.0, 0.5)
     return _finish(
         line_rows, cols, peak, width, conf, sat, csig, ranked.noise_sigma, ranked.threshold,
-        int(min_run), jump, dim_ratio,
+        int(min_run), jump, dim,
     )
 
 
 def _single_peak(
     laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None,
     min_peak: float | None, noise_k: float, min_run: int, max_jump: float | None,
-    half_window: int, iterations: int, dim_ratio: float = 0.0,
+    half_window: int, iterations: int, dim: tuple[float, float, bool] = (0.0, 0.0, False),
 ) -> LaserLine:
     """The strongest candidate of each row, no continuity vote; runs shorter than min_run dropped."""
     ranked = _ranked_candidates(
@@ -1000,7 +1021,7 @@ def _single_peak(
     jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(ranked.width)
     return _finish(
         ranked.rows, ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated,
-        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump, dim_ratio,
+        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump, dim,
     )
 
 
@@ -1020,11 +1041,13 @@ def _track_reference(cols: np.ndarray, detected: np.ndarray, half: int) -> np.nd
 def _finish(
     rows: np.ndarray, cols: np.ndarray, peak: np.ndarray, width: np.ndarray, conf: np.ndarray,
     saturated: np.ndarray, centre_sigma: np.ndarray, sigma: float, thr: float, min_run: int,
-    jump: float, dim_ratio: float = 0.0,
+    jump: float, dim: tuple[float, float, bool] = (0.0, 0.0, False),
 ) -> LaserLine:
     """Drop runs of consecutive rows shorter than min_run (speckle), the dim end rows of each run
     (see :func:`_dim_run_ends`) and the rows much dimmer than their run nearby (see
-    :func:`_dimmed_rows`, when dim_ratio > 0), then pack the result. min_run 1 keeps everything."""
+    :func:`_dimmed_rows`, when dim = (dim_ratio, dim_extend, flag_dimmed) has dim_ratio > 0; kept and
+    marked instead with flag_dimmed), then pack the result. min_run 1 keeps everything."""
+    dimmed = None
     if min_run > 1 and rows.size:
         linked = rows[1:] - rows[:-1] == 1
         linked &= np.abs(cols[1:] - cols[:-1]) <= jump
@@ -1032,12 +1055,17 @@ def _finish(
         np.cumsum(~linked, out=run_id[1:])
         keep = np.bincount(run_id)[run_id] >= min_run
         keep &= ~_dim_run_ends(run_id, peak)
-        if dim_ratio > 0:
-            keep &= ~_dimmed_rows(run_id, peak, dim_ratio)
+        if dim[0] > 0:
+            dimmed = _dimmed_rows(run_id, peak, dim[0], dim[1])
+            if not dim[2]:
+                keep &= ~dimmed
+                dimmed = None
         if not keep.all():
             rows, cols, peak, width, conf, saturated, centre_sigma = (
                 a[keep] for a in (rows, cols, peak, width, conf, saturated, centre_sigma)
             )
+            if dimmed is not None:
+                dimmed = dimmed[keep]
     cols, peak, width, centre_sigma = (
         np.asarray(a, dtype=np.float64) for a in (cols, peak, width, centre_sigma)
     )
@@ -1045,6 +1073,7 @@ def _finish(
         np.asarray(rows, dtype=np.int64), cols, peak, width,
         _clamp(np.array(conf, dtype=np.float64), 0.0, 1.0), np.asarray(saturated, dtype=bool),
         float(sigma), float(thr), centre_sigma,
+        np.zeros(rows.size, bool) if dimmed is None else dimmed,
     )
 
 
@@ -1083,9 +1112,10 @@ DIM_ROWS = 10
 """The reference of :func:`_dimmed_rows` is the brightest row of the same run within this many rows."""
 
 
-def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float) -> np.ndarray:
+def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float, extend: float | None = None) -> np.ndarray:
     """(N,) bool: rows whose peak is below ``ratio`` times the brightest peak of their run within
-    +-DIM_ROWS rows.
+    +-DIM_ROWS rows, and (extend > ratio) the unbroken stretches of rows below ``extend`` times it
+    that hold such a row (hysteresis, as in Canny's edge thresholds).
 
     The stripe dims along a run where the sheet reaches the surface only in part: in the penumbra of
     a laser shadow (an ear between the laser and the head lets only one flank of the 0.4 mm thick
@@ -1095,6 +1125,10 @@ def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float) -> np.ndarr
     up to a sheet sigma off the plane: on the simulated bunny such rows are ~6 % of the points and
     half of those > 0.2 mm off the surface. On a textured object a dark patch within DIM_ROWS rows
     of a bright one (albedo ratio < ``ratio``) loses its rows too.
+    The penumbra fades over a few rows, so a hard ratio leaves its shoulder: on the simulated bunny the
+    rows that extending to 0.65 adds (5 % of the points) are 0.117 mm RMS (median 0.038) off the
+    surface against 0.048 (0.023) for the rest; a dim patch with no row below ``ratio`` (texture, the
+    cone's slanted top cap) is kept, where a global ratio of 0.65 would drop it (docs/reconstruct.md).
     run_id: (N,) run index of each row, non-decreasing; peak: (N,) fitted amplitude, DN.
     """
     n = run_id.size
@@ -1105,7 +1139,16 @@ def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float) -> np.ndarr
     spread = np.zeros(int(at[-1]) + 1)
     spread[at] = peak
     ref = maximum_filter1d(spread, 2 * DIM_ROWS + 1, mode="constant")[at]
-    return peak < ratio * ref
+    dim = peak < ratio * ref
+    if extend is None or extend <= ratio or not dim.any():
+        return dim
+    low = peak < extend * ref  # holds every dim row
+    start = low.copy()  # the first row of each stretch of low rows within a run
+    start[1:] &= ~(low[:-1] & (run_id[1:] == run_id[:-1]))
+    stretch = np.maximum(np.cumsum(start) - 1, 0)
+    has_dim = np.zeros(int(stretch[-1]) + 1, bool)
+    has_dim[stretch[dim]] = True
+    return low & has_dim[stretch]
 
 
 def _median(x: np.ndarray) -> float:
@@ -1118,7 +1161,9 @@ def _median(x: np.ndarray) -> float:
 
 def _empty(sigma: float, thr: float) -> LaserLine:
     z = np.zeros(0)
-    return LaserLine(np.zeros(0, np.int64), z, z, z, z, np.zeros(0, bool), float(sigma), float(thr), z)
+    return LaserLine(
+        np.zeros(0, np.int64), z, z, z, z, np.zeros(0, bool), float(sigma), float(thr), z, np.zeros(0, bool)
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -55,6 +55,9 @@ class PointCloud:
                as a vector (its covariance is ``noise noiseᵀ``), or None. In memory only.
     sigma_noise: (N,) float64, mm, the per-point part of ``sigma`` (the rest is shared by all points of
                one calibration: laser plane, turntable axis), or None.
+    dimmed:    (N,) bool, the point comes from a stripe row dimmed by a laser shadow's penumbra (centred
+               up to the sheet's sigma off the plane: meshed, not written as a point), or None. In memory
+               only.
     """
 
     positions: np.ndarray
@@ -67,6 +70,7 @@ class PointCloud:
     covariance: np.ndarray | None = None
     noise: np.ndarray | None = None
     sigma_noise: np.ndarray | None = None
+    dimmed: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=np.float64)
@@ -77,7 +81,7 @@ class PointCloud:
         spec = {"normals": (np.float64, (n, 3)), "colors": (np.uint8, (n, 3)), "sigma": (np.float64, (n,)),
                 "frame": (np.int64, (n,)), "laser": (np.int64, (n,)), "pixel": (np.float64, (n, 2)),
                 "covariance": (np.float64, (n, 3, 3)), "noise": (np.float64, (n, 3)),
-                "sigma_noise": (np.float64, (n,))}
+                "sigma_noise": (np.float64, (n,)), "dimmed": (np.bool_, (n,))}
         for name, (dtype, shape) in spec.items():
             value = getattr(self, name)
             if value is None:

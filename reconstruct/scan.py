@@ -34,7 +34,7 @@ from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
 from calib.fileformat import write_json_atomic
 from calib.rig import Rig, read_rig
-from reconstruct.laser_line import RECONSTRUCT_DIM_RATIO, extract_laser_line
+from reconstruct.laser_line import RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_laser_line
 from reconstruct.pointcloud import (PointCloud, cylinder_roi_mask, estimate_normals, lower_limit_mask,
                                     merge_clouds, statistical_outlier_mask)
 from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator
@@ -72,7 +72,9 @@ class ReconstructOptions:
     parallel: ``thread`` or ``process``. colour: sample the nearest texture frame. sigma: per-point
     standard deviation where the rig has uncertainty. min_cos: rays with ``|n·r|`` below it are dropped.
     extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line` (default: drop rows
-    dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`).
+    dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`, and
+    their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
+    points file; ``flag_dimmed`` keeps them for the mesh, which they help close).
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
     """
 
@@ -91,7 +93,11 @@ class ReconstructOptions:
     sigma: bool = True
     min_cos: float = DEFAULT_MIN_COS
     mesh_depth: int | None = None
-    extract: dict[str, Any] = field(default_factory=lambda: {"dim_ratio": RECONSTRUCT_DIM_RATIO})
+    extract: dict[str, Any] = field(
+        default_factory=lambda: {
+            "dim_ratio": RECONSTRUCT_DIM_RATIO, "dim_extend": RECONSTRUCT_DIM_EXTEND, "flag_dimmed": True
+        }
+    )
     progress: bool | None = None
 
     def check(self) -> None:
@@ -198,6 +204,7 @@ class _UnitResult:
     seconds: dict[str, float]
     covariance: np.ndarray | None = None
     noise: np.ndarray | None = None
+    dimmed: np.ndarray | None = None
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
@@ -253,7 +260,7 @@ class _Worker:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
-        pos, pix, sig, frm, las, covs, noi = [], [], [], [], [], [], []
+        pos, pix, sig, frm, las, covs, noi, dim = [], [], [], [], [], [], [], []
         pixels_in = dropped = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
@@ -279,6 +286,7 @@ class _Worker:
             sig.append(tp.sigma)
             covs.append(tp.covariance)
             noi.append(tp.noise)
+            dim.append(line.dimmed[tp.kept])
             frm.append(np.full(len(tp), self.frame_index[lf.file], dtype=np.int64))
             las.append(np.full(len(tp), lf.laser, dtype=np.int64))
         backgrounds.clear()
@@ -300,7 +308,8 @@ class _Worker:
             sec["decode"] += time.perf_counter() - t0
         return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel, sigma,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
-                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise)
+                           np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise,
+                           np.concatenate(dim) if dim else np.empty(0, bool))
 
 
 _PROCESS_WORKER: _Worker | None = None
@@ -405,7 +414,7 @@ def triangulate_capture(scan: ScanInput, options: ReconstructOptions | None = No
     colours = all(c.colors is not None for c in chunks)
     cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None, sigma=c.sigma,
                                      frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance,
-                                     noise=c.noise)
+                                     noise=c.noise, dimmed=c.dimmed)
                           for c in chunks])
     per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
     stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
@@ -443,7 +452,16 @@ def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None
     out = cloud.select(keep & roi)
     n_out = 0
     if options.outlier_std_ratio is not None and len(out):
-        inl = statistical_outlier_mask(out.positions, options.outlier_k, options.outlier_std_ratio)
+        k, ratio = options.outlier_k, options.outlier_std_ratio
+        dim = out.dimmed
+        if dim is None or not dim.any() or dim.all():
+            inl = statistical_outlier_mask(out.positions, k, ratio)
+        else:
+            # the points file's points judged among themselves, as if the dimmed rows were not there;
+            # the dimmed ones (mesh only) among all
+            inl = np.empty(len(out), bool)
+            inl[~dim] = statistical_outlier_mask(out.positions[~dim], k, ratio)
+            inl[dim] = statistical_outlier_mask(out.positions, k, ratio)[dim]
         n_out = int((~inl).sum())
         out = out.select(inl)
     filters = {"lower_limit_mm": options.lower_limit_mm, "roi_radius_mm": radius, "roi_height_mm": height,
@@ -540,6 +558,18 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     return result
 
 
+def _without_dimmed(cloud: PointCloud) -> PointCloud:
+    """The points that are not from dimmed stripe rows (``dimmed`` dropped). Raises FabScanError when no
+    point is left."""
+    if cloud.dimmed is None:
+        return cloud
+    out = replace(cloud.select(~cloud.dimmed), dimmed=None)
+    if len(out) == 0:
+        raise FabScanError(f"no points left: all {len(cloud)} come from stripe rows dimmed by a laser shadow "
+                           "(extract with dim_ratio 0 to keep them)")
+    return out
+
+
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
          t_start: float) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
@@ -577,6 +607,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         seconds["normals"] = time.perf_counter() - t
         progress.update(task, total=1, completed=1)
 
+        # Rows dimmed by a laser shadow's penumbra sit up to the sheet's sigma off the plane: not points
+        # to measure with, but closer to the surface than what the mesher would guess where they are.
+        meshed, cloud = cloud, _without_dimmed(cloud)
+        counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
+        counts["kept"] = len(cloud)
+
         fmt_name, ascii_pts = POINT_FORMATS[options.point_format]
         t = time.perf_counter()
         write_point_cloud(tmp / fmt_name, cloud, ascii=ascii_pts)
@@ -589,8 +625,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             t = time.perf_counter()
             task = progress.task("mesh", None, "screened Poisson")
             attempts = []
-            for depth in _mesh_depths(cloud, options):
-                mesh = mesh_turntable_scan(cloud, depth=depth)  # normals already face their cameras
+            for depth in _mesh_depths(meshed, options):
+                mesh = mesh_turntable_scan(meshed, depth=depth)  # normals already face their cameras
                 attempts.append({"depth": mesh.depth, "ok": mesh.check.ok, "problems": mesh.check.problems()})
                 if mesh.check.ok:
                     break

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from reconstruct.laser_line import (
+    RECONSTRUCT_DIM_EXTEND,
     RECONSTRUCT_DIM_RATIO,
     LaserLineInputError,
     estimate_noise_sigma,
@@ -257,6 +258,37 @@ def test_rows_dimmed_by_a_laser_shadow_are_dropped() -> None:
         assert np.max(np.abs(kept.cols - x0[kept.rows])) > 1.0
 
 
+def test_a_dimmed_rows_fading_neighbours_go_with_it() -> None:
+    # The penumbra's shoulder: rows 116-119 and 132-135 at 0.57 of the stripe nearby, still
+    # 0.5 px off, beside the rows below half (120-131); rows 60-67 equally dim but with no row below
+    # half (a darker patch of the surface, centred on the plane) stay.
+    rng = np.random.default_rng(23)
+    x0 = np.full(H, np.nan)
+    x0[40:200] = 150.3 + 0.05 * np.arange(160)
+    peak = np.full(H, 150.0)
+    seen = x0.copy()
+    seen[120:132] += 1.2
+    peak[120:132] = 45.0
+    shoulder = np.r_[116:120, 132:136]
+    seen[shoulder] += 0.5
+    peak[shoulder] = 85.0
+    peak[60:68] = 85.0
+    laser, background = synthetic_stripe_pair(seen, W, sigma=1.5, peak=peak, rng=rng, **REALISTIC)
+    for candidates in (3, 1):
+        hard = extract_laser_line(laser, background, candidates=candidates, dim_ratio=RECONSTRUCT_DIM_RATIO)
+        assert np.isin(shoulder, hard.rows).all() and not np.isin(np.r_[120:132], hard.rows).any()
+        line = extract_laser_line(
+            laser, background, candidates=candidates, dim_ratio=RECONSTRUCT_DIM_RATIO,
+            dim_extend=RECONSTRUCT_DIM_EXTEND,
+        )
+        np.testing.assert_array_equal(line.rows, np.setdiff1d(np.r_[40:200], np.r_[116:136]))
+        assert np.max(np.abs(line.cols - x0[line.rows])) < 0.3
+    with pytest.raises(LaserLineInputError, match="dim_extend must be below 1"):
+        extract_laser_line(laser, background, dim_ratio=0.5, dim_extend=1.2)
+    with pytest.raises(LaserLineInputError, match="dim_extend must be a positive number"):
+        extract_laser_line(laser, background, dim_ratio=0.5, dim_extend=float("nan"))
+
+
 def test_saturated_plateau_gives_its_centre() -> None:
     rng = np.random.default_rng(6)
     x0 = random_track(rng)
@@ -353,3 +385,8 @@ def test_real_ciclop_frame() -> None:
     assert np.isin(default.rows, rows).all()
     np.testing.assert_array_equal(default.cols, cols[np.isin(rows, default.rows)])
     assert 0 < np.setdiff1d(obj_rows, default.rows).size <= 40
+    extended = extract_laser_line(
+        laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND
+    )
+    assert np.isin(extended.rows, default.rows).all()  # their fading neighbours too: 40 rows in all
+    assert np.setdiff1d(obj_rows, default.rows).size < np.setdiff1d(obj_rows, extended.rows).size <= 45

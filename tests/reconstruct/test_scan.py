@@ -20,7 +20,9 @@ from acquire.sim.objects import load_object, surface_distance
 from calib.camera_model import pinhole_model
 from calib.rig import read_rig, write_rig
 from reconstruct import cli
-from reconstruct.scan import ReconstructOptions, reconstruct_capture
+from calib.errors import FabScanError
+from reconstruct.pointcloud import PointCloud
+from reconstruct.scan import ReconstructOptions, _without_dimmed, filter_cloud, reconstruct_capture
 
 
 @pytest.fixture(scope="session")
@@ -81,6 +83,7 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     rep = json.loads(cone_result.report_path.read_text())
     assert rep["format"] == "fabscan.reconstruct-report/1"
     assert rep["points"]["count"] == len(p) and rep["counts"]["below_lower_limit"] > 0
+    assert rep["counts"]["kept"] == len(p) and rep["counts"]["dimmed_mesh_only"] >= 0
     assert {"triangulate_wall", "filter", "normals", "mesh", "total"} <= set(rep["seconds"])
 
 
@@ -104,6 +107,29 @@ def test_watertight_mesh_of_the_right_volume(cone_capture, cone_result):
     side = s[:, 2] > 3.0  # the bottom cap is the table plane, not the cone's tilted base
     assert np.mean(surface_distance(obj, (s[side] - t) @ R)) < 0.5  # 6 degrees between stripes
     assert cone_result.report["mesh"]["ok"] and cone_result.report["mesh"]["bottom_closed_on_table"]
+
+
+def test_dimmed_rows_are_meshed_not_written():
+    # A cylinder's points, one in ten from a stripe row dimmed by a laser shadow (0.3 mm off), and a few
+    # stray points: the points file's points are filtered as if the dimmed ones were not there, and the
+    # dimmed ones, kept for the mesh, are not written.
+    rng = np.random.default_rng(5)
+    n = 6000
+    a, z = rng.uniform(0.0, 2.0 * np.pi, n), rng.uniform(1.0, 40.0, n)
+    p = np.c_[30.0 * np.cos(a), 30.0 * np.sin(a), z]
+    dim = rng.random(n) < 0.1
+    p[dim, :2] *= 30.3 / 30.0
+    p[:6] += rng.normal(0.0, 8.0, (6, 3))
+    dim[:6] = False
+    opts = ReconstructOptions()
+    out, stats = filter_cloud(PointCloud(p, dimmed=dim), opts)
+    alone, _ = filter_cloud(PointCloud(p[~dim]), opts)
+    np.testing.assert_array_equal(out.positions[~out.dimmed], alone.positions)
+    assert out.dimmed.sum() >= 0.9 * dim.sum() and stats["counts"]["outliers"] >= 6
+    written = _without_dimmed(out)
+    assert written.dimmed is None and len(written) == len(alone)
+    with pytest.raises(FabScanError, match="dimmed by a laser shadow"):
+        _without_dimmed(PointCloud(p[:10], dimmed=np.ones(10, bool)))
 
 
 @pytest.mark.parametrize("fmt", ["ply-ascii", "pcd", "pts"])
