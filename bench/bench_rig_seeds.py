@@ -5,6 +5,12 @@ the true camera, and record each error against the truth with its reported 1σ. 
 quantity, the observed RMS error against the RMS predicted sigma (1 = honest) and how many errors
 fall within 3σ.
 
+Each seed also moves the views a little (the turntable sweep's span by up to ±12°, the laser
+calibration's board angles by up to ±3°). Without that every seed sees the same corners at the same
+sub-pixel phases, and the detector's phase-dependent error (~0.05 px RMS per corner, deterministic:
+the seeds' mean error per corner is 0.050 px against 0.007 px from the image noise) is the same draw
+in every seed, so 20 seeds test one draw of it: the turntable axis came out -0.004° off in all of them.
+
 Run: ``uv run python bench/bench_rig_seeds.py [--seeds 20]`` (a few minutes; captures cached in /tmp).
 """
 
@@ -30,12 +36,22 @@ def main() -> int:
     args = ap.parse_args()
     from acquire.sim import simulate_capture
 
+    from acquire.sequences import preset_options
+
+    base = preset_options("small")
     rows: dict[str, list[tuple[float, float]]] = {}
+    chi2: dict[str, list[float]] = {}
     for seed in range(args.seeds):
-        root = Path(f"/tmp/fabscan-bench/seeds/{seed}")
+        root = Path(f"/tmp/fabscan-bench/seeds-moved/{seed}")
+        rng = np.random.default_rng(1000 + seed)
+        moved = {
+            "laser-calibration": {"laser_calibration_degrees":
+                                  [float(d) + rng.uniform(-3.0, 3.0) for d in base.laser_calibration_degrees]},
+            "turntable-calibration": {"turntable_degrees": base.turntable_degrees + rng.uniform(-12.0, 12.0)},
+        }
         for kind, name in (("laser-calibration", "laser"), ("turntable-calibration", "turntable")):
             if not (root / name / "capture.json").exists():
-                simulate_capture(kind, root / name, preset="small", seed=seed, overwrite=True)
+                simulate_capture(kind, root / name, preset="small", seed=seed, overwrite=True, **moved[kind])
         cam = root / "laser" / "truth" / "camera.cameramodel"
         rig_path = root / "rig.json"
         rig_path.unlink(missing_ok=True)
@@ -52,8 +68,13 @@ def main() -> int:
         rows.setdefault("turntable axis (deg)", []).append(
             (math.degrees(math.acos(min(1.0, tc.turntable.axis @ tt.axis))), tc.axis_sigma_deg))
         d = tc.turntable.point - tt.point
-        rows.setdefault("turntable point across (mm)", []).append(
-            (float(np.linalg.norm(d - (d @ tt.axis) * tt.axis)), tc.point_sigma_mm))
+        d = d - (d @ tt.axis) * tt.axis
+        rows.setdefault("turntable point across (mm)", []).append((float(np.linalg.norm(d)), tc.point_sigma_mm))
+        da = tc.turntable.axis - tt.axis
+        # the 2-D errors against their full 2x2 covariances (in the plane across the axis): chi^2, 2 dof
+        chi2.setdefault("turntable axis", []).append(float(da @ np.linalg.pinv(tc.covariance["axis"], 1e-9) @ da))
+        chi2.setdefault("turntable point across", []).append(
+            float(d @ np.linalg.pinv(tc.covariance["point"], 1e-9) @ d))
         print(f"seed {seed} done", file=sys.stderr)
     print(f"{args.seeds} seeds, small preset, true camera")
     print(f"{'quantity':<30}{'RMS error':>11}{'RMS sigma':>11}{'ratio':>7}{'within 3σ':>11}")
@@ -63,6 +84,10 @@ def main() -> int:
         # largest direction's, so the honest ratio there is about sqrt(2)·(a bit less than 1)
         print(f"{name:<30}{np.sqrt(np.mean(e**2)):>11.4f}{np.sqrt(np.mean(s**2)):>11.4f}"
               f"{np.sqrt(np.mean(e**2)) / np.sqrt(np.mean(s**2)):>7.2f}{int(np.sum(np.abs(e) < 3 * s)):>6}/{len(e)}")
+    for name, v in chi2.items():
+        v = np.array(v)
+        # honest: mean 2 (a 20-seed mean scatters by about +-0.45), 95 % below 5.99
+        print(f"{name}: mean chi^2 {v.mean():.2f} (2 dof: 2 if honest), {int(np.sum(v < 5.99))}/{len(v)} below 5.99 (95 %)")
     return 0
 
 
