@@ -10,7 +10,7 @@ resident set once the libraries and the points are loaded) is its own.
 Two simulated scans follow (``bunny`` and ``cone400``): the cached captures of bench/bench_reconstruct.py
 ($FABSCAN_BENCH_CACHE/bunny-full-200, 200 steps, and cone-full-400, 400 steps, 1280x960; simulated there
 if missing), reconstructed once with their true rigs (truth/rig.json) into points (filtered, PCA normals
-away from the axis: ~61k and ~170k points), and meshed by the methods below with and without the camera
+away from the axis: ~61k and ~170k points, with the dimmed rows reconstruct meshes), and meshed by the methods below with and without the camera
 viewpoints. Distances are to the true mesh (truth/object.ply, turntable frame) over mesh samples above
 z = 3 mm (the bottom cap is the table plane, where the bunny's underside and the tilted cone's base are
 not), Hausdorff both ways over that band; "seen mean" is the mean over mesh samples within 1 mm of a
@@ -333,7 +333,7 @@ def bench_scan(name: str, methods) -> None:
     res = reconstruct_capture(cap, rig, out, ReconstructOptions(mesh=False, progress=False,
                                                                 workers=os.cpu_count() or 1))
     t_points = time.perf_counter() - t
-    cloud = res.cloud
+    cloud = res.meshed_cloud  # what reconstruct meshes (the points file leaves out the dimmed rows)
     steps = np.array([f.turntable_step for f in open_scan(cap, rig).capture.frames])
     viewpoints = camera_viewpoints(read_rig(rig).turntable, steps[cloud.frame])
     truth = trimesh.load(cap / "truth" / "object.ply", process=False)   # turntable frame, mm

@@ -120,7 +120,10 @@ class ReconstructOptions:
 
 @dataclass
 class ReconstructResult:
-    """What :func:`reconstruct_capture` produced: the files (final paths), the clouds and the report."""
+    """What :func:`reconstruct_capture` produced: the files (final paths), the clouds and the report.
+
+    ``cloud`` is what the points file holds; ``meshed_cloud`` what the mesher got (the same points and
+    those of stripe rows dimmed by a laser shadow, flagged in its ``dimmed``)."""
 
     points_path: Path
     mesh_path: Path | None
@@ -128,6 +131,7 @@ class ReconstructResult:
     cloud: PointCloud
     mesh: Any | None  # reconstruct.mesh.ScanMesh
     report: dict[str, Any]
+    meshed_cloud: PointCloud | None = None
 
     @property
     def mesh_ok(self) -> bool:
@@ -686,5 +690,5 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         (out_dir / MESH_FORMATS[options.mesh_format][0]).unlink(missing_ok=True)
     report_path = out_dir / "reconstruct-report.json"
     os.replace(tmp / "reconstruct-report.json", report_path)
-    return ReconstructResult(points_path, mesh_path, report_path, cloud, mesh, report)
+    return ReconstructResult(points_path, mesh_path, report_path, cloud, mesh, report, meshed)
 

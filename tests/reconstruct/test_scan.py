@@ -84,6 +84,9 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     assert rep["format"] == "fabscan.reconstruct-report/1"
     assert rep["points"]["count"] == len(p) and rep["counts"]["below_lower_limit"] > 0
     assert rep["counts"]["kept"] == len(p) and rep["counts"]["dimmed_mesh_only"] >= 0
+    meshed = cone_result.meshed_cloud  # the points file's points and the dimmed rows' ones
+    assert len(meshed) == len(p) + rep["counts"]["dimmed_mesh_only"] == len(p) + int(meshed.dimmed.sum())
+    assert cone_result.cloud.dimmed is None
     assert {"triangulate_wall", "filter", "normals", "mesh", "total"} <= set(rep["seconds"])
 
 
