@@ -293,6 +293,7 @@ def calibrate_turntable_capture(
         "axis_cov_with_camera": cal.covariance["axis"], "point_cov_with_camera": cal.covariance["point"],
         "step_scale_sigma": cal.step_scale_sigma, "axis_sigma_deg": cal.axis_sigma_deg,
         "point_sigma_mm": cal.point_sigma_mm, "pixel_sigma_px": cal.pixel_sigma,
+        "covariance_kind": cal.covariance_kind,
     }
     rig.uncertainty = unc
     prov = dict(rig.provenance)
@@ -307,7 +308,7 @@ def calibrate_turntable_capture(
         "axis_sigma_deg": cal.axis_sigma_deg, "point_sigma_mm": cal.point_sigma_mm,
         "step_scale": cal.step_scale, "step_scale_sigma": cal.step_scale_sigma,
         "rms_px": cal.rms_px, "pixel_sigma_px": cal.pixel_sigma, "angle_span_deg": cal.angle_span_deg,
-        "corners_rejected": cal.rejected,
+        "corners_rejected": cal.rejected, "covariance_kind": cal.covariance_kind,
         "frames": [{"file": o.name, "turntable_step": o.turntable_step, "rms_px": float(r)} for o, r in zip(obs, cal.frame_rms_px)],
         "board_frames_without_board": missing, "warnings": cal.warnings,
     }

@@ -24,6 +24,10 @@ from calib.rig import Turntable, rotation_about_axis
 
 MIN_POSES = 3
 
+MIN_CLUSTERS = 33
+"""The board-point-clustered covariance needs at least this many distinct board points (3x the 11
+parameters); with fewer the white-noise covariance is used."""
+
 
 @dataclass
 class BoardObservation:
@@ -44,7 +48,8 @@ class TurntableCalibration:
     ``step_scale``: fitted scale of the step angle (1 = the configured steps per revolution is right).
     ``covariance``: ``axis`` (3,3), ``point`` (3,3) mm², ``step_scale`` (1,1); ``axis_sigma_deg``
     and ``point_sigma_mm`` are their 1-sigma summaries (largest direction).
-    ``frame_rms_px`` (Nframes,): reprojection RMS per frame.
+    ``frame_rms_px`` (Nframes,): reprojection RMS per frame. ``covariance_kind``: ``"clustered by board
+    point"`` (see :func:`calibrate_turntable`) or ``"white"`` (too few distinct board points).
     """
 
     turntable: Turntable
@@ -60,6 +65,7 @@ class TurntableCalibration:
     angle_span_deg: float
     warnings: list[str] = field(default_factory=list)
     rejected: int = 0
+    covariance_kind: str = "white"
 
 
 def _tangent_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,6 +121,23 @@ def initial_axis(
     return a, point, direction
 
 
+def clustered_covariance(J: np.ndarray, residual: np.ndarray, cluster: np.ndarray, n_params: int) -> np.ndarray:
+    """Cluster-robust (sandwich) covariance of a least-squares solution: ``A (sum_g J_g^T r_g r_g^T J_g) A``
+    with ``A = (J^T J)^-1``, scaled by ``G/(G-1) (m-1)/(m-n)`` (the usual small-sample factor).
+
+    ``J`` (m, n) the Jacobian and ``residual`` (m,) the residuals at the solution, ``cluster`` (m,) a
+    label per residual: residuals of one cluster may be correlated in any way, those of different
+    clusters not. On independent errors it estimates the same as ``A σ²``.
+    """
+    A = np.linalg.inv(J.T @ J)
+    labels, inverse = np.unique(cluster, return_inverse=True)
+    scores = np.zeros((len(labels), J.shape[1]))
+    np.add.at(scores, inverse, J * residual[:, None])  # per cluster: J_g^T r_g
+    m, g = len(residual), len(labels)
+    factor = g / max(g - 1, 1) * (m - 1) / max(m - n_params, 1)
+    return A @ (scores.T @ scores) @ A * factor
+
+
 def calibrate_turntable(
     model: mrcal.cameramodel,
     object_points: np.ndarray,
@@ -136,6 +159,13 @@ def calibrate_turntable(
     ``reject_sigma`` robust sigmas are dropped and the solve repeated (0: keep all). With
     ``camera_uncertainty`` the covariances include what the camera calibration's own uncertainty
     (from the model's optimization inputs, if it keeps them) adds.
+
+    The covariance given the camera is the sandwich clustered by board point
+    (:func:`clustered_covariance`), not ``(J^T J)^-1 σ²``: a board point's detection error repeats from
+    view to view (its print, where it sits under the light and in the lens; on rendered captures the
+    per-corner error is 0.05 px RMS and nearly the same in every seed of the same views), and treated
+    as white it made the axis point's σ 1.6x too small (20 rendered seeds: mean χ² 5.1 for 2 dof; now
+    2.4). On white noise the two agree. Fewer than ``MIN_CLUSTERS`` distinct points: the white one.
     """
     obs = [o for o in observations if len(o.ids) >= 4]
     if len(obs) < MIN_POSES:
@@ -206,6 +236,11 @@ def calibrate_turntable(
         cov_x = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
         raise FabScanError("the turntable solve is degenerate: the board poses do not constrain the axis") from None
+    point_ids = np.concatenate([np.asarray(o.ids) for o in obs])[keep]
+    covariance_kind = "white"
+    if len(np.unique(point_ids)) >= MIN_CLUSTERS:
+        cov_x = clustered_covariance(J, sol.fun, np.repeat(point_ids, 2), n)
+        covariance_kind = "clustered by board point"
     cov_given = cov_x
     if camera_uncertainty:
         from calib.camera_calibration import intrinsics_covariance
@@ -279,4 +314,5 @@ def calibrate_turntable(
         angle_span_deg=span,
         warnings=warnings,
         rejected=int((~keep).sum()),
+        covariance_kind=covariance_kind,
     )

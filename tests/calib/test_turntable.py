@@ -102,3 +102,55 @@ def test_small_span_warns():
     model, tt, obs = observe(5, np.arange(0, 400, 40))
     cal = calibrate_turntable(model, BOARD.object_points(), obs, 3200, base_mm=10.0)
     assert any("span only" in w for w in cal.warnings)
+
+
+def _spread_ratio(point_offset_px: float, white_px: float, seeds: int = 24) -> tuple[np.ndarray, list[str]]:
+    """Observed RMS error / predicted sigma (axis, point; both directions across the axis) over seeds,
+    with a detection error that belongs to each board point (the same in every view of a seed) on top
+    of white noise."""
+    errs, preds, kinds = [], [], []
+    for seed in range(seeds):
+        model, tt = camera(), turntable()
+        rt_tb = board_on_table(10.0)
+        rng = np.random.default_rng(500 + seed)
+        offset = rng.normal(0.0, point_offset_px, (BOARD.n_points, 2))
+        obs = []
+        for s in STEPS:
+            q = mrcal.project(board_points_cam(tt, rt_tb, int(s)), *model.intrinsics())
+            obs.append(BoardObservation(int(s), q + offset + rng.normal(0, white_px, q.shape), np.arange(BOARD.n_points)))
+        cal = calibrate_turntable(model, BOARD.object_points(), obs, 3200, base_mm=10.0, fit_step_scale=False)
+        kinds.append(cal.covariance_kind)
+        e1 = np.cross(tt.axis, [1.0, 0, 0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(tt.axis, e1)
+        da, dp = cal.turntable.axis - tt.axis, cal.turntable.point - tt.point
+        errs.append([da @ e1, da @ e2, dp @ e1, dp @ e2])
+        ca, cp = cal.covariance["axis"], cal.covariance["point"]
+        preds.append([e1 @ ca @ e1, e2 @ ca @ e2, e1 @ cp @ e1, e2 @ cp @ e2])
+    return np.sqrt(np.mean(np.square(errs), axis=0) / np.mean(preds, axis=0)), kinds
+
+
+def test_errors_that_repeat_per_board_point_are_in_the_sigma(monkeypatch):
+    # A board point's error repeats over the views (its print, its place under the light): the
+    # covariance clustered by board point follows it; the white-noise one is 2x too small.
+    ratio, kinds = _spread_ratio(0.2, 0.1)
+    assert set(kinds) == {"clustered by board point"}
+    assert np.all((ratio > 0.7) & (ratio < 1.35)), ratio
+    import calib.turntable as turntable_module
+
+    monkeypatch.setattr(turntable_module, "MIN_CLUSTERS", 10**6)  # too few points: the white one
+    white, kinds = _spread_ratio(0.2, 0.1)
+    assert set(kinds) == {"white"} and np.max(white) > 1.8, white
+
+
+def test_clustered_covariance_is_the_white_one_on_independent_errors():
+    from calib.turntable import clustered_covariance
+
+    rng = np.random.default_rng(9)
+    J = rng.normal(size=(4000, 3))
+    cov = np.zeros((3, 3))
+    for _ in range(20):
+        r = rng.normal(0.0, 0.5, 4000)
+        cov += clustered_covariance(J, r, np.arange(4000) // 20, 3) / 20  # 200 clusters of 20
+    white = np.linalg.inv(J.T @ J) * 0.25
+    assert np.allclose(np.diag(cov), np.diag(white), rtol=0.1), (np.diag(cov), np.diag(white))
