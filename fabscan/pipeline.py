@@ -149,7 +149,11 @@ def run_demo(
         return run.written, figs
 
     stage("calibrate turntable", turntable)
-    stage("acquire scan (simulated cone)", capture("scan", "scan", **({} if quick else {"scan_positions": 200})))
+    from acquire.sim.scene import load_scene
+
+    placed = load_scene(scene, preset).object
+    what = placed.object.name or placed.object.type if placed is not None else "empty table"
+    stage(f"acquire scan (simulated {what})", capture("scan", "scan", **({} if quick else {"scan_positions": 200})))
     recon_dir = out / "reconstruction"
 
     def reconstruct():
@@ -173,6 +177,8 @@ def run_demo(
 
             truth = load_truth(cap_dir / "scan" / "truth")
             src = recon_dir / ("points.ply" if kind == "points" else "mesh.stl")
+            if not truth.analytic:  # a mesh object (the bunny): no fit, the truth alone
+                return _truth_only(load_scan(src), truth, out / f"accuracy-{kind}", kind, reports)
             rep = accuracy_report(load_scan(src), truth.object, truth=truth)
             paths = write_report(rep, out / f"accuracy-{kind}")
             reports[kind] = rep
@@ -200,11 +206,37 @@ def run_demo(
     stage("accuracy of the points", accuracy("points"))
     from reconstruct.accuracy_report import format_report
 
-    stages[-1].text = format_report(reports["points"])
+    pts_report = reports["points"]
+    stages[-1].text = pts_report if isinstance(pts_report, str) else format_report(pts_report)
     if report:
         for st in pending:
             report(st)
     return stages
+
+
+def _truth_only(scan: Any, truth: Any, folder: Path, kind: str, reports: dict[str, Any]
+                ) -> tuple[list[Path], dict[str, str]]:
+    """The demo's accuracy stage for an object with no fit (a mesh): the error against the truth and the
+    sigmas' honesty, into ``folder/truth-report.json``; its figures, and a text for the points."""
+    from calib.fileformat import write_json_atomic
+    from reconstruct.accuracy import truth_report
+
+    rep = truth_report(scan, truth)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "truth-report.json"
+    write_json_atomic(path, rep.to_dict())
+    t = rep.truth
+    figs = {"against the true surface": f"RMS {t.points.rms_mm:.3f} mm, mean {t.points.mean_mm:.3f} mm, "
+                                        f"Hausdorff {t.hausdorff_points_mm:.3f} mm (unsigned: a mesh object)"}
+    if t.truth_to_mesh is not None:
+        figs["true surface to the mesh"] = f"mean {t.truth_to_mesh.mean_mm:.3f} mm, RMS {t.truth_to_mesh.rms_mm:.3f} mm"
+    if rep.honesty is not None:
+        h = rep.honesty
+        figs["observed / predicted error"] = (f"{h.rms_error_ratio:.2f} (RMS {h.observed_rms_mm:.4f} mm observed, "
+                                              f"{h.predicted_rms_mm:.4f} mm predicted; 1 = honest)")
+    reports[kind] = "\n".join(["no dimensions to fit (a mesh object): measured against the simulator's truth"]
+                              + [f"{k}: {v}" for k, v in figs.items()])
+    return [path], figs
 
 
 def format_stage(st: StageResult) -> str:

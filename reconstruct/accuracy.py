@@ -1268,6 +1268,45 @@ def accuracy_report(points: np.ndarray | ScanInput, reference: ReferenceObject |
                           coverage, truth_cmp, hon, mesh_metrics, warnings, d_nom, truth_err)
 
 
+@dataclass(frozen=True)
+class TruthReport:
+    """A scan against a simulated capture's truth alone, for an object with no fit (a mesh: the bunny).
+
+    truth: the error against the true surface (points; both directions for a mesh input); honesty: the
+    points' sigmas against it (the total only: without a fitted surface the per-point and shared parts
+    cannot be told apart), or None without sigmas.
+    """
+
+    scan: ScanInput
+    truth: TruthComparison
+    honesty: Honesty | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": "fabscan.truth-report/1", "input": str(self.scan.path or ""), "kind": self.scan.kind,
+                "points": int(len(self.scan.points)), "truth": self.truth.to_dict(),
+                "honesty": None if self.honesty is None else self.honesty.to_dict()}
+
+
+def truth_report(scan: ScanInput, truth: Truth, *, truth_samples: int = 60_000) -> TruthReport:
+    """Error of a scan (points or a mesh's surface samples, turntable frame, mm) against the true surface
+    of a simulated capture, and the honesty of its sigmas; for any object, fittable or not. Raises
+    FabScanError (one line) on too few finite points."""
+    pts = np.asarray(scan.points, float)
+    keep = np.all(np.isfinite(pts), axis=1)
+    where = f"{scan.path}: " if scan.path else ""
+    if keep.sum() < MIN_POINTS:
+        raise FabScanError(f"{where}holds {int(keep.sum())} points; an accuracy report needs at least {MIN_POINTS}")
+    err = truth.distance(pts[keep])
+    mt = tm = None
+    if scan.mesh is not None:
+        mt = deviation_stats(err)
+        tm = deviation_stats(mesh_distance(scan.mesh, truth.surface_samples(truth_samples)))
+    hon = None
+    if scan.sigma is not None:
+        hon = honesty(err, np.asarray(scan.sigma, float)[keep], "truth")
+    return TruthReport(scan, TruthComparison(deviation_stats(err), truth.analytic, mt, tm), hon)
+
+
 def choose_reference(points: np.ndarray, references: list[ReferenceObject | Path | str], *,
                      loss: str = "soft_l1") -> tuple[ReferenceObject, list[tuple[ReferenceObject, float]]]:
     """Of several candidate references (e.g. ``cone-*.toml``), the one whose nominal surface, placed at

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import trimesh
 
@@ -31,3 +32,19 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     assert (out / "accuracy-points" / "accuracy.html").stat().st_size > 10_000
     mesh = trimesh.load(out / "reconstruction" / "mesh.stl")
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+
+
+def test_quick_demo_of_a_mesh_object_measures_against_the_truth(tmp_path, capsys):
+    # The bunny has no dimensions to fit: the accuracy stages measure against the simulator's truth.
+    out = tmp_path / "bunny"
+    scene = Path(__file__).resolve().parents[2] / "datasets" / "scenes" / "bunny.toml"
+    rc = fabscan_main(["demo", "--quick", "--scene", str(scene), "-o", str(out)])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "== acquire scan (simulated stanford bunny)" in printed
+    assert "no dimensions to fit (a mesh object)" in printed
+    rep = json.loads((out / "accuracy-points" / "truth-report.json").read_text())
+    assert rep["format"] == "fabscan.truth-report/1" and rep["points"] > 5000
+    assert rep["truth"]["points_to_truth"]["rms_mm"] < 0.1  # 60 steps, 640x480: ~0.06 mm
+    assert 0.7 < rep["honesty"]["rms_error_ratio"] < 1.6
+    mesh_rep = json.loads((out / "accuracy-mesh" / "truth-report.json").read_text())
+    assert mesh_rep["truth"]["truth_to_mesh"]["mean_mm"] < 1.0

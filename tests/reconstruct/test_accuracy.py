@@ -24,6 +24,8 @@ from reconstruct.accuracy import (
     fit_truncated_cone,
     load_scan,
     load_truth,
+    Truth,
+    truth_report,
 )
 from reconstruct.accuracy_cli import main as accuracy_main
 from reconstruct.accuracy_report import format_report, write_report
@@ -334,3 +336,19 @@ def test_reference_objects_carry_tolerances(tmp_path):
     p.write_text('format = "fabscan.object/1"\ntype = "sphere"\nradius_mm = 10\ntolerance_mm = -1\n')
     with pytest.raises(FabScanError, match="tolerance_mm must be at least 0"):
         load_object(p)
+
+
+def test_truth_report_of_a_mesh_object():
+    # No fit for a mesh (the bunny): the error against the true mesh and the honesty of the sigmas.
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=30.0)
+    truth = Truth(None, np.eye(3), np.zeros(3), sphere)
+    rng = np.random.default_rng(4)
+    p, face = trimesh.sample.sample_surface(sphere, 5000, seed=1)
+    p = p + sphere.face_normals[face] * rng.normal(0.0, 0.05, (len(p), 1))
+    rep = truth_report(ScanInput(p, np.full(len(p), 0.05)), truth)
+    assert not truth.analytic and not rep.truth.signed
+    assert abs(rep.truth.points.rms_mm - 0.05) < 0.005
+    assert 0.9 < rep.honesty.rms_error_ratio < 1.1
+    assert rep.to_dict()["format"] == "fabscan.truth-report/1"
+    with pytest.raises(FabScanError, match="an accuracy report needs at least"):
+        truth_report(ScanInput(p[:3]), truth)
