@@ -6,7 +6,9 @@
   that frame (for the analytic objects a fine tessellation; score against the definition).
 - ``board_poses.json`` (``fabscan.board-poses/1``): per board frame, the camera-from-board pose
   ``x_cam = R x_board + t`` (mm, board frame of :mod:`calib.boards`).
-- ``scene.toml``: a copy of the scene file the capture was made from.
+- ``scene.toml``: a verbatim copy of the scene file the capture was made from, for the record: its
+  object ``file`` is relative to the original's folder, which ``capture.json``'s ``device.scene``
+  names (load that one; the object itself is in ``object.json`` / ``object.ply``).
 
 The capture's ``frames/`` holds only what a real scanner would produce.
 """
