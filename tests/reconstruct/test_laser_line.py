@@ -283,6 +283,14 @@ def test_a_dimmed_rows_fading_neighbours_go_with_it() -> None:
         )
         np.testing.assert_array_equal(line.rows, np.setdiff1d(np.r_[40:200], np.r_[116:136]))
         assert np.max(np.abs(line.cols - x0[line.rows])) < 0.3
+        flagged = extract_laser_line(
+            laser, background, candidates=candidates, dim_ratio=RECONSTRUCT_DIM_RATIO,
+            dim_extend=RECONSTRUCT_DIM_EXTEND, flag_dimmed=True,
+        )  # reconstruct's way: the rows kept and marked (meshed, not written)
+        everything = extract_laser_line(laser, background, candidates=candidates)
+        np.testing.assert_array_equal(flagged.rows, everything.rows)
+        np.testing.assert_array_equal(flagged.rows[~flagged.dimmed], line.rows)
+        assert not everything.dimmed.any()
     with pytest.raises(LaserLineInputError, match="dim_extend must be below 1"):
         extract_laser_line(laser, background, dim_ratio=0.5, dim_extend=1.2)
     with pytest.raises(LaserLineInputError, match="dim_extend must be a positive number"):
