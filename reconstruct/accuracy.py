@@ -1243,13 +1243,7 @@ def accuracy_report(points: np.ndarray | ScanInput, reference: ReferenceObject |
 
     truth_cmp, truth_err, hon = None, None, None
     if truth is not None:
-        truth_err = truth.distance(pts)
-        mt = tm = None
-        if scan.mesh is not None:
-            mt = deviation_stats(truth.distance(pts))  # pts are the mesh's surface samples
-            samples = truth.surface_samples(truth_samples)
-            tm = deviation_stats(mesh_distance(scan.mesh, samples))
-        truth_cmp = TruthComparison(deviation_stats(truth_err), truth.analytic, mt, tm)
+        truth_cmp, truth_err = _compare_with_truth(pts, scan.mesh, truth, truth_samples)
     if sig is not None:
         split = dict(residual_mm=fit.residuals, sigma_noise_mm=sig_n, inliers=fit.inliers)
         if truth_err is not None:
@@ -1296,15 +1290,23 @@ def truth_report(scan: ScanInput, truth: Truth, *, truth_samples: int = 60_000) 
     where = f"{scan.path}: " if scan.path else ""
     if keep.sum() < MIN_POINTS:
         raise FabScanError(f"{where}holds {int(keep.sum())} points; an accuracy report needs at least {MIN_POINTS}")
-    err = truth.distance(pts[keep])
-    mt = tm = None
-    if scan.mesh is not None:
-        mt = deviation_stats(err)
-        tm = deviation_stats(mesh_distance(scan.mesh, truth.surface_samples(truth_samples)))
+    cmp, err = _compare_with_truth(pts[keep], scan.mesh, truth, truth_samples)
     hon = None
     if scan.sigma is not None:
         hon = honesty(err, np.asarray(scan.sigma, float)[keep], "truth")
-    return TruthReport(scan, TruthComparison(deviation_stats(err), truth.analytic, mt, tm), hon)
+    return TruthReport(scan, cmp, hon)
+
+
+def _compare_with_truth(pts: np.ndarray, mesh: Any, truth: Truth, truth_samples: int
+                        ) -> tuple[TruthComparison, np.ndarray]:
+    """Points (N,3) (a mesh's surface samples when ``mesh`` is given) against the true surface; for a
+    mesh also the true surface's samples against it. Returns the comparison and the (N,) errors, mm."""
+    err = truth.distance(pts)
+    mt = tm = None
+    if mesh is not None:
+        mt = deviation_stats(err)
+        tm = deviation_stats(mesh_distance(mesh, truth.surface_samples(truth_samples)))
+    return TruthComparison(deviation_stats(err), truth.analytic, mt, tm), err
 
 
 def choose_reference(points: np.ndarray, references: list[ReferenceObject | Path | str], *,
