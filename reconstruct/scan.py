@@ -565,8 +565,8 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
 def _without_dimmed(cloud: PointCloud) -> PointCloud:
     """The points that are not from dimmed stripe rows (``dimmed`` dropped). Raises FabScanError when no
     point is left."""
-    if cloud.dimmed is None:
-        return cloud
+    if cloud.dimmed is None or not cloud.dimmed.any():
+        return replace(cloud, dimmed=None)
     out = replace(cloud.select(~cloud.dimmed), dimmed=None)
     if len(out) == 0:
         raise FabScanError(f"no points left: all {len(cloud)} come from stripe rows dimmed by a laser shadow "
