@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO))
 
 from calib.rig import read_rig  # noqa: E402
 from calib.rig_files import calibrate_laser_capture, calibrate_turntable_capture  # noqa: E402
+from calib.rig_joint import refine_rig  # noqa: E402
 
 
 def main() -> int:
@@ -70,11 +71,13 @@ def main() -> int:
         d = tc.turntable.point - tt.point
         d = d - (d @ tt.axis) * tt.axis
         rows.setdefault("turntable point across (mm)", []).append((float(np.linalg.norm(d)), tc.point_sigma_mm))
-        da = tc.turntable.axis - tt.axis
-        # the 2-D errors against their full 2x2 covariances (in the plane across the axis): chi^2, 2 dof
-        chi2.setdefault("turntable axis", []).append(float(da @ np.linalg.pinv(tc.covariance["axis"], 1e-9) @ da))
-        chi2.setdefault("turntable point across", []).append(
-            float(d @ np.linalg.pinv(tc.covariance["point"], 1e-9) @ d))
+        _chi2(chi2, "separate solves", tc.turntable, tt, tc.covariance["axis"], tc.covariance["point"])
+        # the joint refinement (`calibrate rig`, intrinsics held: the true camera) seeded by them
+        joint = refine_rig(None, root / "laser", root / "turntable", cam, rig_path,
+                           output=root / "rig-joint.json", fix_intrinsics=True).rig
+        u = joint.uncertainty["turntable"]
+        _chi2(chi2, "calibrate rig", joint.turntable, tt, np.array(u["axis_cov_with_camera"]),
+              np.array(u["point_cov_with_camera"]))
         print(f"seed {seed} done", file=sys.stderr)
     print(f"{args.seeds} seeds, small preset, true camera")
     print(f"{'quantity':<30}{'RMS error':>11}{'RMS sigma':>11}{'ratio':>7}{'within 3σ':>11}")
@@ -89,6 +92,16 @@ def main() -> int:
         # honest: mean 2 (a 20-seed mean scatters by about +-0.45), 95 % below 5.99
         print(f"{name}: mean chi^2 {v.mean():.2f} (2 dof: 2 if honest), {int(np.sum(v < 5.99))}/{len(v)} below 5.99 (95 %)")
     return 0
+
+
+def _chi2(out: dict[str, list[float]], solve: str, est, truth, cov_axis: np.ndarray, cov_point: np.ndarray) -> None:
+    """The turntable's axis and point errors (across the axis) against their full covariances: chi^2
+    with 2 dof each, appended to ``out`` under the solve's name."""
+    da = est.axis - truth.axis
+    d = est.point - truth.point
+    d = d - (d @ truth.axis) * truth.axis
+    out.setdefault(f"{solve}, turntable axis", []).append(float(da @ np.linalg.pinv(cov_axis, 1e-9) @ da))
+    out.setdefault(f"{solve}, turntable point across", []).append(float(d @ np.linalg.pinv(cov_point, 1e-9) @ d))
 
 
 if __name__ == "__main__":
