@@ -125,7 +125,7 @@ def main() -> None:
 
     acc = Table(title="Accuracy (px) on synthetic stripes, 640x480, every row; default mode vs Horus")
     for col in ("noise", "sigma", "~crb", "ours bias", "ours rms", "ours lock", "err/csig",
-                "Horus bias", "Horus rms", "Horus lock", "rms ratio"):
+                "Horus bias", "Horus rms", "Horus lock", "rms ratio", "Horus/crb"):
         acc.add_column(col, justify="right")
     frames = 2 if quick else 6
     for noise_name, noise in NOISE.items():
@@ -135,13 +135,14 @@ def main() -> None:
             acc.add_row(
                 noise_name, f"{sigma:.0f}", f"{r['crb']:.4f}",
                 f"{o[0]:+.4f}", f"{o[1]:.4f}", f"{o[2]:.4f}", f"{r['z']:.3f}",
-                f"{hz[0]:+.4f}", f"{hz[1]:.4f}", f"{hz[2]:.4f}", f"{hz[1] / o[1]:.1f}x",
+                f"{hz[0]:+.4f}", f"{hz[1]:.4f}", f"{hz[2]:.4f}", f"{hz[1] / o[1]:.1f}x", f"{hz[1] / r['crb']:.1f}x",
             )
     console.print(acc)
     console.print(
         "noise low: read 1 DN, photon variance 0.05*signal; high: read 2 DN, 0.5*signal; "
         f"scene {BACKGROUND_DN:.0f} DN; peak 60..250 DN; {frames} frames x 480 rows per cell. "
-        "Horus blurs 5x5 (pools 5 rows), ours fits each row alone; ~crb is the per-row bound (approx.)."
+        "Horus blurs 5x5 (pools 5 rows), ours fits each row alone; ~crb is the per-row bound (approx.); "
+        "Horus/crb is about the largest rms ratio an unbiased per-row estimator can reach (the bound is approximate: ours dips below it)."
     )
 
 
