@@ -100,19 +100,26 @@ def _run_laser(args: argparse.Namespace) -> int:
 
     run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale)
     for lid, c in sorted(run.calibrations.items()):
-        n, d = c.laser.plane[:3], c.laser.plane[3]
-        print(f"laser {lid}: plane n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}) ± {c.normal_sigma_deg:.4f}°, "
-              f"d = {d:.3f} ± {c.distance_sigma_mm:.3f} mm")
-        if c.laser.axis is not None:
-            a, pt = c.laser.axis.direction, c.laser.axis.point
-            print(f"  axis through ({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) mm, direction ({a[0]:.5f}, {a[1]:.5f}, "
-                  f"{a[2]:.5f}) ± {c.axis_sigma_deg:.4f}°, step scale {c.step_scale:.4f}")
+        _print_laser(lid, c.laser, c.normal_sigma_deg, c.distance_sigma_mm,
+                     c.axis_sigma_deg if c.laser.axis is not None else None, f", step scale {c.step_scale:.4f}")
         print(f"  residuals: stripe {c.laser_rms_px:.3f} px across the line, corners {c.corner_rms_px:.3f} px, "
               f"points {c.plane_rms_mm:.4f} mm from the plane; {len(c.per_observation)} board poses")
         for w in c.warnings:
             print(f"  warning: {w}")
     print("wrote: " + ", ".join(str(p) for p in run.written))
     return 0
+
+
+def _print_laser(lid: int, laser, normal_sigma_deg: float, distance_sigma_mm: float,
+                 axis_sigma_deg: float | None, axis_extra: str = "") -> None:
+    """One laser's plane (camera frame, mm) with its 1-sigma, and its stepper axis if it has a sigma."""
+    n, d = laser.plane[:3], laser.plane[3]
+    print(f"laser {lid}: plane n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}) ± {normal_sigma_deg:.4f}°, "
+          f"d = {d:.3f} ± {distance_sigma_mm:.3f} mm")
+    if laser.axis is not None and axis_sigma_deg is not None:
+        a, pt = laser.axis.direction, laser.axis.point
+        print(f"  axis through ({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) mm, direction ({a[0]:.5f}, {a[1]:.5f}, "
+              f"{a[2]:.5f}) ± {axis_sigma_deg:.4f}°{axis_extra}")
 
 
 def _add_turntable(sub: argparse._SubParsersAction) -> None:
@@ -189,13 +196,8 @@ def _run_rig(args: argparse.Namespace) -> int:
           f"({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) ± {tu['point_sigma_mm']:.3f} mm, direction {tt.direction:+d}")
     for las in rig.lasers:
         lu = unc["lasers"].get(str(las.id), {})
-        n, d = las.plane[:3], las.plane[3]
-        print(f"laser {las.id}: plane n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}) ± {lu.get('normal_sigma_deg', float('nan')):.4f}°, "
-              f"d = {d:.3f} ± {lu.get('distance_sigma_mm', float('nan')):.3f} mm")
-        if las.axis is not None and lu.get("axis_sigma_deg") is not None:
-            ad, ap = las.axis.direction, las.axis.point
-            print(f"  axis through ({ap[0]:.2f}, {ap[1]:.2f}, {ap[2]:.2f}) mm, direction ({ad[0]:.5f}, {ad[1]:.5f}, "
-                  f"{ad[2]:.5f}) ± {lu['axis_sigma_deg']:.4f}°")
+        _print_laser(las.id, las, lu.get("normal_sigma_deg", float("nan")), lu.get("distance_sigma_mm", float("nan")),
+                     lu.get("axis_sigma_deg") if las.axis is not None else None)
     if res.fixed_intrinsics:
         print("camera: intrinsics held fixed")
     else:
