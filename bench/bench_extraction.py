@@ -62,7 +62,7 @@ def crb_px(sigma: float, peaks: np.ndarray, read: float, gain: float) -> float:
 
 def accuracy(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -> dict:
     h, w = 480, 640
-    ours, horus, phase, peaks, z = [], [], [], [], []
+    ours, horus, sgf, phase, peaks, z = [], [], [], [], [], []
     for _ in range(frames):
         x0 = track(rng, h, w)
         pk = rng.uniform(60, 250, h)
@@ -74,6 +74,8 @@ def accuracy(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -
         peaks.append(pk)
         rows, cols = horus_laser_line(laser, background)
         horus.append((cols - x0[rows], (x0[rows] + 0.5) % 1.0))
+        rows, cols = horus_laser_line(laser, background, refinement="sgf")
+        sgf.append(cols - x0[rows])
     e, ph = np.concatenate(ours), np.concatenate(phase)
     eh = np.concatenate([a for a, _ in horus])
     phh = np.concatenate([b for _, b in horus])
@@ -87,6 +89,7 @@ def accuracy(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -
     return {
         "ours": (float(e.mean()), rms(e), lock(e, ph), e.size),
         "horus": (float(eh.mean()), rms(eh), lock(eh, phh), eh.size),
+        "sgf": rms(np.concatenate(sgf)),
         "crb": crb_px(sigma, np.concatenate(peaks), noise["read_noise"], noise["shot_gain"]),
         "z": rms(np.concatenate(z)),
         "rows": frames * h,
@@ -110,6 +113,7 @@ def main() -> None:
         ("ours, single peak, 1 GN iteration", lambda a, b: extract_laser_line(a, b, candidates=1, iterations=1)),
         ("ours, 3 candidates + continuity (default)", lambda a, b: extract_laser_line(a, b)),
         ("Horus (vectorised window mask)", horus_laser_line),
+        ("Horus + SGF (its default when scanning)", lambda a, b: horus_laser_line(a, b, refinement="sgf")),
     ]
     speed = Table(title="Speed: 1280x960 frame pair, one core, decoding excluded; "
                   f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (shared)")
@@ -125,7 +129,7 @@ def main() -> None:
 
     acc = Table(title="Accuracy (px) on synthetic stripes, 640x480, every row; default mode vs Horus")
     for col in ("noise", "sigma", "~crb", "ours bias", "ours rms", "ours lock", "err/csig",
-                "Horus bias", "Horus rms", "Horus lock", "rms ratio", "Horus/crb"):
+                "Horus bias", "Horus rms", "Horus lock", "rms ratio", "Horus/crb", "+SGF rms", "ratio"):
         acc.add_column(col, justify="right")
     frames = 2 if quick else 6
     for noise_name, noise in NOISE.items():
@@ -136,13 +140,15 @@ def main() -> None:
                 noise_name, f"{sigma:.0f}", f"{r['crb']:.4f}",
                 f"{o[0]:+.4f}", f"{o[1]:.4f}", f"{o[2]:.4f}", f"{r['z']:.3f}",
                 f"{hz[0]:+.4f}", f"{hz[1]:.4f}", f"{hz[2]:.4f}", f"{hz[1] / o[1]:.1f}x", f"{hz[1] / r['crb']:.1f}x",
+                f"{r['sgf']:.4f}", f"{r['sgf'] / o[1]:.1f}x",
             )
     console.print(acc)
     console.print(
         "noise low: read 1 DN, photon variance 0.05*signal; high: read 2 DN, 0.5*signal; "
         f"scene {BACKGROUND_DN:.0f} DN; peak 60..250 DN; {frames} frames x 480 rows per cell. "
         "Horus blurs 5x5 (pools 5 rows), ours fits each row alone; ~crb is the per-row bound (approx.); "
-        "Horus/crb is about the largest rms ratio an unbiased per-row estimator can reach (the bound is approximate: ours dips below it)."
+        "Horus/crb is about the largest rms ratio an unbiased per-row estimator can reach (the bound is approximate: ours dips below it). "
+        "+SGF: Horus with the refinement its scanning profile applies by default (a Gaussian of sigma 2 rows along each run)."
     )
 
 

@@ -170,6 +170,28 @@ def test_horus_is_worse_under_realistic_noise_at_sigma_1() -> None:
     assert rms(eh) > 3.0 * rms(e)
 
 
+def test_horus_sgf_baseline_smooths_each_run_and_not_across_gaps() -> None:
+    # Horus's default scanning refinement (SGF): a Gaussian of sigma 2 rows along each run of rows.
+    rng = np.random.default_rng(8)
+    x0 = W / 2 + 0.3 + 0.05 * (np.arange(H) - H / 2)  # straight, slanted: smoothing keeps it
+    peak = rng.uniform(60, 250, H)
+    peak[200:212] = 0.0  # a gap: two runs (the 5x5 blur spreads their ends by 2 rows)
+    laser, background = synthetic_stripe_pair(x0, W, sigma=2.0, peak=peak, rng=rng, **REALISTIC)
+    rows, raw = horus_laser_line(laser, background)
+    rows_s, smooth = horus_laser_line(laser, background, refinement="sgf")
+    np.testing.assert_array_equal(rows, rows_s)
+    assert not np.isin(np.arange(202, 210), rows).any()
+    inner = (np.abs(rows - 206) > 14) & (rows > 12) & (rows < H - 12)  # away from the runs' ends
+    # Pooling ~7 rows: the noise falls (its pixel locking, which changes slowly along the slanted
+    # stripe, much less), and a straight line passes unchanged: 0.085 -> 0.051 px here.
+    assert rms(smooth[inner] - x0[rows[inner]]) < 0.7 * rms(raw[inner] - x0[rows[inner]])
+    # The two runs are filtered apart: the rows just before the gap see only their own run.
+    last = np.flatnonzero(rows < 200)[-1]
+    assert abs(smooth[last] - x0[rows[last]]) < 0.2
+    with pytest.raises(ValueError, match="refinement"):
+        horus_laser_line(laser, background, refinement="ransac")
+
+
 def test_stripe_at_the_image_border_keeps_rows_and_centre() -> None:
     rng = np.random.default_rng(3)
     for centre in (0.3, W - 1.4):
