@@ -8,7 +8,7 @@ once. For every row this module finds where, to a fraction of a pixel:
 2. detection: the pixels above ``noise_k`` times a robust estimate of the noise of the difference
    image (or a user minimum) that are the maximum of their row within +-4 px: the candidate peaks
    (usually one per row), strongest first;
-3. a sub-pixel fit at those peaks only: a weighted log-parabola (Guo's Gaussian fit) over the top of
+3. a sub-pixel fit at those peaks only (compiled, :mod:`reconstruct.stripe_fit`): a weighted log-parabola (Guo's Gaussian fit) over the top of
    the peak as a start, refined by Gauss-Newton least squares of a Gaussian
    ``A exp(-(c - mu)^2 / (2 sigma^2))`` on the signed (not clipped) difference. There is no
    threshold-to-zero inside the fit, so the centre is unbiased for Gaussian-like stripes; samples
@@ -31,7 +31,6 @@ subtracted. Everything works on numpy arrays and has no hidden state.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import cv2
@@ -311,8 +310,19 @@ def fit_stripe_centres(
     Returns (col, peak, width, ok, saturated), each (N,): sub-pixel column (px, pixel-centre
     convention), Gaussian amplitude (DN), Gaussian sigma (px), whether the fit converged to a
     plausible stripe, and whether the laser frame is clipped at the centre.
+    Raises LaserLineInputError (a ValueError) on frames that are not one (H,W) uint8 channel each, or
+    peaks that are not integers inside the frame.
     """
-    fit = _fit(laser_channel, background_channel, np.asarray(rows), np.asarray(cols), half_window, iterations)
+    lc, bc = laser_channel_pair(laser_channel, background_channel)
+    if laser_channel.ndim != 2:
+        raise LaserLineInputError(f"fit_stripe_centres takes one channel (H,W), got shape {laser_channel.shape}")
+    rows, cols = np.asarray(rows), np.asarray(cols)
+    if rows.shape != cols.shape or rows.ndim != 1:
+        raise LaserLineInputError(f"rows and cols must be (N,) arrays of one length, got {rows.shape} and {cols.shape}")
+    for name, v, n in (("rows", rows, lc.shape[0]), ("cols", cols, lc.shape[1])):
+        if v.size and (v.dtype.kind not in "iu" or int(v.min()) < 0 or int(v.max()) >= n):
+            raise LaserLineInputError(f"{name} must be integers in 0..{n - 1}")
+    fit = _fit(lc, bc, rows, cols, half_window, iterations)
     return fit.cols, fit.peak, fit.width, fit.ok, fit.saturated
 
 
@@ -320,234 +330,21 @@ def _fit(
     lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, half_window: int, iterations: int,
     noise_sigma: float = _MIN_NOISE_SIGMA,
 ) -> _Fit:
-    """The fit of :func:`fit_stripe_centres`, all of it on (2r+1, N) windows: one column per peak, so
-    that a per-peak value broadcasts along contiguous memory (numpy's fast case)."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate rows: not ok
-        return _fit_windows(lc, bc, rows, c0, half_window, iterations, noise_sigma)
+    """The fit of :func:`fit_stripe_centres` (:func:`reconstruct.stripe_fit.fit_rows`, compiled), and
+    each centre's 1-sigma from its variance parts and the frame's noise (:func:`_centre_variance`)."""
+    from reconstruct.stripe_fit import fit_rows  # compiled (or loaded from its cache) on first use
 
-
-def _fit_windows(
-    lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, half_window: int, iterations: int,
-    noise_sigma: float,
-) -> _Fit:
-    w = lc.shape[1]
-    r = max(2, int(half_window))
-    kw = 2 * r + 1
-    c0 = c0.astype(np.intp)
-    rows = rows.astype(np.intp)
-    if rows.size and int(c0.min()) >= r and int(c0.max()) < w - r:
-        # No window crosses the border (the usual case): rows of a strided view of all windows.
-        ls = np.ascontiguousarray(_windows(lc, kw)[rows, c0 - r].T)
-        bs = np.ascontiguousarray(_windows(bc, kw)[rows, c0 - r].T)
-        inside = None
-    else:
-        idx = c0[None, :] + np.arange(-r, r + 1)[:, None]
-        inside = (idx >= 0) & (idx < w)
-        np.clip(idx, 0, w - 1, out=idx)
-        ls, bs = lc[rows[None, :], idx], bc[rows[None, :], idx]
-    y = ls.astype(np.float32)  # (K, N), C order
-    y -= bs
-    usable = ls != SATURATED_DN
-    if inside is not None:
-        usable &= inside
-    all_usable = bool(usable.all())
-
-    # Start: Guo's weighted log-parabola over the connected top of the peak (> 20 % of it), weights
-    # y^2, clipped samples left out: exact for a sampled Gaussian, whole, clipped or cut by the border.
-    mu, sig, amp = _guo_start(y, usable, inside, r)
-    _clamp(mu, -r + 1.0, r - 1.0)
-    _clamp(sig, 0.4, float(r))
-    _clamp(amp, 1.0, 8.0 * SATURATED_DN)
-
-    # Gauss-Newton least squares of A exp(-(u-mu)^2/(2 s^2)) on the signed difference over
-    # +-3 sigma (+1 px): unbiased, and near the Cramer-Rao bound under white noise. The samples
-    # beyond that never enter the fit, so the window is cut to the rows' reach.
-    mu, sig, amp, rms, nfit, var_mu = _gauss_newton_windows(
-        y, None if all_usable else usable, mu, sig, amp, r, iterations, float(noise_sigma) ** 2
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    c0 = np.ascontiguousarray(c0, dtype=np.int64)
+    mu, sig, amp, rms, nfit, parts, saturated = fit_rows(
+        lc, bc, rows, c0, max(2, int(half_window)), max(1, int(iterations))
     )
-
     col = c0 + mu
     # A stripe wider than the window (scattering skirts on plaster) is kept: its centre is sound.
     ok = np.isfinite(col) & (nfit >= 3)
-    at = np.rint(mu).astype(np.intp)  # (a NaN, not ok anyway, becomes a valid index below)
-    at += r  # the window's sample at the centre (|mu| <= r - 0.5)
-    np.minimum(np.maximum(at, 0, out=at), kw - 1, out=at)
-    saturated = ls[at, np.arange(at.size)] == SATURATED_DN
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # degenerate rows: not ok
+        var_mu = _centre_variance(parts, float(noise_sigma) ** 2)
     return _Fit(col, amp, sig, rms, saturated, ok, np.sqrt(var_mu))
-
-
-@functools.lru_cache(maxsize=64)
-def _powers_t(r: int) -> np.ndarray:
-    """(5, 2r+1) float32, read-only: u^0 .. u^4 for u = -r .. r."""
-    u = np.arange(-r, r + 1, dtype=np.float32)
-    out = np.ascontiguousarray((u[:, None] ** np.arange(5, dtype=np.float32)[None, :]).T)
-    out.flags.writeable = False
-    return out
-
-
-def _windows(channel: np.ndarray, size: int) -> np.ndarray:
-    """(H, W - size + 1, size) strided view (not to be written): [y, x, j] is channel[y, x + j]."""
-    h, w = channel.shape
-    rs, cs = channel.strides
-    root = channel
-    while isinstance(root.base, np.ndarray):
-        root = root.base
-    if root.flags.c_contiguous and rs >= 0 and cs >= 0:
-        # A view of the frame's own buffer (np.ndarray is ~10x cheaper to call than as_strided).
-        offset = channel.__array_interface__["data"][0] - root.__array_interface__["data"][0]
-        if 0 <= offset < root.nbytes:
-            return np.ndarray(
-                (h, w - size + 1, size), np.uint8, buffer=root, offset=offset, strides=(rs, cs, cs)
-            )
-    return np.lib.stride_tricks.as_strided(channel, (h, w - size + 1, size), (rs, cs, cs), writeable=False)
-
-
-_CONVERGED_PX = 0.05
-"""A row whose Gauss-Newton step moved the centre by less than this (px) skips further iterations."""
-
-
-def _gauss_newton_windows(
-    y: np.ndarray, usable: np.ndarray | None, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, r: int,
-    iterations: int, noise_var: float,
-) -> tuple[np.ndarray, ...]:
-    """Gauss-Newton on the window the rows need, at most +-r; returns mu, sig, amp, rms, nfit, var_mu.
-
-    A row's fit uses the samples within 3 sigma + 1 px of its centre, i.e. up to |mu| + 3 sigma + 1 px
-    from the peak at the start values; the largest of that over the rows is the window of the whole
-    frame (one pass, no per-row split; a sigma that grows during the fit loses only the far tail). A
-    frame of narrow stripes, the usual case, is fitted on +-9 px instead of +-12 at sigma 2.
-    y, usable: (2r+1, N) windows (a column per peak) and the samples that may enter the fit (None:
-    all).
-    """
-    rw = r
-    if mu.size:
-        need = float(np.max(np.abs(mu) + 3.0 * sig)) + 1.0
-        rw = min(max(int(np.ceil(need)), 3), r)
-    band = slice(r - rw, r + rw + 1)
-    return _gauss_newton(
-        y[band], None if usable is None else usable[band], mu, sig, amp, rw, r, iterations, noise_var
-    )
-
-
-def _gauss_newton(
-    y: np.ndarray, usable: np.ndarray | None, mu: np.ndarray, sig: np.ndarray, amp: np.ndarray, rw: int,
-    r: int, iterations: int, noise_var: float,
-) -> tuple[np.ndarray, ...]:
-    """One Gauss-Newton step of all three parameters on (2rw+1, N) windows, then up to
-    ``iterations - 1`` Newton steps of the centre alone for the rows whose centre moved by 0.05 px or
-    more (from Guo's start ~0.5 % of the rows; the others' next step is far below their noise).
-
-    Returns mu, sig, amp, rms (of the residual at the start, DN), nfit (samples in the fit) and
-    var_mu (px^2, see :func:`_centre_variance`), each (N,) float64.
-
-    The Jacobian of the model ``A g``, ``g = exp(-(u - mu)^2 / (2 s^2))``, has the columns g,
-    (A/s^2) g d and (A/s^3) g d^2 (d = u - mu). They span the same space as g, g u, g u^2, whose
-    normal equations (the Hankel matrix of the moments sum g^2 u^k, k = 0..4, and sum g res u^k,
-    k = 0..2), the sample count and the RSS come from one matrix product with the fixed powers of u;
-    the step in (A, mu, s) follows by a change of basis, g (c0 + c1 u + c2 u^2) =
-    g (c0' + c1' d + c2' d^2) with c1' = c1 + 2 mu c2, c2' = c2.
-    """
-    kw = 2 * rw + 1
-    powers_t = _powers_t(rw)
-    u = powers_t[1][:, None]
-    n = mu.size
-    e = u - mu.astype(np.float32)
-    e *= e
-    reach = 3.0 * sig + 1.0
-    fw = np.less_equal(e, (reach * reach).astype(np.float32))
-    if usable is not None:
-        fw &= usable
-    w = np.empty((6, kw, n), np.float32)  # g^2, g res, in the fit, res^2, g^3, g
-    w[2] = fw
-    e *= (-0.5 / (sig * sig)).astype(np.float32)
-    g = np.exp(e, out=w[5])
-    g *= fw
-    res = np.multiply(y, fw, out=w[3])
-    res -= g * amp.astype(np.float32)
-    np.multiply(g, g, out=w[0])
-    np.multiply(w[0], g, out=w[4])
-    np.multiply(g, res, out=w[1])
-    res *= res
-    mom = (powers_t @ w).astype(np.float64)  # (6, 5, N)
-    g0, g1, g2, g3, g4 = mom[0]
-    r0, r1, r2 = mom[1, :3]
-    nfit, rss = mom[2, 0], mom[3, 0]
-    # The symmetric Hankel system [[g0 g1 g2] [g1 g2 g3] [g2 g3 g4]] c = r.
-    c0, c1, c2, ok, inv = _solve3_ldl(g0, g1, g2, g2, g3, g4, r0, r1, r2, full=True)
-    scale = sig * sig / amp
-    mc2 = mu * c2
-    # The change of basis: dA = c0', dmu = c1' s^2/A, ds = c2' s^3/A.
-    dm = (c1 + 2.0 * mc2) * scale
-    _clamp(dm, -1.0, 1.0)
-    ds = c2 * (scale * sig)
-    np.minimum(np.maximum(ds, -0.5 * sig, out=ds), sig, out=ds)
-    da = c0 + mu * (c1 + mc2)
-    parts = _variance_parts(mom, inv, ok, mu, amp, scale, c0, c1, c2)
-    rms = np.sqrt(rss / np.maximum(nfit, 1.0))
-    moving = np.flatnonzero(np.abs(dm) >= _CONVERGED_PX)
-    mu = _clamp(mu + dm, -r + 0.5, r - 0.5)
-    sig = _clamp(sig + ds, 0.4, float(r))
-    amp = _clamp(amp + da, 1.0, 8.0 * SATURATED_DN)
-    for _ in range(max(1, int(iterations)) - 1):
-        if moving.size == 0:
-            break
-        # The few rows whose first step moved the centre by 0.05 px or more (the start was off):
-        # Newton steps on the centre alone; amplitude and width are nearly uncorrelated with it.
-        m0, s0, a0 = mu[moving], sig[moving], amp[moving]
-        d = u - m0.astype(np.float32)
-        d2 = d * d
-        reach = 3.0 * s0 + 1.0
-        fw = np.less_equal(d2, (reach * reach).astype(np.float32))
-        if usable is not None:
-            fw &= usable[:, moving]
-        d2 *= (-0.5 / (s0 * s0)).astype(np.float32)
-        model = np.exp(d2, out=d2)
-        model *= fw
-        model *= a0.astype(np.float32)
-        res = y[:, moving] * fw
-        res -= model
-        model *= d  # the derivative by mu, times s^2
-        res *= model
-        model *= model
-        step = res.sum(axis=0) / np.maximum(model.sum(axis=0), 1e-30)
-        step *= s0 * s0
-        _clamp(step, -1.0, 1.0)
-        mu[moving] = _clamp(m0 + step, -r + 0.5, r - 0.5)
-        moving = moving[np.abs(step) >= _CONVERGED_PX]
-    return mu, sig, amp, rms, nfit, _centre_variance(parts, noise_var)
-
-
-def _variance_parts(
-    mom: np.ndarray, inv: tuple[np.ndarray, ...], ok: np.ndarray, mu: np.ndarray, amp: np.ndarray,
-    scale: np.ndarray, c0: np.ndarray, c1: np.ndarray, c2: np.ndarray,
-) -> np.ndarray:
-    """(5, N): per row, the variance of mu per unit of background noise variance and per unit of
-    photon gain, the residual sum of squares after the step, and its expectation per unit of each.
-
-    The noise variance of a sample is v0 + gain x the model's value (photon noise). The unweighted
-    least squares then has Cov(c) = G^-1 (v0 G + gain Q) G^-1, Q the Hankel matrix of q_k =
-    A sum g^3 u^k; c1' = e.c with e = (0, 1, 2 mu), so var(c1') = v0 e.a + gain a.Q.a, a = G^-1 e,
-    and var(mu) = var(c1') (s^2/A)^2. E[RSS] = v0 (n - 3) + gain (sum of the model - tr(G^-1 Q)).
-    """
-    inv00, inv01, inv02, inv11, inv12, inv22 = inv
-    q0, q1, q2, q3, q4 = amp * mom[4]
-    a_0 = inv01 + 2.0 * mu * inv02
-    a_1 = inv11 + 2.0 * mu * inv12
-    a_2 = inv12 + 2.0 * mu * inv22
-    s2 = scale * scale
-    parts = np.empty((5, mu.size))
-    parts[0] = (a_1 + 2.0 * mu * a_2) * s2
-    parts[1] = a_0 * (a_0 * q0 + 2.0 * (a_1 * q1 + a_2 * q2)) + a_1 * (a_1 * q2 + 2.0 * a_2 * q3)
-    parts[1] += a_2 * a_2 * q4
-    parts[1] *= s2
-    r0, r1, r2 = mom[1, :3]
-    parts[2] = mom[3, 0] - c0 * r0 - c1 * r1 - c2 * r2
-    parts[3] = mom[2, 0] - 3.0
-    parts[4] = amp * mom[5, 0] - (
-        inv00 * q0 + 2.0 * inv01 * q1 + (2.0 * inv02 + inv11) * q2 + 2.0 * inv12 * q3 + inv22 * q4
-    )
-    parts[:2, ~ok] = np.inf
-    return parts
 
 
 _PRIOR_DOF = 10.0
@@ -583,84 +380,6 @@ def _centre_variance(parts: np.ndarray, noise_var: float) -> np.ndarray:
 def _clamp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     """x clipped to [lo, hi] in place (np.clip's checks cost more than the work on ~1000 values)."""
     return np.minimum(np.maximum(x, lo, out=x), hi, out=x)
-
-
-def _guo_start(
-    y: np.ndarray, usable: np.ndarray, inside: np.ndarray | None, r: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Start values (mu, sigma, amplitude), (N,) float64 each, from Guo's weighted log-parabola.
-
-    y: (2r+1, N) float32 signed difference around each peak (row r of the window); usable: the
-    samples that are neither clipped nor outside the image; inside: the samples inside it (None: all).
-    The parabola is fitted to log y, weights y^2, over the connected top of the peak (the run of
-    samples above 20 % of the peak through it, clipped ones part of the run but not of the fit):
-    exact for a sampled Gaussian, whole, clipped at 255 or cut by the border.
-    """
-    kw, n = y.shape
-    top = y > 0.2 * y[r]
-    top |= ~usable
-    if inside is not None:
-        top &= inside
-    region = top  # the run through the peak, outward one sample at a time
-    for j in range(r + 1, kw):
-        region[j] &= region[j - 1]
-    for j in range(r - 1, -1, -1):
-        region[j] &= region[j + 1]
-    w = np.empty((4, kw, n), np.float32)  # weights y^2, y^2 log y, in the region, in the run
-    w[3] = region
-    region &= usable
-    region &= y > 0
-    w[2] = region
-    np.multiply(y, y, out=w[0])
-    w[0] *= w[2]
-    np.multiply(w[0], np.log(np.maximum(y, 0.5)), out=w[1])
-    mom = (_powers_t(r) @ w).astype(np.float64)  # (4, 5, N)
-    s0, s1, s2, s3, s4 = mom[0]
-    t0, t1, t2 = mom[1, :3]
-    count, run, run_first = mom[2, 0], mom[3, 0], mom[3, 1]
-    a, b, c, ok = _solve3_ldl(s0, s1, s2, s2, s3, s4, t0, t1, t2)[:4]
-    good = ok & (c < 0) & (count >= 3)
-    c_safe = np.where(good, c, -0.5)
-    # Degenerate log-parabola (e.g. a plateau with < 3 samples beside it): centroid and extent of
-    # the run, clipped samples included.
-    mu = np.where(good, -b / (2.0 * c_safe), run_first / np.maximum(run, 1.0))
-    sig = np.where(good, np.sqrt(-0.5 / c_safe), np.maximum(run / 2.355, 0.7))
-    amp = np.where(good, np.exp(np.minimum(a - b * b / (4.0 * c_safe), 50.0)), np.maximum(y[r], 1.0))
-    return mu, sig, amp
-
-
-def _solve3_ldl(
-    a11: np.ndarray, a12: np.ndarray, a13: np.ndarray, a22: np.ndarray, a23: np.ndarray,
-    a33: np.ndarray, b1: np.ndarray, b2: np.ndarray, b3: np.ndarray, full: bool = False,
-) -> tuple[np.ndarray, ...]:
-    """Solve many symmetric 3x3 systems at once by A = L D L^T (fewer array operations than Cramer's
-    rule, which at ~1000 systems is what costs). Returns x1, x2, x3, ok (A positive definite; x is 0
-    where not) and the (2,2), (2,3), (3,3) elements of A^-1."""
-    i1 = 1.0 / a11
-    l21 = a12 * i1
-    l31 = a13 * i1
-    d2 = a22 - l21 * a12
-    i2 = 1.0 / d2
-    l32 = (a23 - l31 * a12) * i2
-    d3 = a33 - l31 * a13 - l32 * l32 * d2
-    inv33 = 1.0 / d3
-    ok = (a11 > 0) & (d2 > 0) & (d3 > 0)
-    z2 = b2 - l21 * b1
-    x3 = (b3 - l31 * b1 - l32 * z2) * inv33
-    x2 = z2 * i2 - l32 * x3
-    x1 = b1 * i1 - l21 * x2 - l31 * x3
-    inv23 = -l32 * inv33
-    inv22 = i2 - l32 * inv23
-    if not ok.all():
-        x1, x2, x3 = (np.where(ok, x, 0.0) for x in (x1, x2, x3))
-    if not full:
-        return x1, x2, x3, ok, inv22, inv23, inv33
-    # A^-1 = L^-T D^-1 L^-1; the third row of L^-1 is (l21 l32 - l31, -l32, 1).
-    m31 = l21 * l32 - l31
-    inv13 = m31 * inv33
-    inv12 = -l21 * i2 + inv13 * -l32
-    inv11 = i1 + l21 * l21 * i2 + m31 * inv13
-    return x1, x2, x3, ok, (inv11, inv12, inv13, inv22, inv23, inv33)
 
 
 def _confidence(fit: _Fit, threshold: float, noise_sigma: float) -> np.ndarray:

@@ -331,6 +331,7 @@ def _process_unit(unit: _Unit) -> _UnitResult:
 
 def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions) -> Iterator[_UnitResult]:
     workers = options.workers or os.cpu_count() or 1
+    import reconstruct.stripe_fit  # noqa: F401  the compiled fit, built or loaded once, before any fork
     if workers == 1:
         worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
         yield from map(worker, units)

@@ -15,6 +15,7 @@ from reconstruct.laser_line import (
     LaserLineInputError,
     estimate_noise_sigma,
     extract_laser_line,
+    fit_stripe_centres,
     laser_candidates,
     laser_channel_pair,
     synthetic_stripe_pair,
@@ -386,6 +387,31 @@ def test_bad_inputs_raise_one_line_value_error(laser, background, kwargs, words)
             call(laser, background, **kwargs)
         assert "\n" not in str(info.value)
     assert issubclass(LaserLineInputError, ValueError)
+
+
+def test_fit_stripe_centres_at_given_peaks_and_its_bad_inputs() -> None:
+    rng = np.random.default_rng(12)
+    x0 = random_track(rng)
+    laser, background = synthetic_stripe_pair(
+        x0, W, sigma=1.5, peak=120.0, colour=False, rng=rng, read_noise=0.0, shot_gain=0.0
+    )
+    rows = np.arange(0, H, 7)
+    col, peak, width, ok, sat = fit_stripe_centres(laser, background, rows, np.rint(x0[rows]).astype(int))
+    assert ok.all() and not sat.any()
+    assert np.max(np.abs(col - x0[rows])) < 0.02  # 8-bit quantisation only
+    assert np.all(np.abs(width - 1.5) < 0.2) and np.all(np.abs(peak - 120.0) < 25.0)
+    cases = [
+        (laser, background, rows, np.full(rows.size, W), "cols must be integers in 0.."),
+        (laser, background, rows - 1, np.rint(x0[rows]).astype(int), "rows must be integers"),
+        (laser, background, rows, x0[rows], "cols must be integers"),
+        (laser, background, rows, rows[:-1], "one length"),
+        (np.dstack([laser] * 3), np.dstack([background] * 3), rows, rows, "one channel"),
+        (laser, background[:, :-1], rows, rows, "differs"),
+    ]
+    for lc, bc, rr, cc, words in cases:
+        with pytest.raises(LaserLineInputError, match=words) as info:
+            fit_stripe_centres(lc, bc, rr, cc)
+        assert "\n" not in str(info.value)
 
 
 def test_real_ciclop_frame() -> None:
