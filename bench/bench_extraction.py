@@ -11,6 +11,9 @@ variance 0.5 x signal (both frames, 8-bit). Errors against the true centre of ev
 "bias" = mean error, "rms" = RMS error, "lock" = RMS over 10 sub-pixel phase bins of the mean error
 (pixel locking), "crb" = per-row Cramer-Rao bound of an unbiased estimator for these stripes,
 "err/csig" = RMS over the rows of error / centre_sigma (1 = the reported per-row sigma is honest).
+Horus is measured as the segmentation alone (threshold, blur, centroid: the baseline the issue names)
+and with the refinement its scanning profile applies by default (SGF, bench/horus_baseline.py), which
+pools ~7 rows along the stripe; a last table shows what that pooling costs at the stripe's steps.
 """
 
 from __future__ import annotations
@@ -96,6 +99,38 @@ def accuracy(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -
     }
 
 
+STEP_PX = 3.0
+STEP_EVERY = 40
+
+
+def steps(sigma: float, noise: dict, frames: int, rng: np.random.Generator) -> dict:
+    """Errors near steps of the stripe: every STEP_EVERY rows the stripe jumps by +-STEP_PX px (an
+    object's depth edge: both sides lit, the rows contiguous). RMS error over the rows within 6 rows
+    of a step, over the others, and the rows near a step off by more than 0.25 px."""
+    h, w = 480, 640
+    near_rows = np.zeros(h, bool)
+    jumps = np.arange(STEP_EVERY, h, STEP_EVERY)
+    for j in jumps:
+        near_rows[max(0, j - 6): j + 6] = True
+    out = {"ours": [], "horus": [], "sgf": []}
+    for _ in range(frames):
+        x0 = track(rng, h, w) + STEP_PX * (np.searchsorted(jumps, np.arange(h), side="right") % 2)
+        laser, background = synthetic_stripe_pair(x0, w, sigma=sigma, peak=rng.uniform(60, 250, h), rng=rng, **noise)
+        line = extract_laser_line(laser, background)
+        out["ours"].append((line.rows, line.cols - x0[line.rows]))
+        for key, ref in (("horus", None), ("sgf", "sgf")):
+            rows, cols = horus_laser_line(laser, background, refinement=ref)
+            out[key].append((rows, cols - x0[rows]))
+    res = {}
+    for key, parts in out.items():
+        rows = np.concatenate([r for r, _ in parts])
+        err = np.concatenate([e for _, e in parts])
+        near = near_rows[rows]
+        res[key] = (float(np.sqrt(np.mean(err[near] ** 2))), float(np.sqrt(np.mean(err[~near] ** 2))),
+                    float(np.mean(np.abs(err[near]) > 0.25)))
+    return res
+
+
 def main() -> None:
     quick = "--quick" in sys.argv
     cv2.setNumThreads(1)
@@ -143,6 +178,15 @@ def main() -> None:
                 f"{r['sgf']:.4f}", f"{r['sgf'] / o[1]:.1f}x",
             )
     console.print(acc)
+
+    st = Table(title=f"Near steps of the stripe ({STEP_PX:.0f} px every {STEP_EVERY} rows: depth edges), "
+               "low noise, sigma 2 px: RMS px within 6 rows of a step / elsewhere, share of those rows off by > 0.25 px")
+    for col in ("method", "near rms", "elsewhere rms", "near > 0.25 px"):
+        st.add_column(col, justify="right")
+    r = steps(2.0, NOISE["low"], frames, rng)
+    for key, name in (("ours", "ours (default)"), ("horus", "Horus"), ("sgf", "Horus + SGF")):
+        st.add_row(name, f"{r[key][0]:.4f}", f"{r[key][1]:.4f}", f"{100 * r[key][2]:.1f} %")
+    console.print(st)
     console.print(
         "noise low: read 1 DN, photon variance 0.05*signal; high: read 2 DN, 0.5*signal; "
         f"scene {BACKGROUND_DN:.0f} DN; peak 60..250 DN; {frames} frames x 480 rows per cell. "
