@@ -1,6 +1,6 @@
 """Reconstruction: speed and peak memory of a 400-step scan, and accuracy against the simulated truth.
 
-Run: uv run python bench/bench_reconstruct.py [--skip-accuracy] [--workers N]
+Run: uv run python bench/bench_reconstruct.py [--skip-accuracy] [--workers N] [--two-lasers]
 
 Captures are simulated once and cached under $FABSCAN_BENCH_CACHE (default /tmp/fabscan-bench), never in
 the repository: the cone at the full preset, 400 steps, no texture (800 PNG frames, 1280x960; minutes to
@@ -31,6 +31,8 @@ CACHE = Path(os.environ.get("FABSCAN_BENCH_CACHE", "/tmp/fabscan-bench"))
 CAPTURES = {
     "cone-full-400": dict(scene=REPO / "datasets" / "scenes" / "cone.toml", scan_positions=400, texture=False),
     "bunny-full-200": dict(scene=REPO / "datasets" / "scenes" / "bunny.toml", scan_positions=200, texture=False),
+    "bunny-two-lasers-200": dict(scene=REPO / "datasets" / "scenes" / "bunny-two-lasers.toml", scan_positions=200,
+                                 texture=False),
 }
 
 
@@ -123,6 +125,8 @@ def main() -> None:
     ap.add_argument("--child", nargs=6, metavar=("CAP", "RIG", "OUT", "PARALLEL", "WORKERS", "MESH"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--two-lasers", action="store_true",
+                    help="also the bunny with a second laser (datasets/scenes/bunny-two-lasers.toml; minutes to simulate)")
     args = ap.parse_args()
     if args.child:
         c = args.child
@@ -170,6 +174,10 @@ def main() -> None:
     bunny = capture("bunny-full-200")
     rows.append(("bunny 200 steps", bunny, run_child(bunny, bunny / "truth" / "rig.json", CACHE / "out" / "bunny",
                                                       "thread", args.workers)))
+    if args.two_lasers:
+        two = capture("bunny-two-lasers-200")
+        rows.append(("bunny, two lasers", two, run_child(two, two / "truth" / "rig.json", CACHE / "out" / "bunny2",
+                                                         "thread", args.workers)))
     for name, cap, r in rows:
         a = accuracy(cap, r)
         acc.add_row(name, f"{a['points']:,}", f"{a['rms']:.4f}", f"{a['median']:.4f}", f"{a['p99']:.3f}",
