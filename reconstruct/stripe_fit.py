@@ -74,6 +74,15 @@ def _solve3(a11, a12, a13, a22, a23, a33, b1, b2, b3):  # pragma: no cover - com
     return x1, x2, x3, ok, inv11, inv12, inv13, inv22, inv23, inv33
 
 
+@nb.njit(cache=True, inline="always")
+def _accumulate(acc, k, w, u):  # pragma: no cover - compiled
+    """acc[j] += w u^j for j < k (the power sums of the normal equations)."""
+    p = w
+    for j in range(k):
+        acc[j] += p
+        p *= u
+
+
 @nb.njit("(u1[:, :], u1[:, :], i8[::1], i8[::1], i8, i8)", cache=True, nogil=True)
 def fit_rows(lc, bc, rows, c0, r, iterations):  # pragma: no cover - compiled
     """Fit the stripe at each of N peaks; see the module's docstring for the steps.
@@ -103,6 +112,8 @@ def fit_rows(lc, bc, rows, c0, r, iterations):  # pragma: no cover - compiled
     sig = np.empty(n)
     amp = np.empty(n)
     top = np.empty(kw, np.bool_)
+    sw, tw = np.empty(5), np.empty(3)  # Guo's power sums
+    hank, rhs, cub = np.empty(5), np.empty(3), np.empty(5)  # Gauss-Newton: sums of g^2, g res, A g^3
     for i in range(n):
         row = rows[i]
         for j in range(kw):
@@ -118,7 +129,8 @@ def fit_rows(lc, bc, rows, c0, r, iterations):  # pragma: no cover - compiled
             top[j] = top[j] and top[j - 1]
         for j in range(r - 1, -1, -1):
             top[j] = top[j] and top[j + 1]
-        s0 = s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
+        sw[:] = 0.0
+        tw[:] = 0.0
         count = run = run_first = 0.0
         for j in range(kw):
             if not top[j]:
@@ -130,17 +142,9 @@ def fit_rows(lc, bc, rows, c0, r, iterations):  # pragma: no cover - compiled
             if usable[i, j] and yy > 0.0:
                 count += 1.0
                 wt = yy * yy
-                lw = wt * math.log(max(yy, 0.5))
-                u2 = u * u
-                s0 += wt
-                s1 += wt * u
-                s2 += wt * u2
-                s3 += wt * u2 * u
-                s4 += wt * u2 * u2
-                t0 += lw
-                t1 += lw * u
-                t2 += lw * u2
-        a, b, c2, ok = _solve3(s0, s1, s2, s2, s3, s4, t0, t1, t2)[:4]
+                _accumulate(sw, 5, wt, u)
+                _accumulate(tw, 3, wt * math.log(max(yy, 0.5)), u)
+        a, b, c2, ok = _solve3(sw[0], sw[1], sw[2], sw[2], sw[3], sw[4], tw[0], tw[1], tw[2])[:4]
         if ok and c2 < 0.0 and count >= 3.0:
             m = -b / (2.0 * c2)
             s = math.sqrt(-0.5 / c2)
@@ -169,7 +173,9 @@ def fit_rows(lc, bc, rows, c0, r, iterations):  # pragma: no cover - compiled
         m, s, amp_i = mu[i], sig[i], amp[i]
         reach2 = (3.0 * s + 1.0) ** 2
         k = -0.5 / (s * s)
-        g0 = g1 = g2 = g3 = g4 = r0 = r1 = r2 = q0 = q1 = q2 = q3 = q4 = 0.0
+        hank[:] = 0.0
+        rhs[:] = 0.0
+        cub[:] = 0.0
         nf = rss = gsum = 0.0
         for j in range(r - rw, r + rw + 1):
             u = float(j - r)
@@ -178,37 +184,21 @@ def fit_rows(lc, bc, rows, c0, r, iterations):  # pragma: no cover - compiled
                 continue
             g = math.exp(e * k)
             res = y[i, j] - g * amp_i
-            gg = g * g
-            ggg = gg * g
-            gr = g * res
-            u2 = u * u
             nf += 1.0
             rss += res * res
             gsum += g
-            g0 += gg
-            g1 += gg * u
-            g2 += gg * u2
-            g3 += gg * u2 * u
-            g4 += gg * u2 * u2
-            r0 += gr
-            r1 += gr * u
-            r2 += gr * u2
-            q0 += ggg
-            q1 += ggg * u
-            q2 += ggg * u2
-            q3 += ggg * u2 * u
-            q4 += ggg * u2 * u2
+            _accumulate(hank, 5, g * g, u)
+            _accumulate(rhs, 3, g * res, u)
+            _accumulate(cub, 5, g * g * g * amp_i, u)
+        g0, g1, g2, g3, g4 = hank[0], hank[1], hank[2], hank[3], hank[4]
+        r0, r1, r2 = rhs[0], rhs[1], rhs[2]
+        q0, q1, q2, q3, q4 = cub[0], cub[1], cub[2], cub[3], cub[4]
         k0, k1, k2, ok, i00, i01, i02, i11, i12, i22 = _solve3(g0, g1, g2, g2, g3, g4, r0, r1, r2)
         scale = s * s / amp_i
         mc2 = m * k2
         dm = min(max((k1 + 2.0 * mc2) * scale, -1.0), 1.0)
         ds = min(max(k2 * scale * s, -0.5 * s), s)
         da = k0 + m * (k1 + mc2)
-        q0 *= amp_i
-        q1 *= amp_i
-        q2 *= amp_i
-        q3 *= amp_i
-        q4 *= amp_i
         if ok:
             a_0 = i01 + 2.0 * m * i02
             a_1 = i11 + 2.0 * m * i12
