@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-std", type=float, default=2.0, help="outlier threshold in std devs (default 2)")
     p.add_argument("--no-colour", action="store_true", help="do not colour points from texture frames")
     p.add_argument("--no-sigma", action="store_true", help="no per-point standard deviation")
+    p.add_argument("--no-surface-scatter", action="store_true",
+                   help="leave out of the sigma the extra scatter the points show about their neighbouring "
+                        "stripes' surface (docs/reconstruct.md)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="parallel workers (default: CPU count)")
     p.add_argument("--parallel", choices=("thread", "process"), default="thread", help="worker kind (default thread)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -70,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         point_format=args.format, mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
         positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
         roi_height_mm=args.roi_height, outlier_std_ratio=None if args.no_outliers else args.outlier_std,
-        colour=not args.no_colour, sigma=not args.no_sigma, workers=args.workers, parallel=args.parallel,
+        colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
+        workers=args.workers, parallel=args.parallel,
         progress=False if args.quiet else None,
     )
 
@@ -99,7 +103,10 @@ def summary(result) -> str:
         f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
     ]
     if r["sigma"]:
-        lines.append(f"sigma: median {r['sigma']['median']:.3f} mm, 95% {r['sigma']['p95']:.3f} mm (worst direction)")
+        sc = r["sigma"].get("surface_scatter")
+        extra = f"; surface scatter {sc['sigma_mm']:.3f} mm included" if sc and sc["sigma_mm"] > 0 else ""
+        lines.append(f"sigma: median {r['sigma']['median']:.3f} mm, 95% {r['sigma']['p95']:.3f} mm "
+                     f"(along the normal){extra}")
     m = r["mesh"]
     if m.get("requested"):
         where = f"{result.mesh_path}" if result.mesh_path else "not written"

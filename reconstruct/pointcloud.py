@@ -33,6 +33,8 @@ __all__ = [
     "estimate_normals",
     "filter_scan",
     "median_spacing",
+    "SurfaceScatter",
+    "surface_scatter",
 ]
 
 _CHUNK = 100_000  # points per k-NN/PCA batch: bounds the (chunk, k, 3) neighbour arrays to ~40 MB
@@ -294,3 +296,114 @@ def estimate_normals(cloud: PointCloud, k: int = 16, *, axis_radius_mm: float = 
     n = pca_normals(p, k, workers, neighbours=idx)
     n = orient_normals_turntable(p, n, axis_radius_mm=axis_radius_mm, neighbours=idx)
     return cloud.with_normals(n)
+
+
+# ---------------------------------------------------------------- scatter about the surface
+
+CHI2_1_MEDIAN = 0.45493642311957283
+"""Median of a chi-square variable with one degree of freedom."""
+
+
+@dataclass(frozen=True)
+class SurfaceScatter:
+    """What a scan's points say of their own error along the surface normal, beyond their sigmas.
+
+    sigma_mm: the scan-wide extra 1-sigma (mm) that makes each point's residual from the local surface
+        of the other frames' points honest (median of the residual squared over its predicted variance
+        = the chi-square median); 0 when the sigmas already explain the residuals.
+    points: points whose local fit entered the estimate; radius_mm (the median over the points),
+        neighbours: the neighbourhood.
+    median_ratio: that median ratio with the sigmas alone (CHI2_1_MEDIAN if they were honest; NaN
+        when too few points could be fitted).
+    """
+
+    sigma_mm: float
+    points: int
+    radius_mm: float
+    neighbours: int
+    median_ratio: float
+
+
+def surface_scatter(positions: np.ndarray, sigma: np.ndarray, frame: np.ndarray, *, radius_mm: float | np.ndarray,
+                    neighbours: int = 128, sample: int = 20_000, min_neighbours: int = 12,
+                    where: np.ndarray | None = None, seed: int = 0) -> SurfaceScatter:
+    """The extra per-point error along the normal (1-sigma, mm) that a scan's points show among themselves.
+
+    positions: (N,3) mm; sigma: (N,) each point's own (not shared) 1-sigma along its normal, mm, e.g. the
+    stripe-centre noise; frame: (N,) the frame each point came from; radius_mm: the neighbourhood's
+    radius, one for all or (N,) one per point (a turntable scan's stripes are farther apart the farther
+    a point is from the axis); where: optional (N,) bool, the points to estimate at (all of them are
+    neighbours).
+
+    For up to ``sample`` points: a quadric height field z = a + b x + c y + d x^2 + e x y + f y^2, in the
+    local PCA frame, is fitted to the nearest ``neighbours`` points within ``radius_mm`` that come from
+    *other* frames (a turntable scan's neighbouring stripes: errors shared along one stripe do not hide
+    themselves), and the point's residual r from it is compared with what the sigmas predict,
+    var(r) = sigma_i^2 + s^2 + (mean neighbour sigma^2 + s^2) h, h the fit's leverage at the point. The
+    extra s solves median(r^2 / var(r)) = CHI2_1_MEDIAN (robust to outliers and to the few points where a
+    quadric cannot follow the surface); fits with fewer than ``min_neighbours`` points or h >= 1 are left
+    out. An error shared by a whole stripe is found too but read up to ~1.5x high (the neighbours'
+    errors then come in a few stripes, not one per point). What it cannot see is an error shared by
+    neighbouring frames (the calibration's, a bias that follows the geometry). Raises FabScanError on
+    mismatched shapes or a radius that is not positive.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    s_pt = np.asarray(sigma, dtype=np.float64)
+    fr = np.asarray(frame)
+    if p.ndim != 2 or p.shape[1] != 3 or s_pt.shape != (len(p),) or fr.shape != (len(p),):
+        raise FabScanError(f"surface_scatter needs (N,3) positions and (N,) sigma and frame, got "
+                           f"{p.shape}, {s_pt.shape}, {fr.shape}")
+    rad = np.broadcast_to(np.asarray(radius_mm, dtype=np.float64), (len(p),))
+    if not np.all(rad > 0):
+        raise FabScanError("radius_mm must be positive (a number or one per point)")
+    k = int(min(neighbours, len(p) - 1))
+    at = rad if where is None else rad[np.asarray(where, dtype=bool)]
+    r_med = float(np.median(at)) if at.size else 0.0
+    if k < min_neighbours:
+        return SurfaceScatter(0.0, 0, r_med, max(k, 0), float("nan"))
+    cand = np.arange(len(p)) if where is None else np.flatnonzero(np.asarray(where, dtype=bool))
+    if len(cand) < 100:
+        return SurfaceScatter(0.0, 0, r_med, k, float("nan"))
+    tree = cKDTree(p)
+    rng = np.random.default_rng(seed)
+    pick = np.sort(rng.choice(cand, size=min(sample, len(cand)), replace=False))
+    res, lev, s_nb, count = [], [], [], []
+    for s in range(0, len(pick), 4096):
+        i = pick[s:s + 4096]
+        dist, idx = tree.query(p[i], k=k + 1, workers=-1)
+        dist, idx = dist[:, 1:], idx[:, 1:]
+        w = ((fr[idx] != fr[i][:, None]) & (dist <= rad[i][:, None])).astype(np.float64)
+        n_w = w.sum(axis=1)
+        q = p[idx] - p[i][:, None, :]
+        m = np.einsum("nk,nki->ni", w, q) / np.maximum(n_w, 1.0)[:, None]
+        c = q - m[:, None, :]
+        _, vec = np.linalg.eigh(np.einsum("nk,nki,nkj->nij", w, c, c))
+        x, y, z = (np.einsum("nki,ni->nk", q, vec[:, :, j]) for j in (1, 2, 0))
+        X = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+        A = np.einsum("nk,nki,nkj->nij", w, X, X) + 1e-12 * np.eye(6)
+        b = np.einsum("nk,nki,nk->ni", w, X, z)
+        with np.errstate(all="ignore"):
+            A_inv = np.linalg.inv(A)
+        res.append(-np.einsum("nj,nj->n", A_inv[:, 0, :], b))  # the point (at 0) minus the fit there
+        lev.append(A_inv[:, 0, 0])
+        s_nb.append(np.einsum("nk,nk->n", w, s_pt[idx] ** 2) / np.maximum(n_w, 1.0))
+        count.append(n_w)
+    r, h, v_nb, n_w = (np.concatenate(a) for a in (res, lev, s_nb, count))
+    v_pt = s_pt[pick] ** 2
+    ok = (n_w >= min_neighbours) & np.isfinite(r) & np.isfinite(h) & (h > 0) & (h < 1.0)
+    if ok.sum() < 100:
+        return SurfaceScatter(0.0, int(ok.sum()), r_med, k, float("nan"))
+    r2, h, v_nb, v_pt = r[ok] ** 2, h[ok], v_nb[ok], v_pt[ok]
+
+    def ratio(extra2: float) -> float:
+        return float(np.median(r2 / np.maximum(v_pt + extra2 + (v_nb + extra2) * h, 1e-30)))
+
+    before = ratio(0.0)
+    extra = 0.0
+    if before > CHI2_1_MEDIAN:
+        lo, hi = 0.0, float(np.sqrt(np.median(r2) / CHI2_1_MEDIAN)) + 1e-9
+        for _ in range(50):  # ratio() falls as the extra grows
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ratio(mid * mid) > CHI2_1_MEDIAN else (lo, mid)
+        extra = 0.5 * (lo + hi)
+    return SurfaceScatter(extra, int(ok.sum()), r_med, k, before)

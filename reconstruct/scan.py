@@ -35,8 +35,9 @@ from calib.errors import FabScanError, FormatError
 from calib.fileformat import write_json_atomic
 from calib.rig import Rig, read_rig
 from reconstruct.laser_line import RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_laser_line
-from reconstruct.pointcloud import (PointCloud, cylinder_roi_mask, estimate_normals, lower_limit_mask,
-                                    merge_clouds, statistical_outlier_mask)
+from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
+                                    lower_limit_mask, median_spacing, merge_clouds, statistical_outlier_mask,
+                                    surface_scatter)
 from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator
 
 __all__ = [
@@ -70,7 +71,9 @@ class ReconstructOptions:
     turntable radius if it states one, else 100 mm; height: unlimited); outlier_k / outlier_std_ratio:
     statistical outlier removal (None: off). workers: parallel workers (default: CPU count);
     parallel: ``thread`` or ``process``. colour: sample the nearest texture frame. sigma: per-point
-    standard deviation where the rig has uncertainty. min_cos: rays with ``|n·r|`` below it are dropped.
+    standard deviation where the rig has uncertainty. surface_scatter: add to it the scan-wide extra
+    scatter its points show about the surface of their neighbouring stripes (:func:`scatter_about_surface`).
+    min_cos: rays with ``|n·r|`` below it are dropped.
     extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line` (default: drop rows
     dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`, and
     their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
@@ -91,6 +94,7 @@ class ReconstructOptions:
     parallel: str = "thread"
     colour: bool = True
     sigma: bool = True
+    surface_scatter: bool = True
     min_cos: float = DEFAULT_MIN_COS
     mesh_depth: int | None = None
     extract: dict[str, Any] = field(
@@ -487,14 +491,53 @@ def _summary_stats(x: np.ndarray) -> dict[str, float]:
             "max": float(np.max(x))}
 
 
+def step_angle_rad(scan: ScanInput) -> float | None:
+    """The scan's typical turntable step (rad, the median between the steps scanned); None for a scan at a
+    single turntable step."""
+    steps = np.unique([f.turntable_step for f, _ in scan.pairs])
+    if len(steps) < 2:
+        return None
+    return 2.0 * math.pi * float(np.median(np.diff(steps))) / scan.rig.turntable.steps_per_revolution
+
+
 def stripe_gap_mm(cloud: PointCloud, scan: ScanInput) -> float | None:
     """Typical distance (mm) between the stripes of neighbouring turntable steps: the step angle times the
     median distance of the points from the axis. None for a scan at a single turntable step."""
-    steps = np.unique([f.turntable_step for f, _ in scan.pairs])
-    if len(steps) < 2 or len(cloud) == 0:
+    angle = step_angle_rad(scan)
+    if angle is None or len(cloud) == 0:
         return None
-    angle = 2.0 * math.pi * float(np.median(np.diff(steps))) / scan.rig.turntable.steps_per_revolution
     return angle * float(np.median(np.hypot(cloud.positions[:, 0], cloud.positions[:, 1])))
+
+
+SCATTER_GAPS = 3.0
+"""The surface-scatter neighbourhood reaches this many stripe gaps (step angle x distance from the axis),
+the nearest stripes on each side up to the third: wide enough that a quadric is fixed by other frames'
+points, narrow enough to follow the surface (docs/reconstruct.md, "Surface scatter")."""
+
+SCATTER_MAX_RADIUS_MM = 3.0
+"""Points whose neighbourhood would be wider than this are not used: over more than a few mm a quadric
+no longer follows a surface as curved as the bunny's, and the misfit would pass for scatter."""
+
+SCATTER_MIN_SHARE = 0.5
+"""No estimate when fewer than this share of the points qualify (a coarse scan: stripes more than
+~1 mm apart; what is left near the axis would not stand for the rest)."""
+
+
+def scatter_about_surface(cloud: PointCloud, scan: ScanInput) -> SurfaceScatter | None:
+    """:func:`reconstruct.pointcloud.surface_scatter` of a scan's points (their own sigma: the stripe
+    noise, ``sigma_noise``), each point's neighbourhood SCATTER_GAPS stripe gaps at its distance from the
+    axis (at least 10 point spacings), estimated at the points where that is at most
+    SCATTER_MAX_RADIUS_MM; None without per-point sigmas, frames or turntable steps; sigma_mm 0 and
+    median_ratio NaN (not estimated) when fewer than SCATTER_MIN_SHARE of the points or 100 qualify."""
+    angle = step_angle_rad(scan)
+    if angle is None or cloud.sigma_noise is None or cloud.frame is None or len(cloud) < 100:
+        return None
+    rho = np.hypot(cloud.positions[:, 0], cloud.positions[:, 1])
+    radius = np.maximum(SCATTER_GAPS * angle * rho, 10.0 * median_spacing(cloud.positions))
+    where = radius <= SCATTER_MAX_RADIUS_MM
+    if where.mean() < SCATTER_MIN_SHARE:
+        return SurfaceScatter(0.0, 0, float(np.median(radius)), 0, float("nan"))
+    return surface_scatter(cloud.positions, cloud.sigma_noise, cloud.frame, radius_mm=radius, where=where)
 
 
 def normal_neighbours(cloud: PointCloud, scan: ScanInput) -> int:
@@ -504,8 +547,6 @@ def normal_neighbours(cloud: PointCloud, scan: ScanInput) -> int:
     neighbours on a coarse scan all lie on one stripe, a line, whose PCA normal is arbitrary. A ball
     reaching the neighbouring stripes holds ~3 stripes x 2·gap/spacing points.
     """
-    from reconstruct.pointcloud import median_spacing
-
     gap = stripe_gap_mm(cloud, scan)
     if gap is None or len(cloud) < 3:
         return 16
@@ -617,6 +658,15 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         meshed, cloud = cloud, _without_dimmed(cloud)
         counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
         counts["kept"] = len(cloud)
+        scatter = None
+        if options.surface_scatter and cloud.sigma is not None:
+            t = time.perf_counter()
+            scatter = scatter_about_surface(cloud, scan)
+            if scatter is not None and scatter.sigma_mm > 0:  # a per-point error: both sigmas get it
+                s2 = scatter.sigma_mm**2
+                cloud = replace(cloud, sigma=np.sqrt(cloud.sigma**2 + s2),
+                                sigma_noise=np.sqrt(cloud.sigma_noise**2 + s2))
+            seconds["surface_scatter"] = time.perf_counter() - t
 
         fmt_name, ascii_pts = POINT_FORMATS[options.point_format]
         t = time.perf_counter()
@@ -673,8 +723,16 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                     "centre's noise, per point; first order)",
             **_summary_stats(cloud.sigma),
             "per_point": None if cloud.sigma_noise is None else {
-                "kind": "the per-point part alone (stripe centre noise), mm: sigma_noise",
-                **_summary_stats(cloud.sigma_noise)}},
+                "kind": "the per-point part alone (stripe centre noise and the surface scatter), mm: "
+                        "sigma_noise",
+                **_summary_stats(cloud.sigma_noise)},
+            "surface_scatter": None if scatter is None else {
+                "kind": "scan-wide extra 1-sigma along the normal, mm, added in quadrature to sigma and "
+                        "sigma_noise (a per-point error): what makes the points' residuals from a quadric through the other "
+                        "frames' points within the neighbourhood honest (median chi-square); 0 when the "
+                        "sigmas explain them; not estimated on a coarse scan (stripes too far apart)",
+                **asdict(scatter), "estimated": bool(np.isfinite(scatter.median_ratio)),
+                "median_ratio": float(scatter.median_ratio) if np.isfinite(scatter.median_ratio) else None}},
         "mesh": mesh_info,
         "workers": options.workers or os.cpu_count() or 1,
         "parallel": options.parallel,

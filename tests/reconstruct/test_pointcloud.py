@@ -8,7 +8,7 @@ import pytest
 from calib.errors import FabScanError
 from reconstruct.pointcloud import (
     PointCloud, crop_cylinder, estimate_normals, filter_scan, merge_clouds, orient_normals_turntable,
-    pca_normals, remove_below, statistical_outlier_mask)
+    pca_normals, remove_below, statistical_outlier_mask, surface_scatter)
 
 R, H, SIGMA = 30.0, 70.0, 0.05
 
@@ -125,3 +125,61 @@ def test_user_errors_are_one_line():
         PointCloud(np.zeros((10, 2)))
     with pytest.raises(FabScanError, match="sigma"):
         PointCloud(np.zeros((10, 3)), sigma=np.zeros(9))
+
+
+STEP = np.deg2rad(1.8)  # a 200-step scan
+
+
+def stripe_scan(shape: str, rng: np.random.Generator, extra: float, per_frame: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A turntable scan of a cylinder (radius R) or a sphere (radius 20 mm): one stripe of points 0.1 mm
+    apart per step, each point's own sigma 0.01-0.03 mm, moved along its normal by that noise, an extra
+    per-point scatter and an offset shared by the whole stripe. Returns positions, sigma, frame, radius."""
+    pos, sig, frame = [], [], []
+    for k in range(200):
+        th = k * STEP
+        if shape == "cylinder":
+            z = np.arange(5.0, 45.0, 0.1)
+            nrm = np.c_[np.full_like(z, np.cos(th)), np.full_like(z, np.sin(th)), np.zeros_like(z)]
+            p = np.c_[R * nrm[:, :2], z]
+        else:
+            phi = np.arange(0.2, np.pi - 0.2, 0.1 / 20.0)
+            nrm = np.c_[np.sin(phi) * np.cos(th), np.sin(phi) * np.sin(th), np.cos(phi)]
+            p = 20.0 * nrm + [0.0, 0.0, 25.0]
+        s = rng.uniform(0.01, 0.03, len(p))
+        e = rng.normal(0.0, 1.0, len(p)) * np.sqrt(s**2 + extra**2) + rng.normal(0.0, per_frame + 1e-12)
+        pos.append(p + e[:, None] * nrm)
+        sig.append(s)
+        frame.append(np.full(len(p), k))
+    pos, sig, frame = np.concatenate(pos), np.concatenate(sig), np.concatenate(frame)
+    radius = np.maximum(3.0 * STEP * np.hypot(pos[:, 0], pos[:, 1]), 1.0)
+    return pos, sig, frame, radius
+
+
+@pytest.mark.parametrize("shape", ["cylinder", "sphere"])
+def test_surface_scatter_finds_the_extra_error_and_no_more(shape: str) -> None:
+    rng = np.random.default_rng(5)
+    # An offset shared by a stripe is found too, but read high (up to ~1.5x): the neighbours' offsets it
+    # is compared with come in a few stripes, not one per point, so their mean varies more than h says.
+    for extra, per_frame, lo, hi in ((0.0, 0.0, 0.0, 0.005), (0.02, 0.0, 0.017, 0.023), (0.0, 0.02, 0.018, 0.035)):
+        pos, sig, frame, radius = stripe_scan(shape, rng, extra, per_frame)
+        ss = surface_scatter(pos, sig, frame, radius_mm=radius, sample=6000)
+        assert ss.points > 5000
+        # the sigmas alone: honest (median chi-square ratio ~0.455) only without the extra error
+        assert lo <= ss.sigma_mm <= hi, (shape, extra, per_frame, ss)
+        if extra == per_frame == 0.0:
+            assert ss.median_ratio == pytest.approx(0.455, abs=0.05)
+
+
+def test_surface_scatter_where_and_bad_inputs() -> None:
+    pos, sig, frame, radius = stripe_scan("cylinder", np.random.default_rng(6), 0.02)
+    none = surface_scatter(pos, sig, frame, radius_mm=radius, where=np.zeros(len(pos), bool))
+    assert none.sigma_mm == 0.0 and none.points == 0 and np.isnan(none.median_ratio)
+    one = surface_scatter(pos[:5], sig[:5], frame[:5], radius_mm=1.0)
+    assert one.sigma_mm == 0.0 and np.isnan(one.median_ratio)
+    with pytest.raises(FabScanError, match="needs .N,3. positions"):
+        surface_scatter(pos[:, :2], sig, frame, radius_mm=1.0)
+    with pytest.raises(FabScanError, match="needs"):
+        surface_scatter(pos, sig[:-1], frame, radius_mm=1.0)
+    with pytest.raises(FabScanError, match="radius_mm must be positive"):
+        surface_scatter(pos, sig, frame, radius_mm=0.0)

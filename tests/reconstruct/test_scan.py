@@ -88,6 +88,10 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     assert len(meshed) == len(p) + rep["counts"]["dimmed_mesh_only"] == len(p) + int(meshed.dimmed.sum())
     assert cone_result.cloud.dimmed is None
     assert {"triangulate_wall", "filter", "normals", "mesh", "total"} <= set(rep["seconds"])
+    # 60 steps: stripes ~3 mm apart, too far for the surface scatter; said so, nothing added
+    sc = rep["sigma"]["surface_scatter"]
+    assert sc["estimated"] is False and sc["sigma_mm"] == 0.0 and sc["median_ratio"] is None
+    assert np.all(np.asarray(raw["sigma_noise"]) <= sigma + 1e-9)
 
 
 def test_sigma_absent_without_uncertainty(cone_capture, tmp_path):
@@ -284,3 +288,30 @@ def test_accuracy_missing_module(monkeypatch, capsys):
 def test_no_temporaries_left(cone_result):
     assert not [p for p in cone_result.points_path.parent.iterdir() if p.name.startswith(".")]
     shutil.rmtree(cone_result.points_path.parent / "nothing", ignore_errors=True)
+
+
+def test_surface_scatter_is_added_to_both_sigmas(cone_capture, rig_with_uncertainty, tmp_path, monkeypatch):
+    import reconstruct.scan as scan_mod
+    from reconstruct.pointcloud import SurfaceScatter
+
+    # The 60-step scan is too coarse for the estimate; let it through to test the wiring.
+    monkeypatch.setattr(scan_mod, "SCATTER_MAX_RADIUS_MM", 50.0)
+    opts = dict(mesh=False, workers=2, colour=False)
+    off = reconstruct_capture(cone_capture, rig_with_uncertainty, tmp_path / "off",
+                              ReconstructOptions(surface_scatter=False, **opts))
+    real = reconstruct_capture(cone_capture, rig_with_uncertainty, tmp_path / "real", ReconstructOptions(**opts))
+    assert off.report["sigma"]["surface_scatter"] is None
+    sc = real.report["sigma"]["surface_scatter"]
+    assert sc["estimated"] and sc["points"] > 1000
+    # the simulated cone's residuals are what its sigmas say (median ratio at most the chi-square's): none added
+    assert sc["median_ratio"] <= 0.455 and sc["sigma_mm"] == 0.0
+    np.testing.assert_array_equal(real.cloud.sigma, off.cloud.sigma)
+
+    fixed = SurfaceScatter(0.01, 5000, 2.0, 128, 0.9)
+    monkeypatch.setattr(scan_mod, "surface_scatter", lambda *a, **k: fixed)
+    on = reconstruct_capture(cone_capture, rig_with_uncertainty, tmp_path / "on", ReconstructOptions(**opts))
+    assert on.report["sigma"]["surface_scatter"]["sigma_mm"] == 0.01
+    np.testing.assert_allclose(on.cloud.sigma**2, off.cloud.sigma**2 + 1e-4, rtol=1e-9)
+    np.testing.assert_allclose(on.cloud.sigma_noise**2, off.cloud.sigma_noise**2 + 1e-4, rtol=1e-9)
+    np.testing.assert_array_equal(on.cloud.positions, off.cloud.positions)
+    assert "surface scatter 0.010 mm included" in cli.summary(on)
