@@ -38,7 +38,7 @@ from reconstruct.laser_line import RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
                                     lower_limit_mask, median_spacing, merge_clouds, statistical_outlier_mask,
                                     surface_scatter)
-from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator
+from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator, worst_sigma
 
 __all__ = [
     "POINT_FORMATS",
@@ -205,7 +205,6 @@ class _UnitResult:
     dropped_degenerate: int
     positions: np.ndarray
     pixel: np.ndarray
-    sigma: np.ndarray | None
     frame: np.ndarray
     laser: np.ndarray
     colors: np.ndarray | None
@@ -268,7 +267,7 @@ class _Worker:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
-        pos, pix, sig, frm, las, covs, noi, dim = [], [], [], [], [], [], [], []
+        pos, pix, frm, las, covs, noi, dim = [], [], [], [], [], [], []
         pixels_in = dropped = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
@@ -291,7 +290,6 @@ class _Worker:
             dropped += len(px) - len(tp)
             pos.append(tp.positions)
             pix.append(tp.pixel)
-            sig.append(tp.sigma)
             covs.append(tp.covariance)
             noi.append(tp.noise)
             dim.append(line.dimmed[tp.kept])
@@ -300,7 +298,6 @@ class _Worker:
         backgrounds.clear()
         positions = np.concatenate(pos) if pos else np.empty((0, 3))
         pixel = np.concatenate(pix) if pix else np.empty((0, 2))
-        sigma = np.concatenate(sig) if sig and all(s is not None for s in sig) else None
         covariance = np.concatenate(covs) if covs and all(c is not None for c in covs) else None
         noise = np.concatenate(noi) if noi and all(c is not None for c in noi) else None
         colors = None
@@ -314,7 +311,7 @@ class _Worker:
                 uv = project(tri.model, cam)
             colors, _ = _sample_rgb(tex, uv)
             sec["decode"] += time.perf_counter() - t0
-        return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel, sigma,
+        return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
                            np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise,
                            np.concatenate(dim) if dim else np.empty(0, bool))
@@ -390,12 +387,21 @@ class _Progress:
 def triangulate_capture(scan: ScanInput, options: ReconstructOptions | None = None,
                         progress: _Progress | None = None) -> tuple[PointCloud, dict[str, Any]]:
     """All points of a scan, unfiltered: turntable frame at step 0, mm, with frame, laser, pixel, sigma
-    (where the rig has uncertainty) and colours (where there are texture frames).
+    (worst direction, where the rig has uncertainty) and colours (where there are texture frames).
 
     Frames are decoded, extracted and dropped one work unit (turntable step) at a time, in parallel.
     Returns the cloud and the stage's counts and times. Raises FabScanError when no laser line was found.
     """
-    options = options or ReconstructOptions()
+    cloud, stats = _triangulate_all(scan, options or ReconstructOptions(), progress)
+    if cloud.covariance is not None:
+        cloud = replace(cloud, sigma=worst_sigma(cloud.covariance))
+    return cloud, stats
+
+
+def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Progress | None
+                     ) -> tuple[PointCloud, dict[str, Any]]:
+    """:func:`triangulate_capture` without the worst-direction sigma (the points keep their covariance;
+    `reconstruct` takes the sigma along the normal from it once the normals are known)."""
     units = _units(scan, options.colour)
     n_frames = len(scan.pairs)
     chunks: list[_UnitResult] = []
@@ -421,7 +427,7 @@ def triangulate_capture(scan: ScanInput, options: ReconstructOptions | None = No
                            "(laser off, wrong colour channel, or nothing on the table?)")
     chunks = [c for c in chunks if len(c.positions)]
     colours = all(c.colors is not None for c in chunks)
-    cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None, sigma=c.sigma,
+    cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None,
                                      frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance,
                                      noise=c.noise, dimmed=c.dimmed)
                           for c in chunks])
@@ -622,7 +628,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
     from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan, orient_normals_to_viewpoints
 
     with _Progress(options.progress) as progress:
-        raw, stats = triangulate_capture(scan, options, progress)
+        raw, stats = _triangulate_all(scan, options, progress)
         seconds.update(stats["seconds"])
         counts = dict(stats["counts"])
 
@@ -728,9 +734,10 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                 **_summary_stats(cloud.sigma_noise)},
             "surface_scatter": None if scatter is None else {
                 "kind": "scan-wide extra 1-sigma along the normal, mm, added in quadrature to sigma and "
-                        "sigma_noise (a per-point error): what makes the points' residuals from a quadric through the other "
-                        "frames' points within the neighbourhood honest (median chi-square); 0 when the "
-                        "sigmas explain them; not estimated on a coarse scan (stripes too far apart)",
+                        "sigma_noise (a per-point error): what makes the points' residuals from a quadric "
+                        "through the other frames' points within the neighbourhood honest (median "
+                        "chi-square); 0 when the sigmas explain them; not estimated on a coarse scan "
+                        "(stripes too far apart)",
                 **asdict(scatter), "estimated": bool(np.isfinite(scatter.median_ratio)),
                 "median_ratio": float(scatter.median_ratio) if np.isfinite(scatter.median_ratio) else None}},
         "mesh": mesh_info,

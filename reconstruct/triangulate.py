@@ -35,6 +35,7 @@ covariance used is the one *given* the camera model, see docs/formats.md).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -234,7 +235,6 @@ class TriangulatedPoints:
     positions: (M,3) float64 mm, turntable frame at step 0 (the object's frame).
     points_cam: (M,3) float64 mm, camera frame at the frame's turntable step.
     pixel: (M,2) float64 ``(u, v)`` px of the stripe samples (pixel-centre convention).
-    sigma: (M,) float64 mm worst-direction standard deviation, or None without uncertainty.
     kept: (N,) bool over the input pixels: which ones gave a point.
     covariance: (M,3,3) float64 mm², each point's total covariance in the turntable frame (the frame of
     ``positions``), or None without uncertainty.
@@ -246,13 +246,19 @@ class TriangulatedPoints:
     positions: np.ndarray
     points_cam: np.ndarray
     pixel: np.ndarray
-    sigma: np.ndarray | None
     kept: np.ndarray
     covariance: np.ndarray | None = None
     noise: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.positions)
+
+    @cached_property
+    def sigma(self) -> np.ndarray | None:
+        """(M,) float64 mm worst-direction standard deviation (:func:`worst_sigma` of ``covariance``), or
+        None without uncertainty; computed when first asked for (``reconstruct`` wants the sigma along
+        the normal instead, from the covariance)."""
+        return None if self.covariance is None else worst_sigma(self.covariance)
 
 
 class Triangulator:
@@ -319,7 +325,7 @@ class Triangulator:
         obj = turntable.camera_to_object(pts, turntable_step)
         if not want_sigma:
             # a rig without uncertainty: a sigma from the stripe alone would pass for the whole error
-            return TriangulatedPoints(obj, pts, pxk, None, valid)
+            return TriangulatedPoints(obj, pts, pxk, valid)
         s_px = None
         if column_sigma_px is not None:
             s_px = np.asarray(column_sigma_px, dtype=np.float64).reshape(-1)
@@ -331,11 +337,12 @@ class Triangulator:
         # the covariance turns with the points: L, the linear part of camera → object frame
         c0 = turntable.camera_to_object(np.zeros((1, 3)), turntable_step)
         L = (turntable.camera_to_object(np.eye(3), turntable_step) - c0).T
-        cov_obj = L @ point_covariance(rays, pts, plane, cov, None, None) @ L.T
+        cov_obj = (np.zeros((len(pts), 3, 3)) if cov is None
+                   else L @ point_covariance(rays, pts, plane, cov, None, None) @ L.T)
         noise = None
         if s_px is not None:
             noise = column_noise_vectors(rays, pts, plane, ray_du[valid], s_px) @ L.T
             cov_obj = cov_obj + noise[:, :, None] * noise[:, None, :]
         if self._tt_cov is not None:
             cov_obj = cov_obj + turntable_covariance(turntable, pts, turntable_step, *self._tt_cov, parts=self._tt_parts)
-        return TriangulatedPoints(obj, pts, pxk, worst_sigma(cov_obj), valid, cov_obj, noise)
+        return TriangulatedPoints(obj, pts, pxk, valid, cov_obj, noise)
