@@ -350,19 +350,17 @@ def surface_scatter(positions: np.ndarray, sigma: np.ndarray, frame: np.ndarray,
     p = np.asarray(positions, dtype=np.float64)
     s_pt = np.asarray(sigma, dtype=np.float64)
     fr = np.asarray(frame)
-    if p.ndim != 2 or p.shape[1] != 3 or s_pt.shape != (len(p),) or fr.shape != (len(p),):
-        raise FabScanError(f"surface_scatter needs (N,3) positions and (N,) sigma and frame, got "
-                           f"{p.shape}, {s_pt.shape}, {fr.shape}")
+    sel = np.ones(len(p), bool) if where is None else np.asarray(where, dtype=bool)
+    if p.ndim != 2 or p.shape[1] != 3 or s_pt.shape != (len(p),) or fr.shape != (len(p),) or sel.shape != (len(p),):
+        raise FabScanError(f"surface_scatter needs (N,3) positions and (N,) sigma, frame and where, got "
+                           f"{p.shape}, {s_pt.shape}, {fr.shape}, {sel.shape}")
     rad = np.broadcast_to(np.asarray(radius_mm, dtype=np.float64), (len(p),))
     if not np.all(rad > 0):
         raise FabScanError("radius_mm must be positive (a number or one per point)")
-    k = int(min(neighbours, len(p) - 1))
-    at = rad if where is None else rad[np.asarray(where, dtype=bool)]
-    r_med = float(np.median(at)) if at.size else 0.0
-    if k < min_neighbours:
-        return SurfaceScatter(0.0, 0, r_med, max(k, 0), float("nan"))
-    cand = np.arange(len(p)) if where is None else np.flatnonzero(np.asarray(where, dtype=bool))
-    if len(cand) < 100:
+    k = max(int(min(neighbours, len(p) - 1)), 0)
+    cand = np.flatnonzero(sel)
+    r_med = float(np.median(rad[cand])) if cand.size else 0.0
+    if k < min_neighbours or len(cand) < 100:
         return SurfaceScatter(0.0, 0, r_med, k, float("nan"))
     tree = cKDTree(p)
     rng = np.random.default_rng(seed)
