@@ -22,6 +22,7 @@ import numpy as np
 
 from calib.errors import FormatError
 from calib.fileformat import check_format, read_json, write_json_atomic
+from calib.rig import DEFAULT_LASER_COLOUR, LASER_COLOURS, laser_colour_name  # noqa: F401  (re-exported)
 
 CAPTURE_FORMAT = "fabscan.capture"
 CAPTURE_MAJOR = 1
@@ -39,7 +40,9 @@ class Frame:
     """One frame's record: its file (relative to the capture) and the scanner state it was taken in.
 
     ``laser`` is the id of the laser that is on, or None; steps are integer microsteps
-    counted from the start of the capture.
+    counted from the start of the capture. ``pose`` (optional) groups the frames of one board
+    pose when the board is not moved by the turntable (a hand-held laser calibration); None: the
+    turntable step identifies the pose.
     """
 
     file: str
@@ -48,9 +51,10 @@ class Frame:
     laser: int | None = None
     laser_step: int = 0
     laser_on: bool = False
+    pose: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "file": self.file,
             "role": self.role,
             "turntable_step": self.turntable_step,
@@ -58,6 +62,14 @@ class Frame:
             "laser_step": self.laser_step,
             "laser_on": self.laser_on,
         }
+        if self.pose is not None:
+            d["pose"] = self.pose
+        return d
+
+    @property
+    def pose_key(self) -> tuple[str, int]:
+        """What identifies this frame's board pose: its ``pose`` if set, else its turntable step."""
+        return ("pose", self.pose) if self.pose is not None else ("turntable_step", self.turntable_step)
 
 
 @dataclass
@@ -87,24 +99,34 @@ class Capture:
             )
         return img
 
-    def laser_pairs(self) -> Iterator[tuple[Frame, Frame]]:
-        """``(laser_frame, background_frame)`` pairs: same turntable and laser step, in capture order.
+    def laser_pairs(self, require_background: bool = True) -> Iterator[tuple[Frame, Frame | None]]:
+        """``(laser_frame, background_frame)`` pairs: same pose (turntable step, or ``pose``) and laser
+        step, in capture order.
 
-        Raises :class:`FormatError` if a laser frame has no background frame.
+        A laser frame without a background frame (a scanner that takes none: "laser-on only") raises
+        :class:`FormatError`, or with ``require_background=False`` comes with None (the reader then
+        estimates the background).
         """
         backgrounds = {
-            (f.turntable_step, f.laser_step): f for f in self.frames if f.role == "background"
+            (f.pose_key, f.laser_step): f for f in self.frames if f.role == "background"
         }
         for f in self.frames:
             if f.role != "laser":
                 continue
-            bg = backgrounds.get((f.turntable_step, f.laser_step))
-            if bg is None:
+            bg = backgrounds.get((f.pose_key, f.laser_step))
+            if bg is None and require_background:
+                where = f"pose {f.pose}" if f.pose is not None else f"turntable step {f.turntable_step}"
                 raise FormatError(
-                    f"{self.path}: laser frame {f.file} has no background frame at turntable step "
-                    f"{f.turntable_step}, laser step {f.laser_step}"
+                    f"{self.path}: laser frame {f.file} has no background frame at {where}, laser step {f.laser_step}"
                 )
             yield f, bg
+
+    def laser_colour(self, laser_id: int | None) -> str:
+        """The colour of laser ``laser_id`` (``lasers[].colour``; red when the capture does not say)."""
+        for meta in self.lasers:
+            if laser_id is None or int(meta.get("id", 0)) == int(laser_id):
+                return laser_colour_name(meta.get("colour"), f"{self.path / 'capture.json'}: lasers[{laser_id}]")
+        return DEFAULT_LASER_COLOUR
 
     def frames_with_role(self, role: str) -> list[Frame]:
         return [f for f in self.frames if f.role == role]
@@ -119,6 +141,7 @@ def _frame_from_dict(d: dict[str, Any], path: Path, i: int) -> Frame:
     if role not in ROLES:
         raise FormatError(f"{path}: frames[{i}] has role '{role}', expected one of {', '.join(ROLES)}")
     laser = d.get("laser")
+    pose = d.get("pose")
     return Frame(
         file=file,
         role=role,
@@ -126,6 +149,7 @@ def _frame_from_dict(d: dict[str, Any], path: Path, i: int) -> Frame:
         laser=None if laser is None else int(laser),
         laser_step=int(d.get("laser_step", 0)),
         laser_on=bool(d.get("laser_on", laser is not None and role == "laser")),
+        pose=None if pose is None else int(pose),
     )
 
 

@@ -106,19 +106,38 @@ class LaserAxis:
         self.direction = self.direction / np.linalg.norm(self.direction)
 
 
+LASER_COLOURS = {"blue": 0, "green": 1, "red": 2, "white": None}
+"""A laser's colour and the BGR channel its stripe is brightest in (white: every channel)."""
+DEFAULT_LASER_COLOUR = "red"  # the FabScan's and the Ciclop's; a capture or rig without ``colour``
+
+
+def laser_colour_name(value: Any, where: str = "laser colour") -> str:
+    """A laser colour as stored (``red``, ``green``, ``blue`` or ``white``; None: red); a one-line
+    FormatError naming ``where`` otherwise."""
+    if value is None:
+        return DEFAULT_LASER_COLOUR
+    name = str(value).strip().lower()
+    if name not in LASER_COLOURS:
+        raise FormatError(f"{where}: colour '{value}' is not one of {', '.join(LASER_COLOURS)}")
+    return name
+
+
 @dataclass
 class Laser:
-    """One line laser: its plane ``(nx, ny, nz, d)`` at laser step 0, and its axis (None if fixed)."""
+    """One line laser: its plane ``(nx, ny, nz, d)`` at laser step 0, its axis (None if fixed), and its
+    colour (``red``, ``green``, ``blue`` or ``white``: the signal its stripe is extracted on)."""
 
     id: int
     plane: np.ndarray
     axis: LaserAxis | None = None
     steps_per_revolution: int = 3200
+    colour: str = DEFAULT_LASER_COLOUR
 
     def __post_init__(self) -> None:
         self.plane = normalize_plane(self.plane)
         self.id = int(self.id)
         self.steps_per_revolution = int(self.steps_per_revolution)
+        self.colour = laser_colour_name(self.colour, f"laser {self.id}")
 
     def plane_at_step(self, step: int | float) -> np.ndarray:
         """The laser plane ``(n, d)`` (4,) at laser ``step``: the step-0 plane turned about the axis.
@@ -221,6 +240,7 @@ def rig_to_dict(rig: Rig, rig_path: Path | str) -> dict[str, Any]:
                 if las.axis is None
                 else {"point": las.axis.point.tolist(), "direction": las.axis.direction.tolist()},
                 "steps_per_revolution": las.steps_per_revolution,
+                "colour": las.colour,
             }
             for las in rig.lasers
         ],
@@ -268,6 +288,7 @@ def read_rig(path: Path | str) -> Rig:
                 plane=_vec(ld, "plane", 4, path, where),
                 axis=axis,
                 steps_per_revolution=int(ld.get("steps_per_revolution", 3200)),
+                colour=laser_colour_name(ld.get("colour"), f"{path}: {where}"),
             )
         )
     return Rig(
