@@ -86,10 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
                            help="positions of a movable laser while scanning, e.g. -100,0,100 (default 0); "
                                 "swept forward and back at alternate turntable positions")
             s.add_argument("--no-texture", action="store_true", help="take no texture frames")
-            s.add_argument("--laser-frames", choices=("red", "green", "blue", "colour"), default=None,
-                           help="keep laser and background frames as this channel only (default red: the one "
-                                "reconstruct reads, a third of the bytes) or in colour")
-        elif kind == "camera-calibration":
+            s.add_argument("--laser-frames", choices=("laser", "red", "green", "blue", "colour"), default=None,
+                           help="keep laser and background frames as this channel only (default: the laser's "
+                                "colour, the one reconstruct reads, a third of the bytes) or in colour")
+        if kind in ("scan", "laser-calibration"):
+            s.add_argument("--no-background", action="store_true",
+                           help="take no laser-off frames (as scanners without them do; the readers then "
+                                "estimate the background)")
+        if kind == "camera-calibration":
             s.add_argument("--poses", type=int, default=None, help="board poses (full: 30, small: 24)")
         elif kind == "turntable-calibration":
             s.add_argument("--steps", type=int, default=None,
@@ -144,12 +148,12 @@ def _sequence_options(args: argparse.Namespace) -> dict:
         positions = resolution_positions(args.resolution) if args.resolution else args.steps
         return {"scan_positions": positions, "scan_degrees": args.degrees, "laser_steps": args.laser_steps,
                 "texture": False if args.no_texture else None,
-                "laser_frames": args.laser_frames}
+                "laser_frames": args.laser_frames, "background_frames": False if args.no_background else None}
     if args.kind == "camera-calibration":
         return {"board_poses": args.poses}
     if args.kind == "turntable-calibration":
         return {"turntable_positions": args.steps}
-    return {}
+    return {"background_frames": False if args.no_background else None}
 
 
 def _which_device(args: argparse.Namespace) -> str:

@@ -23,10 +23,14 @@ class LaserInfo:
     id: int
     steps_per_revolution: int = 3200
     movable: bool = False
+    colour: str | None = None  # red, green, blue or white; None: not known (read as red)
 
     def to_dict(self) -> dict[str, Any]:
         """The laser's entry in ``capture.json``'s ``lasers``."""
-        return {"id": self.id, "steps_per_revolution": self.steps_per_revolution, "movable": self.movable}
+        d: dict[str, Any] = {"id": self.id, "steps_per_revolution": self.steps_per_revolution, "movable": self.movable}
+        if self.colour is not None:
+            d["colour"] = self.colour
+        return d
 
 
 @runtime_checkable

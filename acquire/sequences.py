@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,8 +62,13 @@ class SequenceOptions:
     alternate_laser_sweep: bool = True  # stepper lasers: sweep back at every other turntable position
     # scans store their laser and background frames as the laser's colour channel only (a grey PNG):
     # "red", "green" or "blue" — the one channel `reconstruct` reads, a third of the bytes to write
-    # and decode — or "colour" to keep the camera's frames. Texture frames always stay in colour.
-    laser_frames: str = "red"
+    # and decode — or "colour" to keep the camera's frames; "laser" (the default) is the lasers' own
+    # colour (colour frames for a white laser or lasers of several colours). Texture frames always stay
+    # in colour.
+    laser_frames: str = "laser"
+    # False: no laser-off frames (a scanner that takes none; `reconstruct` and `calibrate laser` then
+    # estimate the background)
+    background_frames: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -170,7 +175,8 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
         for i, s in enumerate(steps):
             if with_board_frame and i == 0:
                 shots.append(Shot("board", tt, at(s), None, opts.board_light, board))
-            shots.append(Shot("background", tt, at(s), None, light, board))
+            if opts.background_frames:
+                shots.append(Shot("background", tt, at(s), None, light, board))
             for las in lasers:
                 shots.append(Shot("laser", tt, at(s), las.id, light, board))
 
@@ -217,10 +223,18 @@ class CaptureSummary:
     resumed_from: int = 0
 
 
-def _laser_channel(options: SequenceOptions, out: Path) -> int | None:
-    """The BGR channel a scan's laser and background frames keep (None: colour); a one-line error else."""
+def _laser_channel(options: SequenceOptions, out: Path, lasers: list[LaserInfo] | None = None) -> int | None:
+    """The BGR channel a scan's laser and background frames keep (None: colour); a one-line error else.
+
+    ``laser_frames`` "laser" is resolved here, in ``options``, from the ``lasers``' colours: the channel of
+    their one colour, or colour frames for a white laser or lasers of different colours."""
+    if options.laser_frames == "laser":
+        colours = {las.colour or "red" for las in (lasers or [])} or {"red"}
+        options.laser_frames = colours.pop() if len(colours) == 1 and colours <= {"red", "green", "blue"} \
+            else "colour"
     if options.laser_frames not in LASER_FRAMES:
-        raise FabScanError(f"{out}: laser frames '{options.laser_frames}' is not one of {', '.join(LASER_FRAMES)}")
+        raise FabScanError(f"{out}: laser frames '{options.laser_frames}' is not one of "
+                           f"{', '.join(LASER_FRAMES)}, laser")
     return LASER_FRAMES[options.laser_frames]
 
 
@@ -260,11 +274,11 @@ def run_capture(
         # captures planned before the sweep alternated keep their plan, and those from before frames were
         # stored as the laser's channel keep their colour frames
         options = SequenceOptions.from_dict({"alternate_laser_sweep": False, "laser_frames": "colour", **stored})
-        channel = _laser_channel(options, out)
+        channel = _laser_channel(options, out, device.lasers)
         writer = CaptureWriter.resume(out)
     else:
-        options = options or SequenceOptions()
-        channel = _laser_channel(options, out)
+        options = replace(options) if options is not None else SequenceOptions()
+        channel = _laser_channel(options, out, device.lasers)
         board_entry = None if board is None or kind == "scan" else board.to_dict()
         base = getattr(device, "board_base_mm", None)
         base = base if isinstance(base, (int, float)) else None  # a device without it (or a test double)

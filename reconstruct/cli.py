@@ -46,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
                         "stripes' surface (docs/reconstruct.md)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="parallel workers (default: CPU count)")
     p.add_argument("--parallel", choices=("thread", "process"), default="thread", help="worker kind (default thread)")
+    p.add_argument("--laser-colour", choices=("red", "green", "blue", "white"), default=None,
+                   help="the lasers' colour, the signal colour frames are extracted on (default: what the "
+                        "capture says, else the rig, else red)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
         roi_height_mm=args.roi_height, outlier_std_ratio=None if args.no_outliers else args.outlier_std,
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
-        workers=args.workers, parallel=args.parallel,
+        workers=args.workers, parallel=args.parallel, laser_colour=args.laser_colour,
         progress=False if args.quiet else None,
     )
 
@@ -102,6 +105,8 @@ def summary(result) -> str:
         f"{c.get('dimmed_mesh_only', 0):,} in a laser shadow's penumbra (meshed only); "
         f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
     ]
+    for note in r.get("extraction", {}).get("notes", []):
+        lines.append(f"note: {note}")
     if r["sigma"]:
         sc = r["sigma"].get("surface_scatter")
         extra = f"; surface scatter {sc['sigma_mm']:.3f} mm included" if sc and sc["sigma_mm"] > 0 else ""

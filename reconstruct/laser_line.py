@@ -31,7 +31,7 @@ subtracted. Everything works on numpy arrays and has no hidden state.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -73,6 +73,8 @@ class LaserLine:
                 that moves the whole profile).
     dimmed:     bool, the row is one that ``dim_ratio`` / ``dim_extend`` would drop, kept because
                 ``flag_dimmed`` was asked (all False otherwise); None when built by hand.
+    background: what the stripe was measured against: :data:`BACKGROUND_FRAME` (a laser-off frame) or
+                :data:`BACKGROUND_ESTIMATED` (none given: the per-row estimate of :func:`prepare_pair`).
     """
 
     rows: np.ndarray
@@ -85,6 +87,7 @@ class LaserLine:
     threshold: float
     centre_sigma: np.ndarray
     dimmed: np.ndarray | None = None
+    background: str = "laser-off frame"
 
     def __len__(self) -> int:
         return int(self.rows.size)
@@ -187,6 +190,185 @@ def _difference(laser: np.ndarray, background: np.ndarray, channel: int | None) 
         return cv2.extractChannel(cv2.subtract(laser, background), c)
     lc, bc = laser_channel_pair(laser, background, channel)
     return cv2.subtract(np.ascontiguousarray(lc), np.ascontiguousarray(bc))
+
+
+LASER_CHANNELS = {"blue": 0, "green": 1, "red": 2, "white": None}
+"""BGR channel of each laser colour (white: the frame's luminance); the same names as
+:data:`calib.rig.LASER_COLOURS`."""
+
+BACKGROUND_FRAME = "laser-off frame"
+BACKGROUND_ESTIMATED = "estimated per row from the laser frame"
+
+
+def colour_channel(colour: str | None, channel: int | None = None) -> int | None:
+    """The BGR channel index for a laser ``colour`` (red 2, green 1, blue 0; white None = luminance).
+
+    ``channel``, when given, wins (the low-level option). None and None: red (2), the default."""
+    if channel is not None:
+        return channel
+    if colour is None:
+        return 2
+    name = str(colour).strip().lower()
+    if name not in LASER_CHANNELS:
+        raise LaserLineInputError(f"laser colour '{colour}' is not one of {', '.join(LASER_CHANNELS)}")
+    return LASER_CHANNELS[name]
+
+
+def _luminance(image: np.ndarray) -> np.ndarray:
+    """(H,W) uint8 luminance of a BGR(A) frame (a white laser's signal); a grey frame as it is."""
+    if image.ndim == 2:
+        return image
+    if image.shape[2] == 1:
+        return image[:, :, 0]
+    return cv2.cvtColor(np.ascontiguousarray(image[:, :, :3]), cv2.COLOR_BGR2GRAY)
+
+
+def laser_signal(image: np.ndarray, colour: str | None = None, *, contrast: bool = False) -> np.ndarray:
+    """The (H,W) uint8 image a laser of ``colour`` is extracted on, from one frame.
+
+    image: uint8 grey (H,W) or BGR (H,W,3). A grey frame is its own signal. A colour frame gives the
+    laser's BGR channel (red, green, blue) or the luminance (white). With ``contrast`` (a colour laser
+    on a colour frame, used where there is no laser-off frame): that channel minus the mean of the other
+    two, saturating at 0 — white and grey surfaces (a chessboard's white squares, the room's light) then
+    read ~0, and only light of the laser's colour stands out.
+    """
+    image = _check_frame("laser", image)
+    if image.ndim == 2 or image.shape[2] == 1:
+        return image if image.ndim == 2 else image[:, :, 0]
+    c = colour_channel(colour)
+    if c is None:
+        return _luminance(image)
+    own = image[:, :, c]
+    if not contrast:
+        return np.ascontiguousarray(own)
+    o1, o2 = (image[:, :, i] for i in range(3) if i != c)
+    return cv2.subtract(np.ascontiguousarray(own), cv2.addWeighted(o1, 0.5, o2, 0.5, 0.0))
+
+
+def background_window_px(half_window: int) -> int:
+    """Width (px, odd) of the flat first estimate of a laser-on-only frame's background: the fit's
+    window, 2*half_window + 1 (a stripe narrower than that is removed, broader structure kept)."""
+    return 2 * max(2, int(half_window)) + 1
+
+
+def temporal_background(frames: list[np.ndarray]) -> np.ndarray:
+    """Per-pixel median of several laser frames of one static scene whose stripe moves between them
+    (a stepper laser swept across a board that stands still): a laser-off frame where at each pixel
+    the stripe is present in fewer than half of the frames. frames: same-shape uint8 arrays; returns
+    uint8 of that shape. Raises LaserLineInputError for fewer than 3 frames or mismatched shapes."""
+    if len(frames) < 3:
+        raise LaserLineInputError(f"a temporal background needs at least 3 frames, got {len(frames)}")
+    shape = frames[0].shape
+    if any(f.shape != shape or f.dtype != np.uint8 for f in frames):
+        raise LaserLineInputError("a temporal background needs uint8 frames of one shape")
+    return np.median(np.stack(frames), axis=0).round().astype(np.uint8)
+
+
+@dataclass
+class _Pair:
+    """What the extraction works on (see :func:`prepare_pair`)."""
+
+    laser: np.ndarray
+    background: np.ndarray
+    channel: int | None
+    noise_sigma: float | None  # None: measured from the pair
+    kind: str  # BACKGROUND_FRAME or BACKGROUND_ESTIMATED
+    refine: object = None  # (rows, cols) -> background refined around those candidates, or None
+
+
+def prepare_pair(
+    laser: np.ndarray, background: np.ndarray | None, colour: str | None = None, channel: int | None = None,
+    half_window: int = 12,
+) -> _Pair:
+    """The frame pair the extraction works on, for a laser of ``colour`` (or BGR ``channel``).
+
+    With a laser-off ``background`` the pair is used as it is (a colour pair keeps its fast banded
+    difference on the laser's channel; a white laser gives the luminance of both).
+
+    Without one (None, a laser-on-only frame) the laser's channel is kept as the "laser" frame and its
+    background is estimated: on a colour frame of a red, green or blue laser as the mean of the other two
+    channels plus a smooth correction — the per-row opening of the channel contrast (channel minus that
+    mean) — so that white and grey surfaces (a chessboard's white squares, the room's light), which
+    are as bright in every channel, cancel whatever their shape; on a grey frame (or for a white laser)
+    as the per-row opening of the signal itself. The opening is flat (min/max over
+    :func:`background_window_px`) for finding candidates; under each candidate the sub-pixel fit then
+    sees the background interpolated across the stripe from its flanks
+    (:func:`reconstruct.stripe_background.flank_background`, which takes nothing of the stripe and follows
+    a slope exactly). Candidates of one row are ranked by sharpness, not brightness (broad hills of the
+    scene pass a flat opening's threshold too). The noise sigma is measured on the frame alone, from
+    neighbouring pixels of ``laser - background`` along rows.
+    """
+    laser = _check_frame("laser", laser)
+    c = colour_channel(colour, channel)
+    colour_frame = laser.ndim == 3 and laser.shape[2] > 1
+    if background is not None:
+        background = _check_frame("background", background)
+        if c is None and colour_frame:  # white: luminance of both
+            if background.shape != laser.shape:
+                raise LaserLineInputError(
+                    f"laser frame shape {laser.shape} differs from background frame shape {background.shape}")
+            return _Pair(_luminance(laser), _luminance(background), None, None, BACKGROUND_FRAME)
+        return _Pair(laser, background, c if colour_frame else channel, None, BACKGROUND_FRAME)
+    if colour_frame and c is not None:
+        if not 0 <= int(c) < min(3, laser.shape[2]):
+            raise LaserLineInputError(f"channel {c} is out of range for a {laser.shape[2]}-channel image")
+        own = np.ascontiguousarray(laser[:, :, c])
+        o1, o2 = (laser[:, :, i] for i in range(3) if i != c)
+        predicted = cv2.addWeighted(o1, 0.5, o2, 0.5, 0.0, dtype=cv2.CV_32F)
+    else:
+        if not colour_frame and channel not in (None, 0):
+            raise LaserLineInputError(f"channel {channel} is out of range for a grey image (only 0)")
+        own = np.ascontiguousarray(_luminance(laser) if colour_frame else (laser if laser.ndim == 2 else laser[:, :, 0]))
+        predicted = np.zeros(own.shape, np.float32)
+    contrast = own.astype(np.float32) - predicted
+    w = background_window_px(half_window)
+    flat = cv2.morphologyEx(contrast, cv2.MORPH_OPEN, np.ones((1, w), np.uint8))
+    bg = np.clip(np.rint(predicted + flat), 0, 255).astype(np.uint8)
+    h, width = own.shape
+    step = _noise_row_step(h, width)
+    d = own[::step].astype(np.float32) - bg[::step]
+    neg = np.clip(d[:, :-1] - d[:, 1:], 0, 255).astype(np.uint8)  # symmetric: the negative half is noise
+    sigma = max(_noise_sigma_of(neg) / np.sqrt(2.0), _MIN_NOISE_SIGMA)
+
+    def refine(rows: np.ndarray, cols: np.ndarray, centres: np.ndarray, stripe_sigma: float) -> np.ndarray:
+        from reconstruct.stripe_background import flank_background
+
+        out = flat.astype(np.float64)
+        hw = max(2, int(half_window))
+        under = flank_background(contrast, rows, cols, centres, 3.0 * stripe_sigma + 1.0, hw)
+        cc = cols[:, None] + np.arange(-hw, hw + 1)[None, :]
+        ok = np.isfinite(under)
+        rr = np.broadcast_to(rows[:, None], cc.shape)
+        out[rr[ok], cc[ok]] = under[ok]
+        return np.clip(np.rint(predicted + out), 0, 255).astype(np.uint8)
+
+    return _Pair(own, bg, None, sigma, BACKGROUND_ESTIMATED, refine)
+
+
+def detect_laser_colour(laser: np.ndarray, background: np.ndarray | None = None) -> tuple[str | None, dict[str, float]]:
+    """Which colour a colour frame's laser stripe is: the channel whose stripe-like signal is strongest.
+
+    laser (and its background, if any): BGR uint8 frames. For each of blue, green and red, the sum of
+    the 99.9th-percentile row maxima of the channel's stripe signal (the contrast against the other
+    channels, minus its per-row background) is compared. Returns (the colour, or None for a grey frame
+    or when no channel stands out by 1.5x over the next, i.e. a white laser or no stripe) and the
+    scores. Used to tell a user that the named colour is absent from the frames.
+    """
+    laser = _check_frame("laser", laser)
+    if laser.ndim == 2 or laser.shape[2] == 1:
+        return None, {}
+    scores = {}
+    for name in ("blue", "green", "red"):
+        sig = laser_signal(laser, name, contrast=True)
+        if background is not None:
+            sig = cv2.subtract(sig, laser_signal(background, name, contrast=True))
+        top = cv2.subtract(sig, cv2.morphologyEx(sig, cv2.MORPH_OPEN, np.ones((1, 25), np.uint8)))
+        scores[name] = float(np.percentile(top.max(axis=1), 90))
+    ranked = sorted(scores, key=scores.get, reverse=True)
+    best, second = scores[ranked[0]], scores[ranked[1]]
+    if best < 8.0 or best < 1.5 * max(second, 1e-9):
+        return None, scores
+    return ranked[0], scores
 
 
 _BAND_BYTES = 1 << 18
@@ -397,9 +579,10 @@ def _confidence(fit: _Fit, threshold: float, noise_sigma: float) -> np.ndarray:
 
 def laser_candidates(
     laser: np.ndarray,
-    background: np.ndarray,
+    background: np.ndarray | None,
     *,
     channel: int | None = None,
+    colour: str | None = None,
     k: int = 3,
     mask: np.ndarray | None = None,
     min_peak: float | None = None,
@@ -410,8 +593,10 @@ def laser_candidates(
 ) -> LaserCandidates:
     """The K strongest stripe candidates in each row of a laser / background frame pair.
 
-    laser, background: uint8, grey (H,W) or BGR (H,W,3), same shape; background is laser off.
+    laser, background: uint8, grey (H,W) or BGR (H,W,3), same shape; background is laser off, or
+        None (laser-on only: estimated, see :func:`prepare_pair`).
     channel: the laser's colour channel in a colour frame (default 2, red in BGR); grey: None or 0.
+    colour: the laser's colour, ``red``, ``green``, ``blue`` or ``white`` (instead of ``channel``).
     k: number of candidates kept per row (>= 1).
     mask: optional (H,W) bool, True where a stripe may be (e.g. the calibration board region);
         a peak must lie in the mask, its fit may use pixels next to it.
@@ -423,10 +608,11 @@ def laser_candidates(
     """
     if int(k) < 1:
         raise LaserLineInputError(f"k must be at least 1, got {k}")
-    h = _check_frame("laser", laser).shape[0]
+    pair = prepare_pair(laser, background, colour, channel, half_window)
+    h = pair.laser.shape[0]
     ranked = _ranked_candidates(
-        laser, background, channel, int(k), mask, min_peak, noise_k, min_separation, half_window,
-        iterations,
+        pair.laser, pair.background, pair.channel, int(k), mask, min_peak, noise_k, min_separation, half_window,
+        iterations, pair.noise_sigma, pair.refine,
     )
     return _candidate_table(h, int(k), ranked)
 
@@ -451,6 +637,7 @@ class _Ranked:
 def _ranked_candidates(
     laser: np.ndarray, background: np.ndarray, channel: int | None, k: int, mask: np.ndarray | None,
     min_peak: float | None, noise_k: float, min_separation: int, half_window: int, iterations: int,
+    noise_sigma: float | None = None, refine: object = None,
 ) -> _Ranked:
     lc, bc = laser_channel_pair(laser, background, channel)
     h, w = lc.shape
@@ -459,11 +646,19 @@ def _ranked_candidates(
     if min_peak is not None:
         min_peak = _check_positive("min_peak", min_peak, allow_zero=True)
     sep = max(1, int(min_separation))
-    sigma = _frame_noise_sigma(laser, background, channel)
+    sigma = _frame_noise_sigma(laser, background, channel) if noise_sigma is None else float(noise_sigma)
     thr = _threshold(sigma, noise_k, min_peak)
     rr, cc, vals = _candidate_pixels(laser, background, channel, mask, thr, sep)
     # Rows ascending; a row with several candidates (rare: reflections, a second surface) ranks them.
     multi = rr.size > 1 and bool(np.any(rr[1:] == rr[:-1]))
+    if multi and refine is not None:
+        # Without a laser-off frame broad texture hills pass the threshold too; a stripe is sharp: rank
+        # by the second difference at +-3 px (2 A (1 - exp(-9 / 2 s^2)) for a Gaussian: a 1-3 px stripe
+        # scores most of its peak, a hill of sigma 8 px a tenth of it).
+        d = lc.astype(np.int16) - bc.astype(np.int16)
+        wmax = lc.shape[1] - 1
+        sharp = 2 * d[rr, cc] - d[rr, np.maximum(cc - 3, 0)] - d[rr, np.minimum(cc + 3, wmax)]
+        vals = np.clip(sharp, 0, 255).astype(np.uint8)
     if multi:
         order = np.argsort(rr * 256 + (255 - vals.astype(np.intp)), kind="stable")
         rr, cc = rr[order], cc[order]
@@ -473,6 +668,22 @@ def _ranked_candidates(
     if rr.size == 0:
         z = np.zeros(0)
         return _Ranked(rr, rr, z, z, z, z, z, np.zeros(0, bool), False, sigma, thr)
+    if refine is not None:
+        # an estimated background, refined where the fit will look: interpolated across the stripe from
+        # its flanks, the stripe's extent from a first fit on the flat estimate
+        first = _fit(lc, bc, rr, cc, half_window, 1, sigma)
+        amp = np.where(np.isfinite(first.peak), np.maximum(first.peak, thr), thr)
+        wid = np.where(np.isfinite(first.width), np.clip(first.width, 0.5, half_window / 2.0), half_window / 2.0)
+        # the stripe's width is the optics' and the sheet's, nearly one across the frame: the median of
+        # the sharpest candidates' (one per row), so that a stripe merged with a texture hill next to it
+        # still gets the gap of a stripe
+        sharpness = amp * -np.expm1(-4.5 / wid**2)
+        best = np.zeros(int(rr.max()) + 1 if rr.size else 0)
+        np.maximum.at(best, rr, sharpness)
+        top = sharpness >= best[rr]
+        stripe_width = _median(wid[top]) if top.any() else 2.0
+        centre = np.where(np.isfinite(first.cols), first.cols, cc)
+        bc = refine(rr, cc, centre, stripe_width)
     fit = _fit(lc, bc, rr, cc, half_window, iterations, sigma)
     conf = _confidence(fit, thr, sigma)
     good = fit.ok & (fit.peak > 0.5 * thr)
@@ -484,7 +695,10 @@ def _ranked_candidates(
     if multi:
         # Strongest (fitted peak) first; greedy duplicate removal within a row: k+2 passes over
         # candidates, not rows.
-        order = np.argsort(rr * 4096.0 + (2048.0 - fields[1]), kind="stable")
+        key = fields[1]
+        if refine is not None:  # sharpest first (see above), from the fit
+            key = 2.0 * key * -np.expm1(-4.5 / np.maximum(fields[2], 0.3) ** 2)
+        order = np.argsort(rr * 4096.0 + (2048.0 - np.minimum(key, 2047.0)), kind="stable")
         rr = rr[order]
         fields = [a[order] for a in fields]
         cols = fields[0]
@@ -627,9 +841,10 @@ they stay below 0.65 of the brightest nearby (the penumbra's shoulder; simulated
 
 def extract_laser_line(
     laser: np.ndarray,
-    background: np.ndarray,
+    background: np.ndarray | None,
     *,
     channel: int | None = None,
+    colour: str | None = None,
     mask: np.ndarray | None = None,
     min_peak: float | None = None,
     noise_k: float = 6.0,
@@ -645,8 +860,13 @@ def extract_laser_line(
 ) -> LaserLine:
     """The sub-pixel centre of the laser stripe in every row that the stripe crosses.
 
-    laser, background: uint8, grey (H,W) or BGR (H,W,3), same shape; background is laser off.
+    laser, background: uint8, grey (H,W) or BGR (H,W,3), same shape; background is laser off, or
+        None for a laser-on-only frame: the stripe is then measured against a per-row estimate of the
+        background on the laser's signal (on a colour frame, its channel against the other two; see
+        :func:`prepare_pair`), and ``background`` of the result says so.
     channel: the laser's colour channel in a colour frame (default 2, red in BGR); grey: None or 0.
+    colour: the laser's colour, ``red``, ``green``, ``blue`` or ``white`` (instead of ``channel``; a
+        white laser is extracted on the luminance). A grey frame is its own signal whatever the colour.
     mask: optional (H,W) bool, True where the stripe may be (e.g. the calibration board region).
     min_peak: optional user minimum of the stripe's peak (DN) on top of the noise threshold.
     noise_k: the detection threshold is noise_k times the robust noise sigma of the difference
@@ -685,20 +905,23 @@ def extract_laser_line(
         if dim_extend >= 1.0:
             raise LaserLineInputError(f"dim_extend must be below 1 (a fraction of the peak nearby), got {dim_extend}")
     dim = (dim_ratio, dim_ratio if dim_extend is None else max(dim_ratio, dim_extend), bool(flag_dimmed))
+    pair = prepare_pair(laser, background, colour, channel, half_window)
+    kind = pair.kind
     if int(candidates) == 1:
-        return _single_peak(
-            laser, background, channel, mask, min_peak, noise_k, int(min_run), max_jump,
-            half_window, iterations, dim,
+        line = _single_peak(
+            pair.laser, pair.background, pair.channel, mask, min_peak, noise_k, int(min_run), max_jump,
+            half_window, iterations, dim, pair.noise_sigma, pair.refine,
         )
-    h = _check_frame("laser", laser).shape[0]
+        return line if kind == BACKGROUND_FRAME else replace(line, background=kind)
+    h = pair.laser.shape[0]
     ranked = _ranked_candidates(
-        laser, background, channel, int(candidates), mask, min_peak, noise_k, 4, half_window,
-        iterations,
+        pair.laser, pair.background, pair.channel, int(candidates), mask, min_peak, noise_k, 4, half_window,
+        iterations, pair.noise_sigma, pair.refine,
     )
     first = ranked.rank == 0
     line_rows = ranked.rows[first]
     if line_rows.size == 0:
-        return _empty(ranked.noise_sigma, ranked.threshold)
+        return replace(_empty(ranked.noise_sigma, ranked.threshold), background=kind)
     jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(ranked.width[first])
     detected = np.zeros(h, bool)
     detected[line_rows] = True
@@ -720,20 +943,22 @@ def extract_laser_line(
         cols, peak, width, conf, sat, csig = fields
         has_near = np.abs(cols - reference) <= jump
     conf = conf * np.where(has_near, 1.0, 0.5)
-    return _finish(
+    line = _finish(
         line_rows, cols, peak, width, conf, sat, csig, ranked.noise_sigma, ranked.threshold,
         int(min_run), jump, dim,
     )
+    return line if kind == BACKGROUND_FRAME else replace(line, background=kind)
 
 
 def _single_peak(
     laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None,
     min_peak: float | None, noise_k: float, min_run: int, max_jump: float | None,
     half_window: int, iterations: int, dim: tuple[float, float, bool] = (0.0, 0.0, False),
+    noise_sigma: float | None = None, refine: object = None,
 ) -> LaserLine:
     """The strongest candidate of each row, no continuity vote; runs shorter than min_run dropped."""
     ranked = _ranked_candidates(
-        laser, background, channel, 1, mask, min_peak, noise_k, 4, half_window, iterations
+        laser, background, channel, 1, mask, min_peak, noise_k, 4, half_window, iterations, noise_sigma, refine
     )
     if ranked.rows.size == 0:
         return _empty(ranked.noise_sigma, ranked.threshold)
@@ -901,6 +1126,8 @@ def synthetic_stripe_pair(
     shot_gain: float = 0.05,
     colour: bool = True,
     rng: np.random.Generator | None = None,
+    stripe_channel: int = 2,
+    leak: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A laser-on / laser-off frame pair with a Gaussian stripe at known sub-pixel columns.
 
@@ -913,7 +1140,9 @@ def synthetic_stripe_pair(
         identical in both frames.
     read_noise: Gaussian read noise sigma, DN, independent in each frame.
     shot_gain: photon noise, variance = shot_gain * signal (DN per electron), in each frame.
-    colour: BGR frames with the stripe in red (channel 2) and the texture in all channels; else grey.
+    colour: BGR frames with the stripe in ``stripe_channel`` (2: red; 1 green, 0 blue) and the texture
+        in all channels, the other channels getting ``leak`` times the stripe (a laser's light seen through
+        the camera's other colour filters); else grey.
     Both frames are rounded and clipped to 0..255 (8-bit quantisation and saturation).
     Returns (laser, background), uint8 (H,W,3) or (H,W).
     """
@@ -934,7 +1163,11 @@ def synthetic_stripe_pair(
     tex = tex.reshape(h, width, nch).astype(np.float64)
     scene = np.clip(background_level + texture * tex, 0.0, None)
     lit = scene.copy()
-    lit[:, :, nch - 1] += stripe
+    if colour:
+        for ch in range(3):
+            lit[:, :, ch] += stripe * (1.0 if ch == stripe_channel else leak)
+    else:
+        lit[:, :, 0] += stripe
 
     def expose(signal: np.ndarray) -> np.ndarray:
         noisy = signal + rng.standard_normal(signal.shape) * np.sqrt(read_noise**2 + shot_gain * signal)

@@ -33,8 +33,9 @@ from acquire.capture import Capture, Frame, read_capture
 from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
 from calib.fileformat import write_json_atomic
-from calib.rig import Rig, read_rig
-from reconstruct.laser_line import RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_laser_line
+from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
+from reconstruct.laser_line import (BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO,
+                                    extract_laser_line)
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
                                     lower_limit_mask, median_spacing, merge_clouds, statistical_outlier_mask,
                                     surface_scatter)
@@ -79,6 +80,9 @@ class ReconstructOptions:
     their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
     points file; ``flag_dimmed`` keeps them for the mesh, which they help close).
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
+    laser_colour: the lasers' colour (``red``, ``green``, ``blue`` or ``white``) for every laser, over what
+    the capture says (``lasers[].colour``), else the rig, else red. It picks the signal colour frames are
+    extracted on; grey frames are their own signal.
     """
 
     point_format: str = "ply"
@@ -103,6 +107,7 @@ class ReconstructOptions:
         }
     )
     progress: bool | None = None
+    laser_colour: str | None = None
 
     def check(self) -> None:
         """Refuse options that make no sense, in one line."""
@@ -120,6 +125,8 @@ class ReconstructOptions:
             raise FabScanError(f"the ROI height must be positive, got {self.roi_height_mm} mm")
         if not math.isfinite(self.lower_limit_mm):
             raise FabScanError("the lower limit must be a finite height in mm")
+        if self.laser_colour is not None:
+            laser_colour_name(self.laser_colour, "--laser-colour")
 
 
 @dataclass
@@ -147,22 +154,49 @@ class ReconstructResult:
 
 @dataclass
 class ScanInput:
-    """A scan capture and the rig to reconstruct it with, checked against each other."""
+    """A scan capture and the rig to reconstruct it with, checked against each other.
+
+    ``pairs``: (laser frame, its background frame or None for a laser-on-only frame); ``colours``: each
+    laser's colour (see :func:`laser_colours`); ``notes``: what the reader decided that a user should know
+    (an estimated background, a colour that capture and rig disagree on)."""
 
     capture: Capture
     rig: Rig
     rig_path: Path
-    pairs: list[tuple[Frame, Frame]]
+    pairs: list[tuple[Frame, Frame | None]]
     textures: list[Frame]
     frame_index: dict[str, int]
+    colours: dict[int, str] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
 
-def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
+def laser_colours(capture: Capture, rig: Rig, override: str | None = None) -> tuple[dict[int, str], list[str]]:
+    """Each of the capture's lasers' colour, and notes: ``override`` for all, else what the capture says
+    (``lasers[].colour``), else the rig's, else red. A capture and rig that name different colours are
+    noted (the capture's wins: it describes these frames)."""
+    ids = sorted({int(m.get("id", 0)) for m in capture.lasers} | {las.id for las in rig.lasers})
+    out, notes = {}, []
+    for lid in ids:
+        stated = next((m.get("colour") for m in capture.lasers if int(m.get("id", 0)) == lid), None)
+        rig_colour = next((las.colour for las in rig.lasers if las.id == lid), None)
+        if override is not None:
+            out[lid] = laser_colour_name(override, "--laser-colour")
+        elif stated is not None:
+            out[lid] = capture.laser_colour(lid)
+            if rig_colour is not None and rig_colour != out[lid]:
+                notes.append(f"laser {lid}: the capture says {out[lid]}, the rig {rig_colour}; extracting on {out[lid]}")
+        else:
+            out[lid] = rig_colour or DEFAULT_LASER_COLOUR
+    return out, notes
+
+
+def open_scan(capture_dir: Path | str, rig_path: Path | str, laser_colour: str | None = None) -> ScanInput:
     """Read and cross-check a scan capture and a rig; every problem is a one-line FabScanError.
 
     Refused: a missing or unreadable capture or rig, a capture that is not a scan (a calibration
-    capture), laser frames without background frames, no laser frames at all, a rig without one of the
-    capture's lasers, a camera model for another image size than the capture's.
+    capture), no laser frames at all, a rig without one of the capture's lasers, a camera model for
+    another image size than the capture's. Laser frames without a background frame are laser-on only:
+    their background is estimated (:func:`reconstruct.laser_line.prepare_pair`), and ``notes`` says so.
     """
     capture = read_capture(capture_dir)
     if capture.kind != "scan":
@@ -171,7 +205,7 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
     if not rig_path.is_file():
         raise FormatError(f"{rig_path}: no such rig file")
     rig = read_rig(rig_path)
-    pairs = list(capture.laser_pairs())
+    pairs = list(capture.laser_pairs(require_background=False))
     if not pairs:
         raise FormatError(f"{capture.path}: has no laser frames — nothing to reconstruct")
     for lid in sorted({f.laser for f, _ in pairs if f.laser is not None}):
@@ -183,8 +217,16 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
         raise FormatError(f"{capture.path}: a laser frame does not say which laser was on")
     model = rig.load_camera()
     check_image_size(model, capture.image_size, f"{capture.path}")
-    index = {f.file: i for i, f in enumerate(capture.frames)}
-    return ScanInput(capture, rig, rig_path, pairs, capture.frames_with_role("texture"), index)
+    index: dict[str, int] = {}
+    for i, f in enumerate(capture.frames):  # a file listed under several roles: its laser record
+        if f.file not in index or f.role == "laser":
+            index[f.file] = i
+    colours, notes = laser_colours(capture, rig, laser_colour)
+    unpaired = sum(bf is None for _, bf in pairs)
+    if unpaired:
+        notes.append(f"{unpaired} of {len(pairs)} laser frames have no laser-off frame: their background is "
+                     f"{BACKGROUND_ESTIMATED} (the laser's channel against the other two on colour frames)")
+    return ScanInput(capture, rig, rig_path, pairs, capture.frames_with_role("texture"), index, colours, notes)
 
 
 # ---------------------------------------------------------------- streaming triangulation
@@ -193,7 +235,7 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
 @dataclass(frozen=True)
 class _Unit:
     turntable_step: int
-    pairs: tuple[tuple[Frame, Frame], ...]
+    pairs: tuple[tuple[Frame, Frame | None], ...]
     texture: Frame | None
 
 
@@ -212,12 +254,13 @@ class _UnitResult:
     covariance: np.ndarray | None = None
     noise: np.ndarray | None = None
     dimmed: np.ndarray | None = None
+    estimated_background: int = 0  # laser frames extracted against an estimated background
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
     """One unit per turntable step (in capture order), with the texture frame nearest that step."""
     spr = scan.rig.turntable.steps_per_revolution
-    by_step: dict[int, list[tuple[Frame, Frame]]] = {}
+    by_step: dict[int, list[tuple[Frame, Frame | None]]] = {}
     for lf, bf in scan.pairs:
         by_step.setdefault(lf.turntable_step, []).append((lf, bf))
     tex_steps = np.array([t.turntable_step for t in scan.textures], dtype=np.int64)
@@ -257,25 +300,30 @@ def _sample_rgb(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarr
 class _Worker:
     """Processes work units; one per process (process pool) or shared by threads."""
 
-    def __init__(self, capture: Capture, rig: Rig, frame_index: dict[str, int], options: ReconstructOptions):
+    def __init__(self, capture: Capture, rig: Rig, frame_index: dict[str, int], options: ReconstructOptions,
+                 colours: dict[int, str] | None = None):
         self.capture = capture
         self.triangulator = Triangulator(rig, min_cos=options.min_cos, with_sigma=options.sigma)
         self.frame_index = frame_index
         self.extract = dict(options.extract)
+        self.colours = colours or {}
 
     def __call__(self, unit: _Unit) -> _UnitResult:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
         pos, pix, frm, las, covs, noi, dim = [], [], [], [], [], [], []
-        pixels_in = dropped = 0
+        pixels_in = dropped = estimated = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
-            if bf.file not in backgrounds:
+            if bf is not None and bf.file not in backgrounds:
                 backgrounds[bf.file] = self.capture.image(bf)
             laser_img = self.capture.image(lf)
             t1 = time.perf_counter()
-            line = extract_laser_line(laser_img, backgrounds[bf.file], **self.extract)
+            colour = self.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
+            line = extract_laser_line(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
+                                      **self.extract)
+            estimated += bf is None
             del laser_img
             t2 = time.perf_counter()
             px = np.c_[line.cols, line.rows.astype(np.float64)]
@@ -314,15 +362,16 @@ class _Worker:
         return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
                            np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise,
-                           np.concatenate(dim) if dim else np.empty(0, bool))
+                           np.concatenate(dim) if dim else np.empty(0, bool), estimated)
 
 
 _PROCESS_WORKER: _Worker | None = None
 
 
-def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], options: ReconstructOptions) -> None:
+def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], options: ReconstructOptions,
+                  colours: dict[int, str]) -> None:
     global _PROCESS_WORKER
-    _PROCESS_WORKER = _Worker(read_capture(capture_dir), read_rig(rig_path), frame_index, options)
+    _PROCESS_WORKER = _Worker(read_capture(capture_dir), read_rig(rig_path), frame_index, options, colours)
 
 
 def _process_unit(unit: _Unit) -> _UnitResult:
@@ -334,7 +383,7 @@ def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions)
     workers = options.workers or os.cpu_count() or 1
     import reconstruct.stripe_fit  # noqa: F401  the compiled fit, built or loaded once, before any fork
     if workers == 1:
-        worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
+        worker = _Worker(scan.capture, scan.rig, scan.frame_index, options, scan.colours)
         yield from map(worker, units)
         return
     if options.parallel == "process":
@@ -342,12 +391,13 @@ def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions)
 
         ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
         with ctx.Pool(workers, initializer=_process_init,
-                      initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options)) as pool:
+                      initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options,
+                                scan.colours)) as pool:
             yield from pool.imap(_process_unit, units, chunksize=1)
         return
     from multiprocessing.pool import ThreadPool
 
-    worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
+    worker = _Worker(scan.capture, scan.rig, scan.frame_index, options, scan.colours)
     with ThreadPool(workers) as pool:
         yield from pool.imap(worker, units, chunksize=1)
 
@@ -406,7 +456,7 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     n_frames = len(scan.pairs)
     chunks: list[_UnitResult] = []
     counts = {"laser_frames": n_frames, "turntable_steps": len(units), "stripe_pixels": 0,
-              "dropped_degenerate": 0, "triangulated": 0}
+              "dropped_degenerate": 0, "triangulated": 0, "estimated_background": 0}
     seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
     t0 = time.perf_counter()
     own = progress is None
@@ -417,6 +467,7 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
             chunks.append(res)
             counts["stripe_pixels"] += res.stripe_pixels
             counts["dropped_degenerate"] += res.dropped_degenerate
+            counts["estimated_background"] += res.estimated_background
             counts["triangulated"] += len(res.positions)
             for k in seconds:
                 seconds[k] += res.seconds.get(k, 0.0)
@@ -424,7 +475,7 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     wall = time.perf_counter() - t0
     if counts["triangulated"] == 0:
         raise FabScanError(f"{scan.capture.path}: no laser line found in any of its {n_frames} laser frames "
-                           "(laser off, wrong colour channel, or nothing on the table?)")
+                           f"({_colour_hint(scan)}laser off, or nothing on the table?)")
     chunks = [c for c in chunks if len(c.positions)]
     colours = all(c.colors is not None for c in chunks)
     cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None,
@@ -436,6 +487,22 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
                         "texture_frames": len(scan.textures)},
              "seconds": {"triangulate_wall": wall, **{f"{k}_cpu": v for k, v in seconds.items()}}}
     return cloud, stats
+
+
+def _colour_hint(scan: ScanInput) -> str:
+    """'the stripe is red, not green: use --laser-colour red; ' when a colour laser frame says so, else ''."""
+    from reconstruct.laser_line import detect_laser_colour
+
+    lf, bf = scan.pairs[len(scan.pairs) // 2]
+    try:
+        img = scan.capture.image(lf)
+        seen, _ = detect_laser_colour(img, None if bf is None else scan.capture.image(bf))
+    except FabScanError:
+        return ""
+    wanted = scan.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
+    if seen is not None and seen != wanted:
+        return f"the stripe looks {seen}, not {wanted}: try --laser-colour {seen}; "
+    return ""
 
 
 class _nullcontext:
@@ -587,7 +654,7 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     t_start = time.perf_counter()
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    scan = open_scan(capture_dir, rig_path)
+    scan = open_scan(capture_dir, rig_path, options.laser_colour)
     seconds["open"] = time.perf_counter() - t
     out_dir = Path(out_dir)
     created = not out_dir.exists()
@@ -740,6 +807,11 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                         "(stripes too far apart)",
                 **asdict(scatter), "estimated": bool(np.isfinite(scatter.median_ratio)),
                 "median_ratio": float(scatter.median_ratio) if np.isfinite(scatter.median_ratio) else None}},
+        "extraction": {"laser_colours": {str(k): v for k, v in scan.colours.items()},
+                       "background": BACKGROUND_ESTIMATED if counts.get("estimated_background")
+                       else "laser-off frames",
+                       "estimated_background_frames": counts.get("estimated_background", 0),
+                       "notes": scan.notes},
         "mesh": mesh_info,
         "workers": options.workers or os.cpu_count() or 1,
         "parallel": options.parallel,

@@ -33,7 +33,8 @@ class SimScanner:
         self.image_size = self.scene.image_size
         self.turntable_steps_per_revolution = self.scene.turntable.steps_per_revolution
         self.lasers = [
-            LaserInfo(ls.laser.id, ls.laser.steps_per_revolution, ls.movable) for ls in self.scene.lasers
+            LaserInfo(ls.laser.id, ls.laser.steps_per_revolution, ls.movable, ls.laser.colour)
+            for ls in self.scene.lasers
         ]
         self._index = {ls.laser.id: i for i, ls in enumerate(self.scene.lasers)}
         self.turntable_step = 0

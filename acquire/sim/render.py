@@ -278,7 +278,8 @@ class Renderer:
             irr = src.power * sheet * cos_i * (300.0 / r) * ~shadow
             if sc.sensor.speckle > 0:
                 irr = irr * np.maximum(0.0, 1.0 + sc.sensor.speckle * rng.standard_normal(len(idx)))
-            rad[idx] += (g.albedo[idx, 0] * irr)[:, None].astype(np.float32) * src.colour_rgb.astype(np.float32)
+            band = int(np.argmax(src.colour_rgb))  # the albedo at the laser's wavelength: its brightest channel's
+            rad[idx] += (g.albedo[idx, band] * irr)[:, None].astype(np.float32) * src.colour_rgb.astype(np.float32)
             if details is not None:
                 details[src.laser.id] = {"pixels": idx, "distance": dist[idx], "shadowed": shadow,
                                          "irradiance": irr, "cos": cos_i}

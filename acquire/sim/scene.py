@@ -44,6 +44,16 @@ class Sensor:
     colour: bool = True  # BGR frames; grey if false
 
 
+LASER_COLOUR_RGB = {
+    "red": (1.0, 0.12, 0.04),    # 650 nm through a webcam's Bayer filters
+    "green": (0.10, 1.0, 0.18),  # 520-532 nm
+    "blue": (0.04, 0.22, 1.0),   # 450 nm
+    "white": (1.0, 1.0, 1.0),
+}
+"""The camera's response (R, G, B) to each laser colour of a scene's ``lasers.colour`` (``colour_rgb``
+overrides it)."""
+
+
 @dataclass
 class LaserSource:
     """A line laser as placed in the scene, with its true plane in the camera frame."""
@@ -244,7 +254,11 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
         lroll = math.radians(lf.number("roll_deg", 0.0, lo=-45, hi=45))
         thick = lf.number("thickness_mm", 0.4, positive=True)
         power = lf.number("power", 2.0, lo=0.0)
-        colour = lf.vector("colour_rgb", 3, [1.0, 0.12, 0.04], lo=0.0)
+        colour_name = lf.string("colour", None, choices=tuple(LASER_COLOUR_RGB)) if lf.has("colour") else None
+        colour = lf.vector("colour_rgb", 3, list(LASER_COLOUR_RGB[colour_name or "red"]), lo=0.0)
+        if colour_name is None:  # named by the channel it is brightest in (white if none stands out)
+            order = np.argsort(colour)[::-1]
+            colour_name = ("red", "green", "blue")[order[0]] if colour[order[0]] > 2 * colour[order[1]] else "white"
         stepper = lf.boolean("stepper", False)
         lspr = lf.integer("steps_per_revolution", 3200, lo=4)
         ax_off = lf.vector("axis_offset_mm", 3, [0.0, 0.0, 0.0])
@@ -266,7 +280,8 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
             if np.linalg.norm(ax_dir) < 1e-9:
                 raise lf.fail("axis_direction", "must not be zero")
             axis = LaserAxis(point=to_cam(pos + ax_off), direction=R_cw @ (ax_dir / np.linalg.norm(ax_dir)))
-        laser = Laser(id=lid, plane=np.concatenate([n_c, [n_c @ src_c]]), axis=axis, steps_per_revolution=lspr)
+        laser = Laser(id=lid, plane=np.concatenate([n_c, [n_c @ src_c]]), axis=axis, steps_per_revolution=lspr,
+                      colour=colour_name)
         lasers.append(LaserSource(laser, src_c, thick, power, colour, stepper))
     ids = [ls.laser.id for ls in lasers]
     if len(set(ids)) != len(ids):

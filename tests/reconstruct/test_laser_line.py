@@ -446,3 +446,102 @@ def test_real_ciclop_frame() -> None:
     )
     assert np.isin(extended.rows, default.rows).all()  # their fading neighbours too: 40 rows in all
     assert np.setdiff1d(obj_rows, default.rows).size < np.setdiff1d(obj_rows, extended.rows).size <= 45
+
+
+# ---------------------------------------------------------------- laser colour and laser-on-only frames
+
+
+@pytest.mark.parametrize("colour,channel", [("red", 2), ("green", 1), ("blue", 0)])
+def test_colour_lasers_on_their_own_channel(colour: str, channel: int) -> None:
+    """A green or blue stripe is measured on its channel as well as a red one is on red, with or without
+    a laser-off frame; without one the result says its background was estimated."""
+    rng = np.random.default_rng(7)
+    x0 = random_track(rng, 480, 640)
+    laser, background = synthetic_stripe_pair(x0, 640, sigma=1.8, peak=120.0, rng=rng, stripe_channel=channel,
+                                              leak=0.1, texture=8.0, background_level=80.0)
+    paired = extract_laser_line(laser, background, colour=colour, dim_ratio=0)
+    alone = extract_laser_line(laser, None, colour=colour, dim_ratio=0)
+    for line, limit in ((paired, 0.06), (alone, 0.11)):
+        err = line.cols - x0[line.rows]
+        assert len(line) >= 475 and float(np.sqrt(np.mean(err**2))) < limit, (colour, line.background)
+        assert abs(float(np.mean(err))) < 0.02
+    assert paired.background == "laser-off frame" and alone.background.startswith("estimated")
+    # the channel index and the colour name are the same thing
+    by_index = extract_laser_line(laser, background, channel=channel, dim_ratio=0)
+    assert np.array_equal(by_index.cols, paired.cols)
+
+
+def test_laser_on_only_takes_no_chessboard_gap_for_the_stripe() -> None:
+    """A green stripe across a chessboard in a laser-on frame alone: the white squares narrow to nothing
+    at every corner (ridges of any width along a row), yet no row's stripe lands on them, because they are
+    as bright in every channel; and the centres are as good as with a laser-off frame."""
+    h, w, sq = 480, 640, 40
+    yy, xx = np.mgrid[0:h, 0:w]
+    th = np.radians(8)
+    u = (xx - 100) * np.cos(th) + (yy - 60) * np.sin(th)
+    v = -(xx - 100) * np.sin(th) + (yy - 60) * np.cos(th)
+    white = (np.floor(u / sq) + np.floor(v / sq)) % 2 == 0
+    on_board = (u > 0) & (u < 9 * sq) & (v > 0) & (v < 7 * sq)
+    albedo = cv2.GaussianBlur(np.where(on_board, np.where(white, 0.85, 0.08), 0.4).astype(np.float32), (0, 0), 0.8)
+    x0 = 300 + 0.15 * np.arange(h)
+    from scipy.special import erf
+
+    c = np.arange(w)[None, :]
+    stripe = (erf((c + 0.5 - x0[:, None]) / (1.5 * np.sqrt(2))) - erf((c - 0.5 - x0[:, None]) / (1.5 * np.sqrt(2)))) / 2
+    rng = np.random.default_rng(0)
+    scene = np.repeat((albedo * 180 + 10)[:, :, None], 3, axis=2)
+    lit = scene.copy()
+    lit[:, :, 1] += albedo * stripe * 600 + 30 * stripe
+    lit[:, :, [0, 2]] += (albedo * stripe * 60)[:, :, None]
+    laser = np.clip(lit + rng.normal(0, 2, lit.shape), 0, 255).astype(np.uint8)
+    off = np.clip(scene + rng.normal(0, 2, scene.shape), 0, 255).astype(np.uint8)
+    alone = extract_laser_line(laser, None, colour="green", dim_ratio=0)
+    paired = extract_laser_line(laser, off, colour="green", dim_ratio=0)
+    for line in (alone, paired):
+        err = np.abs(line.cols - x0[line.rows])
+        assert len(line) >= 470
+        assert (err > 1.0).sum() <= 10  # rows where the stripe crosses a square's edge inside its profile
+    assert np.median(np.abs(alone.cols - x0[alone.rows])) < 1.3 * np.median(np.abs(paired.cols - x0[paired.rows]))
+    extra = laser_candidates(laser, None, colour="green", k=3).valid.sum(axis=1) - 1
+    assert extra.mean() < 0.05  # nothing else in the rows looks like a stripe
+    # on the grey green channel alone (no other channels to tell white from green) the gaps do compete
+    grey = extract_laser_line(np.ascontiguousarray(laser[:, :, 1]), None, dim_ratio=0)
+    assert (np.abs(grey.cols - x0[grey.rows]) > 1.0).sum() > (np.abs(alone.cols - x0[alone.rows]) > 1.0).sum()
+
+
+def test_flank_background_follows_a_slope_and_leaves_the_stripe() -> None:
+    from reconstruct.stripe_background import flank_background
+
+    cols = np.arange(200, dtype=np.float64)
+    slope = 40.0 + 0.8 * cols
+    stripe = 90.0 * np.exp(-0.5 * ((cols - 101.3) / 1.6) ** 2)
+    img = np.tile(slope + stripe, (3, 1))
+    under = flank_background(img, np.array([0, 1, 2]), np.array([101, 101, 101]), np.array([101.3] * 3), 5.8, 12)
+    assert np.allclose(under, slope[89:114][None, :], atol=0.01)  # the slope (the Gaussian tail beyond 3.6 sigma: 0.1 DN)
+    edge = flank_background(img, np.array([0]), np.array([3]), np.array([3.0]), 5.8, 12)
+    assert np.isnan(edge).all()  # no flank on the left: no estimate
+
+
+def test_detect_laser_colour() -> None:
+    from reconstruct.laser_line import detect_laser_colour
+
+    rng = np.random.default_rng(3)
+    x0 = random_track(rng, 240, 320)
+    for channel, name in ((0, "blue"), (1, "green"), (2, "red")):
+        laser, background = synthetic_stripe_pair(x0, 320, peak=100.0, rng=rng, stripe_channel=channel, leak=0.1)
+        assert detect_laser_colour(laser)[0] == name
+        assert detect_laser_colour(laser, background)[0] == name
+    assert detect_laser_colour(laser[:, :, 2])[0] is None  # a grey frame has no colour
+    flat = np.full((240, 320, 3), 60, np.uint8)
+    assert detect_laser_colour(flat)[0] is None  # no stripe
+
+
+@pytest.mark.parametrize("kwargs,words", [
+    ({"colour": "purple"}, "laser colour 'purple'"),
+    ({"channel": 3}, "channel 3 is out of range"),
+])
+def test_bad_colour_inputs(kwargs, words) -> None:
+    laser, _ = synthetic_stripe_pair(np.full(40, 50.0), 100, rng=np.random.default_rng(0))
+    with pytest.raises(LaserLineInputError, match=words) as e:
+        extract_laser_line(laser, None, **kwargs)
+    assert "\n" not in str(e.value)

@@ -207,11 +207,54 @@ def _run_bad(capsys, capture: Path, rig: Path, out: Path) -> str:
     return err
 
 
-def test_bad_no_background(cone_capture, tmp_path, capsys):
+def test_laser_on_only_capture(cone_capture, tmp_path):
+    """Without laser-off frames the background is estimated; the cone stays on its true surface."""
     def drop(doc):
         doc["frames"] = [f for f in doc["frames"] if f["role"] != "background"]
     cap = _copy_capture(cone_capture, tmp_path / "cap", drop)
-    assert "no background frame" in _run_bad(capsys, cap, cone_capture / "truth" / "rig.json", tmp_path / "out")
+    res = reconstruct_capture(cap, cone_capture / "truth" / "rig.json", tmp_path / "out",
+                              ReconstructOptions(workers=2, mesh=False))
+    ext = res.report["extraction"]
+    assert ext["estimated_background_frames"] == res.report["counts"]["laser_frames"] == 60
+    assert "estimated" in ext["background"] and any("no laser-off frame" in n for n in ext["notes"])
+    obj, R, t = _truth(cone_capture)
+    d = surface_distance(obj, (res.cloud.positions - t) @ R)
+    assert len(d) > 5000 and float(np.sqrt(np.mean(d**2))) < 0.06
+
+
+def test_green_laser_without_backgrounds(tmp_path):
+    """A green laser, colour frames and no laser-off frames: extracted on the green channel against the
+    other two (the capture says green), within the accuracy of the red default; red is wrong and says so."""
+    scene = Path(__file__).resolve().parents[2] / "datasets" / "scenes" / "cone.toml"
+    text = scene.read_text().replace('file = "../objects/cone.toml"', f'file = "{scene.parent.parent / "objects" / "cone.toml"}"')
+    text = text.replace("[[lasers]]\nid = 0\n", '[[lasers]]\nid = 0\ncolour = "green"\n')
+    assert 'colour = "green"' in text
+    (tmp_path / "green.toml").write_text(text)
+    cap = tmp_path / "cap"
+    simulate_capture("scan", cap, scene=tmp_path / "green.toml", preset="small", seed=5, scan_positions=30,
+                     laser_frames="colour", background_frames=False, texture=False)
+    doc = json.loads((cap / "capture.json").read_text())
+    assert doc["lasers"][0]["colour"] == "green" and {f["role"] for f in doc["frames"]} == {"laser"}
+    rig = cap / "truth" / "rig.json"
+    assert read_rig(rig).lasers[0].colour == "green"
+    res = reconstruct_capture(cap, rig, tmp_path / "out", ReconstructOptions(workers=2, mesh=False))
+    assert res.report["extraction"]["laser_colours"] == {"0": "green"}
+    obj, R, t = _truth(cap)
+    d = surface_distance(obj, (res.cloud.positions - t) @ R)
+    assert len(d) > 2500 and float(np.sqrt(np.mean(d**2))) < 0.065  # with laser-off frames: 0.038
+    # the red channel holds only the laser's leak and the scene: far fewer points, or none
+    try:
+        red = reconstruct_capture(cap, rig, tmp_path / "red", ReconstructOptions(workers=2, mesh=False,
+                                                                                 laser_colour="red"))
+        assert len(red.cloud) < 0.5 * len(res.cloud)
+    except FabScanError as e:
+        assert "looks green" in str(e)
+
+
+def test_bad_laser_colour_option(cone_capture, tmp_path):
+    with pytest.raises(FabScanError, match="--laser-colour: colour 'purple'"):
+        reconstruct_capture(cone_capture, cone_capture / "truth" / "rig.json", tmp_path / "out",
+                            ReconstructOptions(laser_colour="purple"))
 
 
 def test_bad_camera_size(cone_capture, tmp_path, capsys):
