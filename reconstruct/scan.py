@@ -740,6 +740,9 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         seconds["filter"] = time.perf_counter() - t
         progress.update(task, total=1, completed=1)
 
+        if len(cloud) < 3:
+            raise FabScanError(f"{scan.capture.path}: only {len(cloud)} points left after filtering "
+                               f"({_colour_hint(scan)}nothing on the table?)")
         t = time.perf_counter()
         task = progress.task("normals", None, f"{len(cloud):,} points")
         k_normals = normal_neighbours(cloud, scan)

@@ -84,7 +84,8 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     assert np.all(np.isfinite(sigma)) and np.all(sigma > 0) and np.median(sigma) < 0.2
     normals = np.c_[raw["nx"], raw["ny"], raw["nz"]]
     radial = np.c_[p[:, :2], np.zeros(len(p))]
-    assert np.mean(np.einsum("ij,ij->i", normals, radial) > 0) > 0.98  # outward
+    assert np.mean(np.einsum("ij,ij->i", normals[side], radial[side]) > 0) > 0.98  # outward
+    assert np.mean(normals[local[:, 2] > obj.params["height_mm"] - 0.3, 2] > 0.5) > 0.9  # the cap's face up
     rep = json.loads(cone_result.report_path.read_text())
     assert rep["format"] == "fabscan.reconstruct-report/1"
     assert rep["points"]["count"] == len(p) and rep["counts"]["below_lower_limit"] > 0
