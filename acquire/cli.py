@@ -6,6 +6,7 @@
     acquire camera-calibration --preset small -o CAPTURE
     acquire laser-calibration | turntable-calibration ... -o CAPTURE
     acquire scan -o CAPTURE --resume        # continue an interrupted capture (same device)
+    acquire import SRC -o CAPTURE --laser-files 'laser_{step}.png' ...   # another scanner's frames
 """
 
 from __future__ import annotations
@@ -94,7 +95,40 @@ def build_parser() -> argparse.ArgumentParser:
         elif kind == "turntable-calibration":
             s.add_argument("--steps", type=int, default=None,
                            help="turntable positions over 180 degrees (full: 73, small: 37)")
+    _add_import(sub)
     return p
+
+
+def _add_import(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser(
+        "import", help="make a capture from another scanner's folder of frames (docs/import.md)",
+        description="Turn a folder of frames into a capture directory. Each frame's role and state come from "
+                    "file-name patterns ({step} {angle} {laser} {laser_step} {laser_angle} {pose} fields, * "
+                    "wildcards, or re:REGEX with those named groups), matched against the path relative to SRC, "
+                    "and/or a sidecar CSV or TOML file (one row per file). Everything is checked before "
+                    "anything is written.")
+    s.add_argument("source", type=Path, metavar="SRC", help="folder of image files (searched recursively)")
+    s.add_argument("-o", "--output", required=True, type=Path, help="capture directory to write")
+    s.add_argument("--kind", dest="capture_kind", choices=KINDS, default="scan", help="capture kind (default scan)")
+    for role in ("laser", "background", "texture", "board"):
+        s.add_argument(f"--{role}-files", action="append", default=[], metavar="PATTERN",
+                       help=f"file-name pattern of the {role} frames (repeatable)")
+    s.add_argument("--sidecar", type=Path, help="CSV or TOML file: file, role and state columns, one row per frame")
+    s.add_argument("--steps-per-revolution", type=int, default=3200,
+                   help="turntable microsteps per revolution: angles become steps (default 3200)")
+    s.add_argument("--laser-steps-per-revolution", type=int, default=None,
+                   help="the same for a laser on a stepper (default: the turntable's)")
+    s.add_argument("--laser-colour", action="append", default=None, metavar="COLOUR|ID=COLOUR",
+                   help="red (default), green, blue or white, for every laser or one (0=green); repeatable")
+    s.add_argument("--laser-id", type=int, default=0, help="laser id of laser frames whose names carry no {laser}")
+    s.add_argument("--board", default=None, help="board or target, e.g. chessboard:9x6:15mm (calibration kinds)")
+    s.add_argument("--board-base-mm", type=float, default=None,
+                   help="height of the board's lowest row of points above the table (mm)")
+    s.add_argument("--board-from-laser", action="store_true",
+                   help="a pose without a board frame uses its laser frame as its board frame")
+    s.add_argument("--no-colour-check", action="store_true",
+                   help="do not check the declared laser colour against the laser frames")
+    s.add_argument("--overwrite", action="store_true", help="replace a capture already in --output")
 
 
 class Progress:
@@ -166,8 +200,26 @@ def _which_device(args: argparse.Namespace) -> str:
     return args.device
 
 
+def _import(args: argparse.Namespace) -> int:
+    from acquire.importer import import_frames
+
+    patterns = {role: getattr(args, f"{role}_files") for role in ("laser", "background", "texture", "board")}
+    summary = import_frames(
+        args.source, args.output, kind=args.capture_kind, patterns={k: v for k, v in patterns.items() if v},
+        sidecar=args.sidecar, steps_per_revolution=args.steps_per_revolution,
+        laser_steps_per_revolution=args.laser_steps_per_revolution, laser_colours=args.laser_colour,
+        laser_id=args.laser_id, board=args.board, board_base_mm=args.board_base_mm,
+        board_from_laser=args.board_from_laser, check_colour=not args.no_colour_check, overwrite=args.overwrite)
+    print("\n".join(summary.lines()))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.kind == "import":
+        from calib.errors import run_user_command
+
+        return run_user_command("acquire import", lambda: _import(args))
     options = _sequence_options(args)
     progress = Progress(args.kind)
     device = "sim"

@@ -216,6 +216,62 @@ def _run_rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_import(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "import",
+        help="rig.json and a camera model from Horus/Ciclop's or FabScanPi's calibration",
+        description="Convert another program's calibration (camera matrix and distortion, laser planes, platform "
+                    "pose) into this toolkit's rig file and an mrcal camera model (docs/import.md).",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--horus", type=Path, metavar="FILE", help="Horus's calibration.json (or settings.json)")
+    src.add_argument("--fabscanpi", type=Path, metavar="FILE", help="FabScanPi's *.config.json")
+    p.add_argument("-o", "--output", type=Path, required=True, help="rig file to write (rig.json)")
+    p.add_argument("--camera-output", type=Path, help="camera model to write (default camera.cameramodel beside -o)")
+    p.add_argument("--steps-per-revolution", type=int, default=None,
+                   help="turntable microsteps per revolution (Horus: 3200 by default; FabScanPi: its turntable.steps)")
+    p.add_argument("--laser-colour", default=None, help="red, green, blue or white (default: the file's, else red)")
+    p.add_argument("--image-size", type=_image_size, default=None, metavar="WxH",
+                   help="size of the frames the intrinsics are for (default: from the file, rotated as it says)")
+    p.add_argument("--turntable-direction", type=int, choices=(1, -1), default=None,
+                   help="override the rotation sign (default: the source program's convention)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing rig file and camera model")
+    p.set_defaults(func=_run_import)
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        return w, h
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 960x1280, got '{text}'") from None
+
+
+def _run_import(args: argparse.Namespace) -> int:
+    from calib.calibration_import import import_calibration, write_imported_calibration
+
+    cal = import_calibration(args.horus, args.fabscanpi, image_size=args.image_size,
+                             laser_colour=args.laser_colour, steps_per_revolution=args.steps_per_revolution,
+                             direction=args.turntable_direction)
+    lens, intr = cal.model.intrinsics()
+    w, h = cal.model.imagersize()
+    print(f"camera: {lens}, {w}x{h} px, fx {intr[0]:.3f}, fy {intr[1]:.3f}, cx {intr[2]:.3f}, cy {intr[3]:.3f}, "
+          f"distortion {', '.join(f'{v:.6g}' for v in intr[4:])}")
+    for las in cal.rig.lasers:
+        n, d = las.plane[:3], las.plane[3]
+        print(f"laser {las.id} ({las.colour}): plane n = ({n[0]:.5f}, {n[1]:.5f}, {n[2]:.5f}), d = {d:.3f} mm")
+    tt = cal.rig.turntable
+    if tt is not None:
+        a, pt = tt.axis, tt.point
+        print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) through ({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) mm "
+              f"on the table, direction {tt.direction:+d}, {tt.steps_per_revolution} steps per revolution")
+    for n in cal.notes:
+        print(f"  note: {n}")
+    written = write_imported_calibration(cal, args.output, args.camera_output, overwrite=args.overwrite)
+    print("wrote: " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -223,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     _add_laser(sub)
     _add_turntable(sub)
     _add_rig(sub)
+    _add_import(sub)
     args = parser.parse_args(argv)
     return run_user_command(f"calibrate {args.command}", lambda: args.func(args))
 
