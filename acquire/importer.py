@@ -78,6 +78,8 @@ KIND_NEEDS = {"scan": ("laser",), "camera-calibration": ("board",), "laser-calib
 
 COLOUR_SAMPLE_FRAMES = 6  # laser frames per laser whose stripe colour is checked
 STRIPE_EXCESS = 20.0  # grey levels a row's stripe pixel must exceed the other channels by (or, white, all rise)
+STRIPE_NOISE_K = 8.0  # ... and this many times the row's robust noise (dark webcam frames are noisy in colour)
+STRIPE_MAX_WIDTH = 31  # px: laser-on-only frames, features wider than this are the scene, not a stripe
 
 
 def natural_key(text: str) -> tuple:
@@ -335,8 +337,9 @@ def angle_to_steps(text: str, steps_per_revolution: int, where: str) -> int:
     """Whole steps for an angle in degrees written as ``text``.
 
     The angle is accepted when the nearest whole step lies within the rounding of its printed
-    digits (``0.11`` at 3200 steps per revolution is 0.978 steps, and ``0.11`` may stand for
-    anything in [0.105, 0.115]°: step 1); otherwise it is not a whole number of steps and refused.
+    digits and within 0.1 step (``0.11`` at 3200 steps per revolution is 0.978 steps, and ``0.11``
+    may stand for anything in [0.105, 0.115]°: step 1); otherwise it is not a whole number of steps
+    and refused (``0.2`` is 1.78 steps: refused, though 0.225° = 2 steps also prints as ``0.2``).
     """
     try:
         deg = float(text)
@@ -347,7 +350,7 @@ def angle_to_steps(text: str, steps_per_revolution: int, where: str) -> int:
     steps = deg * steps_per_revolution / 360.0
     digits = text.strip().lstrip("+-")
     decimals = len(digits.split(".")[1]) if "." in digits and "e" not in digits.lower() else 0
-    slack = 0.5 * 10.0 ** (-decimals) * steps_per_revolution / 360.0 + 1e-9 * max(1.0, abs(steps))
+    slack = min(0.5 * 10.0 ** (-decimals) * steps_per_revolution / 360.0, 0.1) + 1e-9 * max(1.0, abs(steps))
     nearest = round(steps)
     if abs(steps - nearest) > slack:
         raise FabScanError(
@@ -444,11 +447,11 @@ def _check_roles(records: list[_Record], kind: str, board: dict | None, board_fr
             first = next(r for r in records if r.role == role)
             raise FabScanError(f"{first.src}: a {kind} capture has no {role} frames ({first.origin}); "
                                f"give --kind or drop the rule")
+    if kind != "scan" and board is None:
+        raise FabScanError(f"a {kind} capture needs the board: give --board, e.g. chessboard:9x6:30mm")
     for role in KIND_NEEDS[kind]:
         if not roles[role] and not (role == "board" and board_from_laser and roles["laser"]):
             raise FabScanError(f"a {kind} capture needs {role} frames and none matched (give {_option(role)})")
-    if kind != "scan" and board is None:
-        raise FabScanError(f"a {kind} capture needs the board: give --board, e.g. chessboard:9x6:30mm")
     lasers = [r for r in records if r.role == "laser"]
     backgrounds = {(r.pose_key, r.laser_step): r for r in records if r.role == "background"}
     unpaired = [r for r in lasers if (r.pose_key, r.laser_step) not in backgrounds]
@@ -539,18 +542,20 @@ def _probe_all(source: Path, files: list[str], workers: int | None) -> dict[str,
 def stripe_rows(laser: np.ndarray, background: np.ndarray | None) -> dict[str, int]:
     """How many image rows hold a stripe of each laser colour, for a BGR laser frame.
 
-    The frame's change is ``laser - background`` (without a background frame: each row's median, a
-    robust background that a thin stripe does not move). A row holds a red, green or blue stripe where
-    some pixel's change in that channel exceeds the mean change of the other two by
-    :data:`STRIPE_EXCESS` grey levels; a white stripe (only with a background frame: without one, white
-    cannot be told from the scene) where some pixel rises by that much in every channel. Grey
-    squares of a board, lit or not, change every channel alike and count for no colour.
+    With a background frame, a row holds a red, green or blue stripe where some pixel's change
+    ``laser - background`` in that channel exceeds the mean change of the other two by
+    :data:`STRIPE_EXCESS` grey levels over the row's median (and by :data:`STRIPE_NOISE_K` times the
+    row's robust noise), and a white stripe where some pixel rises by that much in every channel.
+    Without one (laser-on only), the excess of that channel over the other two is taken in the frame
+    itself, after a horizontal top-hat that keeps only features narrower than
+    :data:`STRIPE_MAX_WIDTH` px (a coloured wall or object is no stripe); white cannot be told from
+    the scene then and is not counted. Grey things (a board's black and white squares, lit or not)
+    have no excess and count for no colour. Laser-on-only evidence is weak on colourful scenes: the
+    counts are meant to catch a colour that is clearly not there.
     """
     img = laser[:, :, :3].astype(np.float32)
-    if background is not None:
-        d = img - background[:, :, :3].astype(np.float32)
-    else:
-        d = img - np.median(img, axis=1, keepdims=True)
+    d = img - background[:, :, :3].astype(np.float32) if background is not None else img
+    narrow = cv2.getStructuringElement(cv2.MORPH_RECT, (STRIPE_MAX_WIDTH, 1))
     rows = {}
     for name, ch in LASER_COLOURS.items():
         if ch is None:
@@ -560,7 +565,12 @@ def stripe_rows(laser: np.ndarray, background: np.ndarray | None) -> dict[str, i
         else:
             others = [c for c in range(3) if c != ch]
             e = d[:, :, ch] - 0.5 * (d[:, :, others[0]] + d[:, :, others[1]])
-        rows[name] = int(np.count_nonzero(e.max(axis=1) >= STRIPE_EXCESS))
+            if background is None:  # a coloured wall or object is wide; a stripe is narrow
+                e = cv2.morphologyEx(np.ascontiguousarray(e), cv2.MORPH_TOPHAT, narrow)
+        med = np.median(e, axis=1)
+        noise = 1.4826 * np.median(np.abs(e - med[:, None]), axis=1)
+        peak = e.max(axis=1) - med
+        rows[name] = int(np.count_nonzero(peak >= np.maximum(STRIPE_EXCESS, STRIPE_NOISE_K * noise)))
     return rows
 
 
@@ -608,7 +618,10 @@ def _check_colours(source: Path, records: list[_Record], colours: dict[int, str]
             raise FabScanError(
                 f"{source / src}: laser {lid} is declared {wanted} but its frames show a {seen} stripe (rows with "
                 f"a stripe over {len(idx)} frames: {_rows_text(total)}); give --laser-colour {seen}")
-        notes.append(f"laser {lid}: {wanted} stripe found ({total[wanted]} rows over {len(idx)} frames checked)")
+        others = sorted((k for k in total if k != wanted), key=total.get, reverse=True)
+        weak = total[wanted] < 1.5 * total[others[0]] if others else False
+        notes.append(f"laser {lid}: {wanted} stripe found ({total[wanted]} rows over {len(idx)} frames checked"
+                     + (f"; weak evidence: {_rows_text(total)}" if weak else "") + ")")
     return notes
 
 

@@ -98,6 +98,22 @@ def opencv_camera_model(K: np.ndarray, distortion: np.ndarray | None, image_size
                              imagersize=(w, h))
 
 
+def centred_principal_point(model: mrcal.cameramodel, where: str, notes: list[str] | None = None,
+                            limit: float = 0.1) -> None:
+    """Refuse (or, with ``notes``, note) a principal point more than ``limit`` of the image's width or
+    height from its centre: the intrinsics are most likely for the frames turned by 90° (Horus's and
+    FabScanPi's ``rotate``), and the image size read from the settings is the other way round."""
+    w, h = model.imagersize()
+    cx, cy = model.intrinsics()[1][2:4]
+    if abs(cx - w / 2) <= limit * w and abs(cy - h / 2) <= limit * h:
+        return
+    text = (f"{where}: the principal point ({cx:.1f}, {cy:.1f}) px is far from the centre of the {w}x{h} px "
+            "image: the intrinsics look like those of the frames turned by 90°")
+    if notes is None:
+        raise FormatError(text + " (give --image-size)")
+    notes.append(text)
+
+
 def laser_from_plane(laser_id: int, normal: Any, distance: Any, colour: str, where: str) -> Laser | None:
     """Our :class:`Laser` from a plane ``normal·X = distance`` (camera frame, mm); None if the plane is
     all zeros (the program's "not calibrated"). The sign is chosen so that ``d >= 0``."""
@@ -194,6 +210,7 @@ def read_horus_calibration(path: Path | str, *, steps_per_revolution: int = 3200
     else:
         size = _size(image_size, "--image-size")
     model = opencv_camera_model(value("camera_matrix"), value("distortion_vector"), size, str(path))
+    centred_principal_point(model, str(path), notes if image_size is not None else None)
     lasers = []
     for lid, side in HORUS_LASERS:
         las = laser_from_plane(lid, value(f"normal_{side}"), value(f"distance_{side}"), colour,
@@ -270,6 +287,7 @@ def read_fabscanpi_config(path: Path | str, *, image_size: tuple[int, int] | Non
     else:
         size = _size(image_size, "--image-size")
     model = opencv_camera_model(cal["camera_matrix"], cal.get("distortion_vector"), size, str(path))
+    centred_principal_point(model, str(path), notes if image_size is not None else None)
     lasers = []
     planes = cal.get("laser_planes") or []
     if not isinstance(planes, list):
