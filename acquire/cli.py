@@ -103,7 +103,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "import", help="make a capture from another scanner's folder of frames (docs/import.md)",
         description="Turn a folder of frames into a capture directory. Each frame's role and state come from "
-                    "file-name patterns ({step} {angle} {laser} {laser_step} {laser_angle} {pose} fields, * "
+                    "file-name patterns ({step} {angle} {index} {laser} {laser_step} {laser_angle} {pose} fields, * "
                     "wildcards, or re:REGEX with those named groups), matched against the path relative to SRC, "
                     "and/or a sidecar CSV or TOML file (one row per file). Everything is checked before "
                     "anything is written.")
@@ -121,6 +121,8 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--laser-colour", action="append", default=None, metavar="COLOUR|ID=COLOUR",
                    help="red (default), green, blue or white, for every laser or one (0=green); repeatable")
     s.add_argument("--laser-id", type=int, default=0, help="laser id of laser frames whose names carry no {laser}")
+    s.add_argument("--index-degrees", default=None, metavar="DEG",
+                   help="the table's turn per frame number, for patterns with {index} (e.g. 1.125)")
     s.add_argument("--board", default=None, help="board or target, e.g. chessboard:9x6:15mm (calibration kinds)")
     s.add_argument("--board-base-mm", type=float, default=None,
                    help="height of the board's lowest row of points above the table (mm)")
@@ -208,7 +210,7 @@ def _import(args: argparse.Namespace) -> int:
         args.source, args.output, kind=args.capture_kind, patterns={k: v for k, v in patterns.items() if v},
         sidecar=args.sidecar, steps_per_revolution=args.steps_per_revolution,
         laser_steps_per_revolution=args.laser_steps_per_revolution, laser_colours=args.laser_colour,
-        laser_id=args.laser_id, board=args.board, board_base_mm=args.board_base_mm,
+        laser_id=args.laser_id, index_degrees=args.index_degrees, board=args.board, board_base_mm=args.board_base_mm,
         board_from_laser=args.board_from_laser, check_colour=not args.no_colour_check, overwrite=args.overwrite)
     print("\n".join(summary.lines()))
     return 0

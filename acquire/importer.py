@@ -7,7 +7,8 @@ See ``docs/import.md`` for the pattern syntax, the sidecar's columns and a worke
 
 Pattern syntax (matched against the file's path relative to the source folder, ``/``-separated,
 the whole path): ``{step}``, ``{laser}``, ``{laser_step}`` (integers), ``{angle}``, ``{laser_angle}``
-(degrees, converted to steps), ``{pose}`` (any text: frames with the same text show one board pose),
+(degrees, converted to steps), ``{index}`` (a frame number: the table turned by ``--index-degrees``
+per number), ``{pose}`` (any text: frames with the same text show one board pose),
 ``*`` (any characters but ``/``); everything else is literal. ``re:REGEX`` is a Python regular
 expression whose named groups are those fields.
 
@@ -35,6 +36,7 @@ import tempfile
 import time
 import tomllib
 from collections import Counter
+from fractions import Fraction
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -62,6 +64,7 @@ PATTERN_FIELDS = {
     "laser_step": ("laser_step", _INT),
     "laser_angle": ("laser_angle_deg", _FLOAT),
     "pose": ("pose", r"[^/]+?"),
+    "index": ("index", r"\d+"),
 }
 STATE_KEYS = ("turntable_step", "turntable_angle_deg", "laser", "laser_step", "laser_angle_deg", "pose")
 SIDECAR_KEYS = ("file", "role", *STATE_KEYS)
@@ -369,8 +372,19 @@ def _integer(text: str, where: str, what: str) -> int:
     return int(v)
 
 
-def _resolve_state(records: list[_Record], kind: str, spr: int, laser_spr: int, laser_id: int) -> None:
-    """Fill every record's turntable step, laser, laser step and pose from its fields."""
+def _resolve_state(records: list[_Record], kind: str, spr: int, laser_spr: int, laser_id: int,
+                   index_degrees: str | None = None) -> None:
+    """Fill every record's turntable step, laser, laser step and pose from its fields.
+
+    ``{index}`` (a frame number) is a turntable angle of ``index × index_degrees``, which must be a
+    whole step (exactly: ``index_degrees`` is taken as written, e.g. ``1.125``).
+    """
+    per_index = None
+    if index_degrees is not None:
+        try:
+            per_index = Fraction(str(index_degrees).strip())
+        except (ValueError, ZeroDivisionError):
+            raise FabScanError(f"--index-degrees '{index_degrees}' is not a number of degrees") from None
     pose_texts = sorted({r.fields["pose"][0] for r in records if "pose" in r.fields}, key=natural_key)
     if all(re.fullmatch(_INT, t) for t in pose_texts):
         pose_number = {t: int(t) for t in pose_texts}
@@ -378,16 +392,27 @@ def _resolve_state(records: list[_Record], kind: str, spr: int, laser_spr: int, 
         pose_number = {t: i for i, t in enumerate(pose_texts)}
     for r in records:
         f = r.fields
-        steps = []
+        steps: list[tuple[int, str, str]] = []  # (step, what gave it, where)
         if "turntable_step" in f:
-            steps.append((_integer(f["turntable_step"][0], f["turntable_step"][1], "turntable step"),
-                          f["turntable_step"]))
+            text, where = f["turntable_step"]
+            steps.append((_integer(text, where, "turntable step"), f"turntable step {text}", where))
         if "turntable_angle_deg" in f:
-            steps.append((angle_to_steps(f["turntable_angle_deg"][0], spr, f["turntable_angle_deg"][1]),
-                          f["turntable_angle_deg"]))
-        if len(steps) == 2 and steps[0][0] != steps[1][0]:
-            raise FabScanError(f"{steps[1][1][1]}: angle {steps[1][1][0]}° is step {steps[1][0]}, but "
-                               f"{steps[0][1][1]} gives step {steps[0][0]} ({r.src})")
+            text, where = f["turntable_angle_deg"]
+            steps.append((angle_to_steps(text, spr, where), f"angle {text}°", where))
+        if "index" in f:
+            text, where = f["index"]
+            if per_index is None:
+                raise FabScanError(f"{where}: the {{index}} field needs --index-degrees (the table's turn per "
+                                   f"frame number) ({r.src})")
+            exact = int(text) * per_index * spr / 360
+            if exact.denominator != 1:
+                raise FabScanError(f"{where}: frame {int(text)} × {index_degrees}° is {float(exact):.4f} steps at "
+                                   f"{spr} steps per revolution, not a whole step ({r.src})")
+            steps.append((int(exact), f"frame {int(text)} × {index_degrees}°", where))
+        for other in steps[1:]:
+            if other[0] != steps[0][0]:
+                raise FabScanError(f"{other[2]}: {other[1]} is step {other[0]}, but {steps[0][2]} gives step "
+                                   f"{steps[0][0]} ({r.src})")
         r.turntable_step = steps[0][0] if steps else 0
         lsteps = []
         if "laser_step" in f:
@@ -410,7 +435,7 @@ def _resolve_state(records: list[_Record], kind: str, spr: int, laser_spr: int, 
     # hand-held camera-calibration views: each its own pose, in file order, unless the rules say otherwise
     boards = [r for r in records if r.role == "board"]
     if kind == "camera-calibration" and not any(
-            k in r.fields for r in boards for k in ("turntable_step", "turntable_angle_deg", "pose")):
+            k in r.fields for r in boards for k in ("turntable_step", "turntable_angle_deg", "index", "pose")):
         for i, r in enumerate(boards):
             r.pose = i
 
@@ -666,6 +691,7 @@ def import_frames(
     laser_steps_per_revolution: int | None = None,
     laser_colours: Mapping[int | None, str] | Sequence[str] | str | None = None,
     laser_id: int = 0,
+    index_degrees: float | str | None = None,
     board: Any = None,
     board_base_mm: float | None = None,
     board_from_laser: bool = False,
@@ -684,6 +710,8 @@ def import_frames(
     laser_steps_per_revolution: the same for a laser on a stepper (default: the turntable's).
     laser_colours: ``"green"`` for every laser, ``{0: "red", 1: "green"}`` or ``["0=red", "1=green"]``
     (default red). laser_id: the id of the laser frames whose names carry no ``{laser}`` field.
+    index_degrees: the table's turn per frame number, for patterns with ``{index}`` (``1.125``: frame
+    ``n`` is at ``n × 1.125``°, which must be a whole step).
     board: a ``--board`` string (``calib.boards.parse_board``) or an object with ``to_dict()``;
     stored as its ``to_dict()``, with ``base_mm`` (mm above the table of the board's lowest row of
     points) when given. board_from_laser: a pose without a board frame uses its laser frame as its
@@ -715,7 +743,7 @@ def import_frames(
     if not files:
         raise FabScanError(f"{source}: holds no image files ({', '.join(IMAGE_SUFFIXES)})")
     records, ignored = _records(source, files, compiled, Path(sidecar) if sidecar is not None else None)
-    _resolve_state(records, kind, spr, laser_spr, laser_id)
+    _resolve_state(records, kind, spr, laser_spr, laser_id, index_degrees)
     if board_from_laser:
         added = _add_boards_from_laser(records)
     notes = _check_roles(records, kind, board_dict, board_from_laser)

@@ -399,3 +399,19 @@ def test_read_sidecar_rows(tmp_path):
     p.write_text("file,role\na.png,lazer\n")
     with pytest.raises(FabScanError, match="role 'lazer' is not one of"):
         read_sidecar(p)
+
+
+def test_index_field_numbers_frames(tmp_path):
+    """A scanner that numbers its frames: frame n at n × --index-degrees, exactly a whole step or refused."""
+    src = tmp_path / "src"
+    for k in range(3):
+        write(src / f"img_{k:04d}.png", with_stripe(scene(k), "green", 30 + k))
+    import_frames(src, tmp_path / "a", patterns={"laser": ["img_{index}.png"]}, index_degrees="1.125",
+                  laser_colours="green")
+    assert [f.turntable_step for f in read_capture(tmp_path / "a").frames] == [0, 10, 20]
+    with pytest.raises(FabScanError, match=r"frame 1 × 1.1° is 9.7778 steps at 3200 steps per revolution"):
+        import_frames(src, tmp_path / "b", patterns={"laser": ["img_{index}.png"]}, index_degrees="1.1",
+                      laser_colours="green")
+    with pytest.raises(FabScanError, match=r"the \{index\} field needs --index-degrees"):
+        import_frames(src, tmp_path / "b", patterns={"laser": ["img_{index}.png"]}, laser_colours="green")
+    nothing_written(tmp_path / "b")
