@@ -415,3 +415,78 @@ def test_index_field_numbers_frames(tmp_path):
     with pytest.raises(FabScanError, match=r"the \{index\} field needs --index-degrees"):
         import_frames(src, tmp_path / "b", patterns={"laser": ["img_{index}.png"]}, laser_colours="green")
     nothing_written(tmp_path / "b")
+
+
+def test_round_trip_of_a_simulated_scan(tmp_path):
+    """A simulated scan, saved as another scanner would (no capture.json, names with angles, in folders),
+    imports to the same frame records and reconstructs to the very same points."""
+    from acquire.sim import simulate_capture
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
+    import trimesh
+
+    orig = tmp_path / "orig"
+    simulate_capture("scan", orig, preset="small", seed=3, scan_positions=8, laser_frames="colour")
+    cap = read_capture(orig)
+    folder = {"laser": "laser", "background": "off", "texture": "color"}
+    for f in cap.frames:
+        angle = f.turntable_step * 360.0 / cap.turntable_steps_per_revolution
+        dst = tmp_path / "foreign" / folder[f.role] / f"{angle:07.3f}deg.png"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes((orig / f.file).read_bytes())
+    s = import_frames(tmp_path / "foreign", tmp_path / "imported", patterns={
+        "laser": ["laser/{angle}deg.png"], "background": ["off/{angle}deg.png"], "texture": ["color/{angle}deg.png"]})
+    got = read_capture(tmp_path / "imported")
+    state = lambda c: sorted((f.role, f.turntable_step, f.laser, f.laser_step, f.laser_on) for f in c.frames)  # noqa: E731
+    assert state(got) == state(cap) and got.image_size == cap.image_size
+    assert any("red stripe found" in n for n in s.notes)
+    opts = ReconstructOptions(mesh=False, progress=False, workers=1)
+    rig = orig / "truth" / "rig.json"
+    a = reconstruct_capture(orig, rig, tmp_path / "out_orig", opts)
+    b = reconstruct_capture(tmp_path / "imported", rig, tmp_path / "out_imported", opts)
+    pa = np.asarray(trimesh.load(a.points_path, process=False).vertices)
+    pb = np.asarray(trimesh.load(b.points_path, process=False).vertices)
+    assert len(pa) > 500
+    np.testing.assert_array_equal(np.sort(pa, axis=0), np.sort(pb, axis=0))
+
+
+def test_green_laser_on_only_jpeg_folder(tmp_path):
+    """The issue's other scanner, simulated: a green laser, no laser-off frames, numbered JPEGs. The import
+    finds the green stripe (and refuses "red"), and the capture reconstructs on the true cone."""
+    from acquire.sim import simulate_capture
+    from acquire.sim.objects import load_object, surface_distance
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
+    import trimesh
+
+    repo = Path(__file__).parents[2]
+    text = (repo / "datasets" / "scenes" / "cone.toml").read_text()
+    text = text.replace('file = "../objects/cone.toml"', f'file = "{repo / "datasets" / "objects" / "cone.toml"}"')
+    text = text.replace("[[lasers]]\nid = 0\n", '[[lasers]]\nid = 0\ncolour = "green"\n')
+    (tmp_path / "green.toml").write_text(text)
+    orig = tmp_path / "orig"
+    simulate_capture("scan", orig, scene=tmp_path / "green.toml", preset="small", seed=5, scan_positions=4,
+                     laser_frames="colour", background_frames=False, texture=False)
+    cap = read_capture(orig)
+    assert not cap.frames_with_role("background")
+    (tmp_path / "foreign").mkdir()
+    for f in cap.frames_with_role("laser"):
+        n = f.turntable_step * 4 // cap.turntable_steps_per_revolution
+        assert cv2.imwrite(str(tmp_path / "foreign" / f"img_{n:04d}.jpg"), cv2.imread(str(orig / f.file)),
+                           [cv2.IMWRITE_JPEG_QUALITY, 95])
+    rules = {"laser": ["img_{index}.jpg"]}
+    with pytest.raises(FabScanError, match=r"img_0000.jpg: laser 0 is declared red but its frames show a green "
+                                           r"stripe .*give --laser-colour green"):
+        import_frames(tmp_path / "foreign", tmp_path / "imported", patterns=rules, index_degrees=90)
+    s = import_frames(tmp_path / "foreign", tmp_path / "imported", patterns=rules, index_degrees=90,
+                      laser_colours="green")
+    assert any(n.startswith("laser-on only") for n in s.notes)
+    got = read_capture(tmp_path / "imported")
+    assert [f.turntable_step for f in got.frames] == [f.turntable_step for f in cap.frames_with_role("laser")]
+    assert got.laser_colour(0) == "green" and all(f.file.endswith(".jpg") for f in got.frames)
+    res = reconstruct_capture(tmp_path / "imported", orig / "truth" / "rig.json", tmp_path / "out",
+                              ReconstructOptions(mesh=False, progress=False, workers=1))
+    p = np.asarray(trimesh.load(res.points_path, process=False).vertices)
+    doc = json.loads((orig / "truth" / "object.json").read_text())
+    obj = load_object(doc["object"]["source"])
+    d = surface_distance(obj, (p - np.array(doc["t_table_object"])) @ np.array(doc["R_table_object"]))
+    print(f"green laser-on-only JPEG import: {len(p)} points, {np.sqrt(np.mean(d**2)):.3f} mm RMS from the true cone")
+    assert len(p) > 300 and np.sqrt(np.mean(d**2)) < 0.2
