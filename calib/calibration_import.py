@@ -183,6 +183,8 @@ def read_horus_calibration(path: Path | str, *, steps_per_revolution: int = 3200
     the size derived from the settings.
     """
     path = Path(path)
+    if int(steps_per_revolution) < 1:
+        raise FabScanError(f"steps per revolution must be positive, got {steps_per_revolution}")
     doc = _read_json(path)
     settings = doc.get("calibration_settings") if isinstance(doc, dict) else None
     if not isinstance(settings, dict):
@@ -263,7 +265,7 @@ def read_fabscanpi_config(path: Path | str, *, image_size: tuple[int, int] | Non
             spr = 3200
             notes.append("no turntable.steps: 3200 steps per revolution assumed")
     if int(spr) < 1:
-        raise FormatError(f"{path}: turntable steps per revolution must be positive, got {spr}")
+        raise FabScanError(f"{path}: turntable steps per revolution must be positive, got {spr}")
     if laser_colour is None:
         channel = str((doc.get("laser") or {}).get("color", "R (RGB)")).strip()[:1].upper()
         colour = FABSCANPI_COLOURS.get(channel)

@@ -227,10 +227,12 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--horus", type=Path, metavar="FILE", help="Horus's calibration.json (or settings.json)")
     src.add_argument("--fabscanpi", type=Path, metavar="FILE", help="FabScanPi's *.config.json")
     p.add_argument("-o", "--output", type=Path, required=True, help="rig file to write (rig.json)")
-    p.add_argument("--camera-output", type=Path, help="camera model to write (default camera.cameramodel beside -o)")
-    p.add_argument("--steps-per-revolution", type=int, default=None,
+    p.add_argument("--camera-output", type=Path, metavar="FILE",
+                   help="camera model to write (default camera.cameramodel beside -o)")
+    p.add_argument("--steps-per-revolution", type=int, default=None, metavar="N",
                    help="turntable microsteps per revolution (Horus: 3200 by default; FabScanPi: its turntable.steps)")
-    p.add_argument("--laser-colour", default=None, help="red, green, blue or white (default: the file's, else red)")
+    p.add_argument("--laser-colour", default=None, metavar="COLOUR",
+                   help="red, green, blue or white (default: the file's, else red)")
     p.add_argument("--image-size", type=_image_size, default=None, metavar="WxH",
                    help="size of the frames the intrinsics are for (default: from the file, rotated as it says)")
     p.add_argument("--turntable-direction", type=int, choices=(1, -1), default=None,
