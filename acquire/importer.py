@@ -36,10 +36,10 @@ import tempfile
 import time
 import tomllib
 from collections import Counter
-from fractions import Fraction
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -99,7 +99,7 @@ class FramePattern:
     regex: re.Pattern
 
     @classmethod
-    def parse(cls, role: str, text: str) -> "FramePattern":
+    def parse(cls, role: str, text: str) -> FramePattern:
         """Compile a ``{field}`` pattern or an ``re:REGEX`` for ``role``; a bad one is a one-line error."""
         if role not in ROLES:
             raise FabScanError(f"frame role '{role}' is not one of {', '.join(ROLES)}")

@@ -161,7 +161,7 @@ def test_sidecar_csv_and_toml(tmp_path):
     import_frames(src, tmp_path / "a", sidecar=tmp_path / "frames.csv")
     ca = read_capture(tmp_path / "a")
     (tmp_path / "frames.toml").write_text("".join(
-        f'[[frames]]\nfile = "{f}"\nrole = "{r}"\nturntable_step = {s}\n' + (f"laser = 1\n" if r == "laser" else "")
+        f'[[frames]]\nfile = "{f}"\nrole = "{r}"\nturntable_step = {s}\n' + ("laser = 1\n" if r == "laser" else "")
         for f, r, s in [("laser_0.0.png", "laser", 0), ("bg_0.0.png", "background", 0),
                         ("laser_4.5.png", "laser", 40), ("bg_4.5.png", "background", 40)]))
     import_frames(src, tmp_path / "b", sidecar=tmp_path / "frames.toml")
@@ -420,9 +420,10 @@ def test_index_field_numbers_frames(tmp_path):
 def test_round_trip_of_a_simulated_scan(tmp_path):
     """A simulated scan, saved as another scanner would (no capture.json, names with angles, in folders),
     imports to the same frame records and reconstructs to the very same points."""
+    import trimesh
+
     from acquire.sim import simulate_capture
     from reconstruct.scan import ReconstructOptions, reconstruct_capture
-    import trimesh
 
     orig = tmp_path / "orig"
     simulate_capture("scan", orig, preset="small", seed=3, scan_positions=8, laser_frames="colour")
@@ -436,7 +437,7 @@ def test_round_trip_of_a_simulated_scan(tmp_path):
     s = import_frames(tmp_path / "foreign", tmp_path / "imported", patterns={
         "laser": ["laser/{angle}deg.png"], "background": ["off/{angle}deg.png"], "texture": ["color/{angle}deg.png"]})
     got = read_capture(tmp_path / "imported")
-    state = lambda c: sorted((f.role, f.turntable_step, f.laser, f.laser_step, f.laser_on) for f in c.frames)  # noqa: E731
+    state = lambda c: sorted((f.role, f.turntable_step, f.laser, f.laser_step, f.laser_on) for f in c.frames)
     assert state(got) == state(cap) and got.image_size == cap.image_size
     assert any("red stripe found" in n for n in s.notes)
     opts = ReconstructOptions(mesh=False, progress=False, workers=1)
@@ -452,10 +453,11 @@ def test_round_trip_of_a_simulated_scan(tmp_path):
 def test_green_laser_on_only_jpeg_folder(tmp_path):
     """The issue's other scanner, simulated: a green laser, no laser-off frames, numbered JPEGs. The import
     finds the green stripe (and refuses "red"), and the capture reconstructs on the true cone."""
+    import trimesh
+
     from acquire.sim import simulate_capture
     from acquire.sim.objects import load_object, surface_distance
     from reconstruct.scan import ReconstructOptions, reconstruct_capture
-    import trimesh
 
     repo = Path(__file__).parents[2]
     text = (repo / "datasets" / "scenes" / "cone.toml").read_text()

@@ -28,22 +28,23 @@ def doc_block(title: str) -> str:
     """The ```sh block under the heading ``title`` in docs/import.md."""
     text = DOC.read_text()
     at = text.index(title)
-    m = re.search(r"```sh\n(.*?)```", text[at:], re.S)
+    m = re.search(r"```sh\n(.*?)```", text[at:], re.DOTALL)
     return m.group(1)
 
 
 def horus_calibration_script() -> str:
     """The Python that docs/import.md pipes to `uv run python -` to write Ciclop's calibration.json."""
     block = doc_block("### Ciclop, step by step")
-    return re.search(r"<<'EOF'\n(.*?)\nEOF\n", block, re.S).group(1)
+    return re.search(r"<<'EOF'\n(.*?)\nEOF\n", block, re.DOTALL).group(1)
 
 
 def test_ciclop_object_frame_end_to_end(shared_data, tmp_path, monkeypatch):
     """The one real object frame (laser, laser-off and texture) with the published calibration: the bust's
     profile, and the turntable's rim standing vertical with its top edge on the table plane (z = 0) — a check
     of the imported platform pose, laser plane and intrinsics together that no fit was tuned to."""
-    from reconstruct.scan import ReconstructOptions, reconstruct_capture
     import trimesh
+
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
 
     data = shared_data("ciclop")
     calib_json = tmp_path / "calibration.json"
@@ -92,7 +93,7 @@ def test_docs_worked_example_runs(shared_data, tmp_path):
         script = script.replace("../shared/data", shlex.quote(data))
     script = script.replace("ciclop/", f"{tmp_path}/ciclop/")
     env = {**os.environ, "PATH": f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}"}
-    res = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=repo, env=env, capture_output=True,
+    res = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=repo, env=env, capture_output=True, check=False,
                          text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert (tmp_path / "ciclop" / "out" / "points.ply").is_file()

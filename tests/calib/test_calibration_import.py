@@ -15,8 +15,13 @@ import mrcal
 import numpy as np
 import pytest
 
-from calib.calibration_import import (import_calibration, opencv_camera_model, read_fabscanpi_config,
-                                      read_horus_calibration, write_imported_calibration)
+from calib.calibration_import import (
+    import_calibration,
+    opencv_camera_model,
+    read_fabscanpi_config,
+    read_horus_calibration,
+    write_imported_calibration,
+)
 from calib.cli import main as calibrate_main
 from calib.errors import FabScanError
 from calib.rig import read_rig
@@ -37,7 +42,7 @@ DIST = [0.0271918728, -0.230991447, -0.000868588435, -0.0000713362835, 0.5089211
 def horus_file(path: Path, K=K_EX, dist=(0, 0, 0, 0, 0), left=PLANE_EX, right=None, R=R_EX, t=T_EX,
                size=(1280, 960), rotate=True, extra=None) -> Path:
     """A calibration.json as Horus writes it (profile.py: every setting is {"value": ...})."""
-    v = lambda x: {"value": x}  # noqa: E731
+    v = lambda x: {"value": x}
     right = right or ([0.0, 0.0, 0.0], 0.0)
     s = {"camera_matrix": v(K), "distortion_vector": v(list(dist)), "normal_left": v(left[0]),
          "distance_left": v(left[1]), "normal_right": v(right[0]), "distance_right": v(right[1]),
