@@ -117,17 +117,20 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     for role in ("laser", "background", "texture", "board"):
         s.add_argument(f"--{role}-files", action="append", default=[], metavar="PATTERN",
                        help=f"file-name pattern of the {role} frames (repeatable)")
-    s.add_argument("--sidecar", type=Path, metavar="FILE", help="CSV or TOML file: file, role and state columns, one row per frame")
+    s.add_argument("--sidecar", type=Path, metavar="FILE",
+                   help="CSV or TOML file: file, role and state columns, one row per frame")
     s.add_argument("--steps-per-revolution", type=int, default=3200, metavar="N",
                    help="turntable microsteps per revolution: angles become steps (default 3200)")
     s.add_argument("--laser-steps-per-revolution", type=int, default=None, metavar="N",
                    help="the same for a laser on a stepper (default: the turntable's)")
     s.add_argument("--laser-colour", action="append", default=None, metavar="COLOUR|ID=COLOUR",
                    help="red (default), green, blue or white, for every laser or one (0=green); repeatable")
-    s.add_argument("--laser-id", type=int, default=0, metavar="ID", help="laser id of laser frames whose names carry no {laser}")
+    s.add_argument("--laser-id", type=int, default=0, metavar="ID",
+                   help="laser id of laser frames whose names carry no {laser}")
     s.add_argument("--index-degrees", default=None, metavar="DEG",
                    help="the table's turn per frame number, for patterns with {index} (e.g. 1.125)")
-    s.add_argument("--board", default=None, metavar="SPEC", help="board or target, e.g. chessboard:9x6:15mm (calibration kinds)")
+    s.add_argument("--board", default=None, metavar="SPEC",
+                   help="board or target, e.g. chessboard:9x6:15mm (calibration kinds)")
     s.add_argument("--board-base-mm", type=float, default=None, metavar="MM",
                    help="height of the board's lowest row of points above the table (mm)")
     s.add_argument("--board-from-laser", action="store_true",

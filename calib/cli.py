@@ -265,8 +265,8 @@ def _run_import(args: argparse.Namespace) -> int:
     tt = cal.rig.turntable
     if tt is not None:
         a, pt = tt.axis, tt.point
-        print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) through ({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) mm "
-              f"on the table, direction {tt.direction:+d}, {tt.steps_per_revolution} steps per revolution")
+        print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) through ({pt[0]:.2f}, {pt[1]:.2f}, "
+              f"{pt[2]:.2f}) mm on the table, direction {tt.direction:+d}, {tt.steps_per_revolution} steps per revolution")
     for n in cal.notes:
         print(f"  note: {n}")
     written = write_imported_calibration(cal, args.output, args.camera_output, overwrite=args.overwrite)

@@ -239,8 +239,8 @@ def _bad(tmp_path: Path, setup, match: str, **kwargs) -> None:
 
 
 def test_bad_file_matching_two_patterns(tmp_path):
-    _bad(tmp_path, lambda s: scan_folder(s, n=2), r"src/laser_0.0.png: matches both --laser-files 'laser_\{angle\}.png' "
-         r"and --texture-files '\*_0.0.png'",
+    _bad(tmp_path, lambda s: scan_folder(s, n=2),
+         r"src/laser_0.0.png: matches both --laser-files 'laser_\{angle\}.png' and --texture-files '\*_0.0.png'",
          patterns={"laser": ["laser_{angle}.png"], "texture": ["*_0.0.png"]})
 
 

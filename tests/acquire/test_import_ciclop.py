@@ -93,8 +93,8 @@ def test_docs_worked_example_runs(shared_data, tmp_path):
         script = script.replace("../shared/data", shlex.quote(data))
     script = script.replace("ciclop/", f"{tmp_path}/ciclop/")
     env = {**os.environ, "PATH": f"{venv_bin}{os.pathsep}{os.environ.get('PATH', '')}"}
-    res = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=repo, env=env, capture_output=True, check=False,
-                         text=True, timeout=900)
+    res = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=repo, env=env, capture_output=True,
+                         check=False, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert (tmp_path / "ciclop" / "out" / "points.ply").is_file()
     own = json.loads((tmp_path / "ciclop" / "own" / "camera-report.json").read_text())["summary"]["intrinsics"]
