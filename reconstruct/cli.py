@@ -37,8 +37,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--roi-radius", type=float, default=None, metavar="MM",
                    help="region-of-interest cylinder radius about the axis (default 100 mm)")
     p.add_argument("--roi-height", type=float, default=None, metavar="MM", help="ROI height (default unlimited)")
-    p.add_argument("--no-outliers", action="store_true", help="skip statistical outlier removal")
-    p.add_argument("--outlier-std", type=float, default=2.0, help="outlier threshold in std devs (default 2)")
+    p.add_argument("--table-cut", choices=("profile", "height"), default="profile",
+                   help="how the table's stripe goes: 'profile' (default) drops the points below --lower-limit "
+                        "where the stripe runs flat and keeps an object's side down to the plate; 'height' drops "
+                        "everything below it")
+    p.add_argument("--no-outliers", action="store_true", help="skip outlier removal")
+    p.add_argument("--outlier-std", type=float, default=None,
+                   help="PCL's statistical outlier removal at this many std devs instead of the default rule "
+                        "(points that no neighbouring turntable position confirms)")
     p.add_argument("--no-colour", action="store_true", help="do not colour points from texture frames")
     p.add_argument("--no-sigma", action="store_true", help="no per-point standard deviation")
     p.add_argument("--no-surface-scatter", action="store_true",
@@ -75,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     options = ReconstructOptions(
         point_format=args.format, mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
         positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
-        roi_height_mm=args.roi_height, outlier_std_ratio=None if args.no_outliers else args.outlier_std,
+        roi_height_mm=args.roi_height, table_cut=args.table_cut,
+        outlier_std_ratio=None if args.no_outliers else (args.outlier_std or 2.0),
+        outlier_rule="statistical" if args.outlier_std is not None else "support",
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
         workers=args.workers, parallel=args.parallel, laser_colour=args.laser_colour,
         progress=False if args.quiet else None,

@@ -75,6 +75,9 @@ class LaserLine:
                 ``flag_dimmed`` was asked (all False otherwise); None when built by hand.
     background: what the stripe was measured against: :data:`BACKGROUND_FRAME` (a laser-off frame) or
                 :data:`BACKGROUND_ESTIMATED` (none given: the per-row estimate of :func:`prepare_pair`).
+    segment:    int64, the piece of stripe each row belongs to (0, 1, ... in row order): consecutive
+                rows linked within ``max_jump``, cut where the stripe turns (:func:`_split_at_kinks`);
+                all 0 with ``min_run`` 1; None when built by hand.
     """
 
     rows: np.ndarray
@@ -88,6 +91,7 @@ class LaserLine:
     centre_sigma: np.ndarray
     dimmed: np.ndarray | None = None
     background: str = "laser-off frame"
+    segment: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.rows.size)
@@ -529,6 +533,33 @@ def _fit(
     return _Fit(col, amp, sig, rms, saturated, ok, np.sqrt(var_mu))
 
 
+WIDE_WINDOW_MAX = 48
+"""The widest fit window (half, px) a wide stripe is refitted in (:func:`_wide_refit`)."""
+
+
+def _wide_refit(lc: np.ndarray, bc: np.ndarray, rows: np.ndarray, c0: np.ndarray, fit: _Fit, half_window: int,
+                iterations: int, noise_sigma: float) -> _Fit:
+    """``fit`` with the rows whose stripe is wider than a third of the window refitted in a window of
+    3.5 of their sigmas (up to :data:`WIDE_WINDOW_MAX`), twice: a sheet meeting a surface at a grazing
+    angle spreads over millimetres (a top cap lit from a little above it: sigma / sin(incidence)), and a
+    window that sees only the top of such a stripe fits noise and speckle there, not its centre."""
+    for _ in range(2):
+        wide = np.flatnonzero(fit.ok & (fit.width * 3.0 > half_window) & (half_window < WIDE_WINDOW_MAX))
+        if wide.size == 0:
+            return fit
+        hw = int(min(WIDE_WINDOW_MAX, max(half_window + 1, np.ceil(3.5 * float(np.median(fit.width[wide]))) + 1)))
+        start = np.rint(np.clip(np.where(np.isfinite(fit.cols[wide]), fit.cols[wide], c0[wide]), 0, lc.shape[1] - 1))
+        again = _fit(lc, bc, rows[wide], start.astype(np.int64), hw, iterations, noise_sigma)
+        fields = {}
+        for name in ("cols", "peak", "width", "rms", "saturated", "ok", "centre_sigma"):
+            a = getattr(fit, name).copy()
+            a[wide] = getattr(again, name)
+            fields[name] = a
+        fit = _Fit(**fields)
+        half_window = hw
+    return fit
+
+
 _PRIOR_DOF = 10.0
 """Weight (in degrees of freedom) of the frame's noise model against one row's own residuals."""
 
@@ -684,7 +715,8 @@ def _ranked_candidates(
         stripe_width = _median(wid[top]) if top.any() else 2.0
         centre = np.where(np.isfinite(first.cols), first.cols, cc)
         bc = refine(rr, cc, centre, stripe_width)
-    fit = _fit(lc, bc, rr, cc, half_window, iterations, sigma)
+    fit = _wide_refit(lc, bc, rr, cc, _fit(lc, bc, rr, cc, half_window, iterations, sigma), half_window,
+                      iterations, sigma)
     conf = _confidence(fit, thr, sigma)
     good = fit.ok & (fit.peak > 0.5 * thr)
     fields = [fit.cols, fit.peak, fit.width, fit.centre_sigma, conf, fit.saturated]
@@ -950,6 +982,142 @@ def extract_laser_line(
     return line if kind == BACKGROUND_FRAME else replace(line, background=kind)
 
 
+@dataclass(frozen=True)
+class StripePoints:
+    """The stripe's centres in a frame, in any direction: per row where the stripe is steep in the image,
+    per column where it is shallow (a top cap seen at a grazing angle, the table).
+
+    All arrays (N,). u, v: float64 pixel coordinates of the centre (pixel-centre convention). along_column:
+    bool, False when the centre was fitted across a row (u measured, v the integer row), True when fitted
+    along a column (v measured, u the integer column). centre_sigma: 1-sigma of the measured coordinate,
+    px. peak, width (px, across the fit's direction), confidence, saturated, dimmed: as in
+    :class:`LaserLine`. segment: int64, the piece of stripe each point belongs to (row pieces first, then
+    column pieces); a piece's points are in order along it. noise_sigma, threshold, background: as in
+    :class:`LaserLine` (of the row pass).
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    along_column: np.ndarray
+    centre_sigma: np.ndarray
+    peak: np.ndarray
+    width: np.ndarray
+    confidence: np.ndarray
+    saturated: np.ndarray
+    dimmed: np.ndarray
+    segment: np.ndarray
+    noise_sigma: float
+    threshold: float
+    background: str
+
+    def __len__(self) -> int:
+        return int(self.u.size)
+
+    @property
+    def pixels(self) -> np.ndarray:
+        """(N,2) float64 ``(u, v)``."""
+        return np.column_stack([self.u, self.v])
+
+    @property
+    def error_directions(self) -> np.ndarray:
+        """(N,2) unit image direction of each centre's error: (1, 0) for a row fit, (0, 1) for a column fit."""
+        d = np.zeros((len(self), 2))
+        d[~self.along_column, 0] = 1.0
+        d[self.along_column, 1] = 1.0
+        return d
+
+
+COLUMN_SMOOTH_PX = 5
+"""The column pass sees the frames averaged over this many columns along the row (along a shallow stripe)."""
+
+SHALLOW_SLOPE = 1.0
+"""A stripe point is measured along the row where the stripe's slope in the image is at most this (px of
+column per row: steeper than 45 degrees), along the column where it is shallower."""
+
+
+def _piece_slopes(pos: np.ndarray, along: np.ndarray, piece: np.ndarray) -> np.ndarray:
+    """(N,) |d pos / d along| within each piece (central differences, one-sided at the ends; 0 for a piece
+    of one point). pos, along: (N,) float; piece: (N,) non-decreasing ids, points in order in a piece."""
+    n = pos.size
+    out = np.zeros(n)
+    if n < 2:
+        return out
+    same_next = piece[1:] == piece[:-1]
+    d = np.where(same_next, (pos[1:] - pos[:-1]) / np.maximum(np.abs(along[1:] - along[:-1]), 1.0), np.nan)
+    fwd = np.concatenate([d, [np.nan]])
+    bwd = np.concatenate([[np.nan], d])
+    both = np.nanmean(np.vstack([fwd, bwd]), axis=0) if n else out
+    return np.abs(np.nan_to_num(both, nan=0.0))
+
+
+def extract_stripe(
+    laser: np.ndarray,
+    background: np.ndarray | None,
+    *,
+    columns: bool = True,
+    mask: np.ndarray | None = None,
+    **kwargs,
+) -> StripePoints:
+    """The stripe's sub-pixel centres in every direction: :func:`extract_laser_line` per row, and again
+    per column (on the transposed frames) where the stripe runs shallower than 45 degrees.
+
+    A line laser's stripe crosses each row once only where it is steep in the image. Where it is shallow —
+    the top cap of an object seen from a little above, the table, a ledge — a row's profile is the stripe
+    smeared along itself (its width grows as 1 / sin of its angle) and the row pass loses it, or keeps a
+    few wide, biased rows. There the centre is fitted along each column instead, across the stripe again.
+    Points of the row pass whose piece runs at a slope over :data:`SHALLOW_SLOPE` px/row are replaced by the
+    column pass's points where it runs under 1 row/px (and column points within 1.5 px of a kept row point
+    are dropped as the same light). ``columns=False``: the row pass alone. laser, background, mask and the
+    keyword arguments: as in :func:`extract_laser_line`. Returns a :class:`StripePoints`.
+    """
+    row = extract_laser_line(laser, background, mask=mask, **kwargs)
+    seg_r = row.segment if row.segment is not None else np.zeros(len(row), np.int64)
+    slope_r = _piece_slopes(row.cols, row.rows.astype(np.float64), seg_r)
+    keep_r = slope_r <= SHALLOW_SLOPE if columns else np.ones(len(row), bool)
+    parts = [(row.cols[keep_r], row.rows[keep_r].astype(np.float64), np.zeros(int(keep_r.sum()), bool),
+              row.centre_sigma[keep_r], row.peak[keep_r], row.width[keep_r], row.confidence[keep_r],
+              row.saturated[keep_r], row.dimmed[keep_r], seg_r[keep_r])]
+    if columns:
+        # along the stripe (the rows of a shallow stripe) a 5 px box lifts a dim stripe's signal to noise
+        # by 2.2x without moving its centre across (the box is symmetric about the centre column)
+        k = (COLUMN_SMOOTH_PX, 1)
+        lt = cv2.transpose(cv2.blur(_check_frame("laser", laser), k))
+        bt = None if background is None else cv2.transpose(cv2.blur(_check_frame("background", background), k))
+        mt = None if mask is None else np.ascontiguousarray(_check_mask(mask, laser.shape[:2]).T)
+        col = extract_laser_line(lt, bt, mask=mt, **kwargs)
+        if len(col):
+            seg_c = col.segment if col.segment is not None else np.zeros(len(col), np.int64)
+            slope_c = _piece_slopes(col.cols, col.rows.astype(np.float64), seg_c)
+            keep_c = slope_c < SHALLOW_SLOPE
+            # a piece of the column pass counts where it is shallow as a whole (a steep stripe crossing a
+            # column is a long plateau along it, whose fits are no centres), and its points only where
+            # their profile is as narrow as a stripe's
+            shallow = np.bincount(seg_c, weights=keep_c, minlength=int(seg_c.max()) + 1) \
+                >= 0.5 * np.bincount(seg_c, minlength=int(seg_c.max()) + 1)
+            keep_c &= shallow[seg_c]
+            if keep_c.any():
+                keep_c &= col.width <= 2.5 * _median(col.width[keep_c])
+            if keep_c.any() and keep_r.any():
+                from scipy.spatial import cKDTree
+
+                # the same light seen by both passes (where the stripe turns through 45 degrees, and the
+                # corner where a steep stripe meets a shallow one) is the row pass's
+                reach = 3.0 + 2.0 * _median(row.width[keep_r])
+                near = cKDTree(np.column_stack([row.cols[keep_r], row.rows[keep_r]])).query(
+                    np.column_stack([col.rows[keep_c], col.cols[keep_c]]), distance_upper_bound=reach)[0]
+                keep_c[np.flatnonzero(keep_c)[np.isfinite(near)]] = False
+            if keep_c.any():
+                first = int(seg_r.max()) + 1 if seg_r.size else 0
+                parts.append((col.rows[keep_c].astype(np.float64), col.cols[keep_c], np.ones(int(keep_c.sum()), bool),
+                              col.centre_sigma[keep_c], col.peak[keep_c], col.width[keep_c], col.confidence[keep_c],
+                              col.saturated[keep_c], col.dimmed[keep_c], seg_c[keep_c] + first))
+    u, v, along, csig, peak, width, conf, sat, dim, seg = (np.concatenate(a) for a in zip(*parts))
+    if seg.size:  # pieces renumbered 0, 1, ... in order
+        _, seg = np.unique(seg, return_inverse=True)
+    return StripePoints(u, v, along, csig, peak, width, conf, sat, dim.astype(bool), seg.astype(np.int64),
+                        row.noise_sigma, row.threshold, row.background)
+
+
 def _single_peak(
     laser: np.ndarray, background: np.ndarray, channel: int | None, mask: np.ndarray | None,
     min_peak: float | None, noise_k: float, min_run: int, max_jump: float | None,
@@ -992,33 +1160,76 @@ def _finish(
     :func:`_dimmed_rows`, when dim = (dim_ratio, dim_extend, flag_dimmed) has dim_ratio > 0; kept and
     marked instead with flag_dimmed), then pack the result. min_run 1 keeps everything."""
     dimmed = None
+    piece = None
     if min_run > 1 and rows.size:
         linked = rows[1:] - rows[:-1] == 1
         linked &= np.abs(cols[1:] - cols[:-1]) <= jump
         run_id = np.zeros(rows.size, np.intp)
         np.cumsum(~linked, out=run_id[1:])
         keep = np.bincount(run_id)[run_id] >= min_run
-        keep &= ~_dim_run_ends(run_id, peak)
+        # the dimming rules judge a row against its own piece of surface: a run is cut where the
+        # stripe turns (the side of a cone into its top cap, an object into the table), since a
+        # surface lit at a grazing angle is dim by nature, not in a shadow's penumbra
+        piece = _split_at_kinks(run_id, rows, cols)
+        keep &= ~_dim_run_ends(run_id, peak)  # the ends of the stripe, not of a piece: a kink is no edge
         if dim[0] > 0:
-            dimmed = _dimmed_rows(run_id, peak, dim[0], dim[1])
+            dimmed = _dimmed_rows(piece, peak, dim[0], dim[1], DIM_MIN_REFERENCE * thr)
             if not dim[2]:
                 keep &= ~dimmed
                 dimmed = None
         if not keep.all():
-            rows, cols, peak, width, conf, saturated, centre_sigma = (
-                a[keep] for a in (rows, cols, peak, width, conf, saturated, centre_sigma)
+            rows, cols, peak, width, conf, saturated, centre_sigma, piece = (
+                a[keep] for a in (rows, cols, peak, width, conf, saturated, centre_sigma, piece)
             )
             if dimmed is not None:
                 dimmed = dimmed[keep]
     cols, peak, width, centre_sigma = (
         np.asarray(a, dtype=np.float64) for a in (cols, peak, width, centre_sigma)
     )
+    if piece is None:
+        piece = np.zeros(rows.size, np.intp)
+    elif piece.size:
+        piece = np.concatenate([[0], np.cumsum(piece[1:] != piece[:-1])])  # 0, 1, ... after the drops
     return LaserLine(
         np.asarray(rows, dtype=np.int64), cols, peak, width,
         _clamp(np.array(conf, dtype=np.float64), 0.0, 1.0), np.asarray(saturated, dtype=bool),
         float(sigma), float(thr), centre_sigma,
         np.zeros(rows.size, bool) if dimmed is None else dimmed,
+        segment=np.asarray(piece, dtype=np.int64),
     )
+
+
+KINK_SLOPE = 0.6
+"""A run of the stripe is cut where its slope (px of column per row, over 3 rows on each side) changes by
+more than this: where the sheet passes from one surface to another (a cone's side onto its top cap: 0.1 to
+2 px/row; an object onto the table). Noise moves a 3-row slope by ~0.1 px/row on a 0.2 px stripe."""
+
+KINK_ROWS = 3
+
+
+def _split_at_kinks(run_id: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(N,) piece ids: ``run_id``'s runs (consecutive rows, non-decreasing ids) cut where the stripe's
+    slope changes by more than :data:`KINK_SLOPE` (the strongest change within +-KINK_ROWS rows; the
+    corner row stays with the piece before it)."""
+    n = run_id.size
+    k = KINK_ROWS
+    if n < 2 * k + 1:
+        return run_id.copy()
+    c = cols.astype(np.float64)
+    i = np.arange(k, n - k)
+    same = (run_id[i - k] == run_id[i]) & (run_id[i + k] == run_id[i])
+    before = (c[i] - c[i - k]) / k
+    after = (c[i + k] - c[i]) / k
+    change = np.where(same, np.abs(after - before), 0.0)
+    full = np.zeros(n)
+    full[i] = change
+    strongest = maximum_filter1d(full, 2 * k + 1, mode="constant")
+    cut = (full > KINK_SLOPE) & (full >= strongest)
+    # one cut per corner: the first of equal maxima
+    cut[1:] &= ~cut[:-1]
+    start = np.zeros(n, bool)
+    start[1:] = (run_id[1:] != run_id[:-1]) | cut[:-1]
+    return np.cumsum(start)
 
 
 EDGE_PEAK_RATIO = 0.3
@@ -1056,7 +1267,14 @@ DIM_ROWS = 10
 """The reference of :func:`_dimmed_rows` is the brightest row of the same run within this many rows."""
 
 
-def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float, extend: float | None = None) -> np.ndarray:
+DIM_MIN_REFERENCE = 4.0
+"""The dimming rule needs the brightest row nearby at this many detection thresholds or more: a stripe that is
+dim all along (a surface lit at a grazing angle, a dark one) varies from row to row by its noise and speckle,
+not by a shadow's edge."""
+
+
+def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float, extend: float | None = None,
+                 min_reference: float = 0.0) -> np.ndarray:
     """(N,) bool: rows whose peak is below ``ratio`` times the brightest peak of their run within
     +-DIM_ROWS rows, and (extend > ratio) the unbroken stretches of rows below ``extend`` times it
     that hold such a row (hysteresis, as in Canny's edge thresholds).
@@ -1073,7 +1291,8 @@ def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float, extend: flo
     rows that extending to 0.65 adds (5 % of the points) are 0.117 mm RMS (median 0.038) off the
     surface against 0.048 (0.023) for the rest; a dim patch with no row below ``ratio`` (texture, the
     cone's slanted top cap) is kept, where a global ratio of 0.65 would drop it (docs/reconstruct.md).
-    run_id: (N,) run index of each row, non-decreasing; peak: (N,) fitted amplitude, DN.
+    run_id: (N,) run index of each row, non-decreasing; peak: (N,) fitted amplitude, DN; min_reference:
+    no row is dimmed whose reference is below this (DN; :data:`DIM_MIN_REFERENCE` thresholds).
     """
     n = run_id.size
     if n == 0:
@@ -1083,7 +1302,7 @@ def _dimmed_rows(run_id: np.ndarray, peak: np.ndarray, ratio: float, extend: flo
     spread = np.zeros(int(at[-1]) + 1)
     spread[at] = peak
     ref = maximum_filter1d(spread, 2 * DIM_ROWS + 1, mode="constant")[at]
-    dim = peak < ratio * ref
+    dim = (peak < ratio * ref) & (ref >= min_reference)
     if extend is None or extend <= ratio or not dim.any():
         return dim
     low = peak < extend * ref  # holds every dim row
@@ -1106,7 +1325,8 @@ def _median(x: np.ndarray) -> float:
 def _empty(sigma: float, thr: float) -> LaserLine:
     z = np.zeros(0)
     return LaserLine(
-        np.zeros(0, np.int64), z, z, z, z, np.zeros(0, bool), float(sigma), float(thr), z, np.zeros(0, bool)
+        np.zeros(0, np.int64), z, z, z, z, np.zeros(0, bool), float(sigma), float(thr), z, np.zeros(0, bool),
+        segment=np.zeros(0, np.int64),
     )
 
 

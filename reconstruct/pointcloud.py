@@ -24,6 +24,9 @@ __all__ = [
     "merge_clouds",
     "lower_limit_mask",
     "remove_below",
+    "profile_tangents",
+    "table_points_mask",
+    "unsupported_mask",
     "cylinder_roi_mask",
     "crop_cylinder",
     "statistical_outlier_mask",
@@ -60,6 +63,10 @@ class PointCloud:
     dimmed:    (N,) bool, the point comes from a stripe row dimmed by a laser shadow's penumbra (centred
                up to the sheet's sigma off the plane: meshed, not written as a point), or None. In memory
                only.
+    segment:   (N,) int64, the piece of its frame's stripe the point belongs to (numbered per frame: with
+               ``frame``, a piece is the points of one frame with one segment), or None. A piece's points
+               are consecutive and in order along it (rows for pieces measured per row, columns for pieces
+               measured per column: see :func:`reconstruct.laser_line.extract_stripe`). In memory only.
     """
 
     positions: np.ndarray
@@ -73,6 +80,7 @@ class PointCloud:
     noise: np.ndarray | None = None
     sigma_noise: np.ndarray | None = None
     dimmed: np.ndarray | None = None
+    segment: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.positions, dtype=np.float64)
@@ -83,7 +91,7 @@ class PointCloud:
         spec = {"normals": (np.float64, (n, 3)), "colors": (np.uint8, (n, 3)), "sigma": (np.float64, (n,)),
                 "frame": (np.int64, (n,)), "laser": (np.int64, (n,)), "pixel": (np.float64, (n, 2)),
                 "covariance": (np.float64, (n, 3, 3)), "noise": (np.float64, (n, 3)),
-                "sigma_noise": (np.float64, (n,)), "dimmed": (np.bool_, (n,))}
+                "sigma_noise": (np.float64, (n,)), "dimmed": (np.bool_, (n,)), "segment": (np.int64, (n,))}
         for name, (dtype, shape) in spec.items():
             value = getattr(self, name)
             if value is None:
@@ -146,6 +154,148 @@ def lower_limit_mask(positions: np.ndarray, lower_limit_mm: float = 0.5) -> np.n
 def remove_below(cloud: PointCloud, lower_limit_mm: float = 0.5) -> PointCloud:
     """The cloud without the table surface and everything below `lower_limit_mm` (mm above the table)."""
     return cloud.select(lower_limit_mask(cloud.positions, lower_limit_mm))
+
+
+def profile_tangents(positions: np.ndarray, frame: np.ndarray, segment: np.ndarray | None) -> np.ndarray:
+    """(N,3) unit tangents of each point's stripe profile in 3D: the direction from the point before it
+    to the point after it in the same piece of the same frame (one-sided at a piece's ends; NaN for a piece
+    of one point). positions (N,3) mm (any frame); frame, segment (N,): a piece's points consecutive and
+    in order along it, as :func:`reconstruct.scan.triangulate_capture` gives them (segment None: one
+    piece per frame)."""
+    p = np.asarray(positions, dtype=np.float64)
+    n = len(p)
+    out = np.full((n, 3), np.nan)
+    if n < 2:
+        return out
+    key = np.asarray(frame, dtype=np.int64) * (1 << 20) + (0 if segment is None else np.asarray(segment, np.int64))
+    same = key[1:] == key[:-1]
+    step = np.where(same[:, None], p[1:] - p[:-1], np.nan)
+    fwd = np.vstack([step, np.full((1, 3), np.nan)])
+    bwd = np.vstack([np.full((1, 3), np.nan), step])
+    t = np.where(np.isnan(fwd), 0.0, fwd) + np.where(np.isnan(bwd), 0.0, bwd)
+    t[np.isnan(fwd).all(axis=1) & np.isnan(bwd).all(axis=1)] = np.nan
+    norm = np.linalg.norm(t, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = t / norm[:, None]
+    out[~(norm > 0)] = np.nan
+    return out
+
+
+TABLE_MAX_SLOPE = 0.5
+"""A low point is the table's own stripe where its profile runs within 30 degrees of horizontal (|t_z| <= 0.5):
+the stripe on the plate is flat, an object's side rising from the plate is steep."""
+
+RISE_MM = 2.0
+"""... and when its stretch of stripe (between points of the table's flat stripe) reaches this far above
+``lower_limit_mm``."""
+
+BELOW_TABLE_MM = 0.3
+"""Points this far below the table plane are under it (the plate's edge, the floor): dropped whatever their
+profile."""
+
+
+def table_points_mask(positions: np.ndarray, frame: np.ndarray, segment: np.ndarray | None,
+                      lower_limit_mm: float = 0.5, below_mm: float = BELOW_TABLE_MM,
+                      max_slope: float = TABLE_MAX_SLOPE) -> np.ndarray:
+    """(N,) bool, True for the table's own stripe and what is under it, in the turntable frame (mm, z = 0
+    the table): points below ``-below_mm``, and points below ``lower_limit_mm`` whose stripe profile there is
+    flat (:func:`profile_tangents`, |t_z| <= ``max_slope``; a point without a profile counts as flat) or
+    whose stretch of stripe between flat points never rises :data:`RISE_MM` above ``lower_limit_mm`` (the
+    plate's rim).
+
+    A plain height cut (:func:`lower_limit_mask`) also takes an object's lowest ``lower_limit_mm``, where
+    its side stands on the plate: that stripe rises steeply from the table's, and is kept here.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    z = p[:, 2]
+    low = z < lower_limit_mm
+    out = z < -below_mm
+    if low.any():
+        t = profile_tangents(p, frame, segment)
+        flat = ~(np.abs(t[:, 2]) > max_slope)  # NaN (no profile) counts as flat
+        # a steep low point belongs to an object when its stretch of stripe rises from there onto it
+        # without crossing the table's flat stripe (the plate's own rim, steep too, only falls away below
+        # the table, on the far side of the table's stripe)
+        table = low & flat
+        key = np.asarray(frame, dtype=np.int64) * (1 << 20) + (0 if segment is None else np.asarray(segment, np.int64))
+        start = np.ones(len(p), bool)
+        start[1:] = (key[1:] != key[:-1]) | (table[1:] != table[:-1])
+        stretch = np.cumsum(start) - 1
+        top = np.full(int(stretch[-1]) + 1, -np.inf)
+        np.maximum.at(top, stretch, z)
+        rises = top[stretch] >= lower_limit_mm + RISE_MM
+        out |= low & (flat | ~rises)
+    return out
+
+
+SUPPORT_GAPS = 2.5
+"""A point needs another frame's point within this many stripe gaps (step angle x its distance from the
+axis): the neighbouring stripes, or the next but one where a stripe is missing."""
+
+SUPPORT_STEPS = 2
+"""... from the frames this many turntable positions on either side (any laser)."""
+
+
+def unsupported_mask(positions: np.ndarray, frame: np.ndarray, frame_step: np.ndarray, steps_per_revolution: int,
+                     *, min_radius_mm: float = 0.5) -> np.ndarray:
+    """(N,) bool, True for points that no neighbouring frame confirms: outliers of a turntable scan.
+
+    positions (N,3) mm in the turntable frame; frame (N,) the frame of each point; frame_step (F,) each
+    frame's turntable step (microsteps), indexed by ``frame``. A point on the surface is seen again, a step
+    later, on the next stripe; a reflection, a mixed pixel at a depth edge, speckle, are not. A point is
+    unsupported when no point of the frames up to :data:`SUPPORT_STEPS` turntable positions away (either
+    side, wrapping over a full turn) lies within ``max(SUPPORT_GAPS x gap, 4 x spacing, min_radius_mm)``,
+    gap = the scan's median step angle x the point's distance from the axis, spacing its frame's median
+    spacing along the stripe. Unlike a statistical rule on neighbour distances, a sparse but confirmed
+    part of the surface (a cap seen at a grazing angle, the edges) is kept. A scan at one turntable
+    position cannot confirm anything: all False.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(positions, dtype=np.float64)
+    fr = np.asarray(frame, dtype=np.int64)
+    steps = np.asarray(frame_step, dtype=np.int64)[fr]
+    uniq = np.unique(steps)
+    out = np.zeros(len(p), bool)
+    if len(uniq) < 2 or len(p) == 0:
+        return out
+    spr = int(steps_per_revolution)
+    gaps = np.diff(uniq)
+    angle = 2.0 * np.pi * float(np.median(gaps)) / spr
+    full_turn = (uniq[-1] - uniq[0]) + np.median(gaps) >= spr - 0.5
+    pos_of = np.searchsorted(uniq, steps)  # each point's position in the step order
+    order = np.argsort(pos_of, kind="stable")
+    starts = np.searchsorted(pos_of[order], np.arange(len(uniq) + 1))
+    members = [order[starts[i]:starts[i + 1]] for i in range(len(uniq))]
+    trees = [cKDTree(p[m]) if len(m) else None for m in members]
+    rho = np.hypot(p[:, 0], p[:, 1])
+    spacing = np.zeros(len(p))
+    for i, m in enumerate(members):
+        if len(m) >= 2:
+            d, _ = trees[i].query(p[m], k=2)
+            spacing[m] = np.median(d[:, 1])
+    radius = np.maximum.reduce([SUPPORT_GAPS * angle * rho, 4.0 * spacing, np.full(len(p), min_radius_mm)])
+    supported = np.zeros(len(p), bool)
+    n = len(uniq)
+    for i, m in enumerate(members):
+        if not len(m):
+            continue
+        for off in range(-SUPPORT_STEPS, SUPPORT_STEPS + 1):
+            j = i + off
+            if off == 0:
+                continue
+            if full_turn:
+                j %= n
+            elif not 0 <= j < n:
+                continue
+            if trees[j] is None:
+                continue
+            todo = m[~supported[m]]
+            if not len(todo):
+                break
+            d, _ = trees[j].query(p[todo], distance_upper_bound=float(radius[todo].max()))
+            supported[todo[d <= radius[todo]]] = True
+    return ~supported
 
 
 def cylinder_roi_mask(positions: np.ndarray, radius_mm: float, height_mm: float,

@@ -34,11 +34,10 @@ from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
 from calib.fileformat import write_json_atomic
 from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
-from reconstruct.laser_line import (BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO,
-                                    extract_laser_line)
+from reconstruct.laser_line import BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_stripe
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
                                     lower_limit_mask, median_spacing, merge_clouds, statistical_outlier_mask,
-                                    surface_scatter)
+                                    surface_scatter, table_points_mask, unsupported_mask)
 from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator, worst_sigma
 
 __all__ = [
@@ -67,15 +66,18 @@ class ReconstructOptions:
 
     point_format: ``ply`` (binary), ``ply-ascii``, ``pcd`` or ``pts``; mesh / mesh_format: ``stl``,
     ``stl-ascii`` or ``obj``; positive_octant: move the mesh to x, y, z >= 1 mm (STL's rule).
-    lower_limit_mm: points below this height above the table are dropped (the table itself);
+    lower_limit_mm / table_cut: the table's own stripe goes: with ``profile`` (default) the points below
+    lower_limit_mm where their stripe runs flat (an object's side rising from the plate stays), with
+    ``height`` every point below it (see :func:`filter_cloud`);
     roi_radius_mm / roi_height_mm: the region-of-interest cylinder about the axis (radius: the rig's
-    turntable radius if it states one, else 100 mm; height: unlimited); outlier_k / outlier_std_ratio:
-    statistical outlier removal (None: off). workers: parallel workers (default: CPU count);
+    turntable radius if it states one, else 100 mm; height: unlimited); outlier_rule: ``support`` (points no
+    neighbouring turntable position confirms) or ``statistical`` (outlier_k / outlier_std_ratio, PCL's);
+    outlier_std_ratio None: no outlier removal. workers: parallel workers (default: CPU count);
     parallel: ``thread`` or ``process``. colour: sample the nearest texture frame. sigma: per-point
     standard deviation where the rig has uncertainty. surface_scatter: add to it the scan-wide extra
     scatter its points show about the surface of their neighbouring stripes (:func:`scatter_about_surface`).
     min_cos: rays with ``|n·r|`` below it are dropped.
-    extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line` (default: drop rows
+    extract: keyword arguments of :func:`reconstruct.laser_line.extract_stripe` (default: drop rows
     dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`, and
     their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
     points file; ``flag_dimmed`` keeps them for the mesh, which they help close).
@@ -90,10 +92,12 @@ class ReconstructOptions:
     mesh_format: str = "stl"
     positive_octant: bool = False
     lower_limit_mm: float = 0.5
+    table_cut: str = "profile"
     roi_radius_mm: float | None = None
     roi_height_mm: float | None = None
     outlier_k: int = 16
     outlier_std_ratio: float | None = 2.0
+    outlier_rule: str = "support"
     workers: int | None = None
     parallel: str = "thread"
     colour: bool = True
@@ -125,6 +129,10 @@ class ReconstructOptions:
             raise FabScanError(f"the ROI height must be positive, got {self.roi_height_mm} mm")
         if not math.isfinite(self.lower_limit_mm):
             raise FabScanError("the lower limit must be a finite height in mm")
+        if self.table_cut not in ("profile", "height"):
+            raise FabScanError(f"table cut must be 'profile' or 'height', not '{self.table_cut}'")
+        if self.outlier_rule not in ("support", "statistical"):
+            raise FabScanError(f"outlier rule must be 'support' or 'statistical', not '{self.outlier_rule}'")
         if self.laser_colour is not None:
             laser_colour_name(self.laser_colour, "--laser-colour")
 
@@ -255,6 +263,7 @@ class _UnitResult:
     noise: np.ndarray | None = None
     dimmed: np.ndarray | None = None
     estimated_background: int = 0  # laser frames extracted against an estimated background
+    segment: np.ndarray | None = None
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
@@ -312,7 +321,7 @@ class _Worker:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
-        pos, pix, frm, las, covs, noi, dim = [], [], [], [], [], [], []
+        pos, pix, frm, las, covs, noi, dim, seg = [], [], [], [], [], [], [], []
         pixels_in = dropped = estimated = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
@@ -321,15 +330,16 @@ class _Worker:
             laser_img = self.capture.image(lf)
             t1 = time.perf_counter()
             colour = self.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
-            line = extract_laser_line(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
-                                      **self.extract)
+            line = extract_stripe(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
+                                  **self.extract)
             estimated += bf is None
             del laser_img
             t2 = time.perf_counter()
-            px = np.c_[line.cols, line.rows.astype(np.float64)]
-            # each row's own centre uncertainty is the point's stripe noise (wide, slanted or dim
-            # stripes are noisier than the calibration's average, stripe_sigma_px)
-            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=line.centre_sigma)
+            px = line.pixels
+            # each centre's own uncertainty is the point's stripe noise (wide, slanted or dim stripes are
+            # noisier than the calibration's average, stripe_sigma_px), in the direction it was fitted
+            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=line.centre_sigma,
+                                 error_directions=line.error_directions if line.along_column.any() else None)
             t3 = time.perf_counter()
             sec["decode"] += t1 - t0
             sec["extract"] += t2 - t1
@@ -341,6 +351,7 @@ class _Worker:
             covs.append(tp.covariance)
             noi.append(tp.noise)
             dim.append(line.dimmed[tp.kept])
+            seg.append(line.segment[tp.kept])
             frm.append(np.full(len(tp), self.frame_index[lf.file], dtype=np.int64))
             las.append(np.full(len(tp), lf.laser, dtype=np.int64))
         backgrounds.clear()
@@ -362,7 +373,8 @@ class _Worker:
         return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
                            np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise,
-                           np.concatenate(dim) if dim else np.empty(0, bool), estimated)
+                           np.concatenate(dim) if dim else np.empty(0, bool), estimated,
+                           np.concatenate(seg) if seg else np.empty(0, np.int64))
 
 
 _PROCESS_WORKER: _Worker | None = None
@@ -480,7 +492,7 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     colours = all(c.colors is not None for c in chunks)
     cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None,
                                      frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance,
-                                     noise=c.noise, dimmed=c.dimmed)
+                                     noise=c.noise, dimmed=c.dimmed, segment=c.segment)
                           for c in chunks])
     per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
     stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
@@ -516,42 +528,62 @@ class _nullcontext:
 # ---------------------------------------------------------------- filtering
 
 
-def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None = None
-                 ) -> tuple[PointCloud, dict[str, Any]]:
-    """Lower limit, ROI cylinder, statistical outliers (in that order), with how many each dropped.
+def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None = None,
+                 frame_steps: np.ndarray | None = None) -> tuple[PointCloud, dict[str, Any]]:
+    """The table, the ROI cylinder, outliers (in that order), with how many each dropped.
 
-    Uses :mod:`reconstruct.pointcloud`'s masks; positions in the turntable frame, mm. Raises FabScanError
-    when nothing is left.
+    The table (``options.table_cut``): ``profile`` (default) drops the table's own stripe — points below
+    ``lower_limit_mm`` where their stripe runs flat, and everything 0.3 mm under the table
+    (:func:`reconstruct.pointcloud.table_points_mask`) — and keeps an object's side down to the plate;
+    ``height`` drops everything below ``lower_limit_mm`` (FabScan's "lower limit"). Outliers
+    (``options.outlier_rule``): ``support`` (default, needs ``frame_steps``, each capture frame's turntable
+    step) drops points that no neighbouring turntable position confirms
+    (:func:`reconstruct.pointcloud.unsupported_mask`); ``statistical`` is PCL's rule on the mean distance to
+    ``outlier_k`` neighbours (``outlier_std_ratio`` std above the mean); ``outlier_std_ratio`` None: none.
+    Positions in the turntable frame, mm. Raises FabScanError when nothing is left.
     """
     radius = options.roi_radius_mm
     if radius is None:
         radius = float((getattr(rig, "provenance", None) or {}).get("turntable_radius_mm", DEFAULT_ROI_RADIUS_MM))
     height = options.roi_height_mm
-    keep = lower_limit_mask(cloud.positions, options.lower_limit_mm)
+    profile = options.table_cut == "profile" and cloud.frame is not None
+    if profile:
+        keep = ~table_points_mask(cloud.positions, cloud.frame, cloud.segment, options.lower_limit_mm)
+    else:
+        keep = lower_limit_mask(cloud.positions, options.lower_limit_mm)
     n_low = int((~keep).sum())
     roi = cylinder_roi_mask(cloud.positions, radius, height or np.inf)
     n_roi = int((keep & ~roi).sum())
     out = cloud.select(keep & roi)
     n_out = 0
+    rule = options.outlier_rule
+    if rule == "support" and (frame_steps is None or out.frame is None or rig is None or rig.turntable is None):
+        rule = "statistical"  # nothing to tell neighbouring turntable positions by
     if options.outlier_std_ratio is not None and len(out):
-        k, ratio = options.outlier_k, options.outlier_std_ratio
-        dim = out.dimmed
-        if dim is None or not dim.any() or dim.all():
-            inl = statistical_outlier_mask(out.positions, k, ratio)
+        if rule == "support":
+            inl = ~unsupported_mask(out.positions, out.frame, frame_steps, rig.turntable.steps_per_revolution)
         else:
-            # the points file's points judged among themselves, as if the dimmed rows were not there;
-            # the dimmed ones (mesh only) among all
-            inl = np.empty(len(out), bool)
-            inl[~dim] = statistical_outlier_mask(out.positions[~dim], k, ratio)
-            inl[dim] = statistical_outlier_mask(out.positions, k, ratio)[dim]
+            k, ratio = options.outlier_k, options.outlier_std_ratio
+            dim = out.dimmed
+            if dim is None or not dim.any() or dim.all():
+                inl = statistical_outlier_mask(out.positions, k, ratio)
+            else:
+                # the points file's points judged among themselves, as if the dimmed rows were not there;
+                # the dimmed ones (mesh only) among all
+                inl = np.empty(len(out), bool)
+                inl[~dim] = statistical_outlier_mask(out.positions[~dim], k, ratio)
+                inl[dim] = statistical_outlier_mask(out.positions, k, ratio)[dim]
         n_out = int((~inl).sum())
         out = out.select(inl)
-    filters = {"lower_limit_mm": options.lower_limit_mm, "roi_radius_mm": radius, "roi_height_mm": height,
-               "outlier_k": options.outlier_k if options.outlier_std_ratio is not None else None,
-               "outlier_std_ratio": options.outlier_std_ratio}
+    filters = {"lower_limit_mm": options.lower_limit_mm, "table_cut": "profile" if profile else "height",
+               "roi_radius_mm": radius, "roi_height_mm": height,
+               "outlier_rule": None if options.outlier_std_ratio is None else rule,
+               "outlier_k": options.outlier_k if options.outlier_std_ratio is not None and rule == "statistical"
+               else None,
+               "outlier_std_ratio": options.outlier_std_ratio if rule == "statistical" else None}
     counts = {"below_lower_limit": n_low, "outside_roi": n_roi, "outliers": n_out, "kept": len(out)}
     if len(out) == 0:
-        raise FabScanError(f"no points left after filtering ({n_low} below the lower limit of "
+        raise FabScanError(f"no points left after filtering ({n_low} on or under the table below "
                            f"{options.lower_limit_mm} mm, {n_roi} outside the ROI of radius {radius} mm)")
     return out, {"filters": filters, "counts": counts}
 
@@ -701,7 +733,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
 
         t = time.perf_counter()
         task = progress.task("filter", None, f"{len(raw):,} points")
-        cloud, fstats = filter_cloud(raw, options, scan.rig)
+        cloud, fstats = filter_cloud(raw, options, scan.rig,
+                                     np.array([f.turntable_step for f in scan.capture.frames], dtype=np.int64))
         del raw
         counts.update(fstats["counts"])
         seconds["filter"] = time.perf_counter() - t

@@ -71,13 +71,14 @@ def pixel_rays(model, pixels: np.ndarray) -> np.ndarray:
     return unproject(model, np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
 
 
-def pixel_rays_and_column_derivative(model, pixels: np.ndarray, du_px: float = _DU_PX
-                                     ) -> tuple[np.ndarray, np.ndarray]:
+def pixel_rays_and_column_derivative(model, pixels: np.ndarray, du_px: float = _DU_PX,
+                                     directions: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Unit rays (N,3) of pixels (N,2) and ``dr/du`` (N,3) per px, how each ray turns when its column
     moves, by central differences of ``du_px`` (mrcal's analytic gradient, ``get_gradients``, is a
-    Python loop: 5x slower here)."""
+    Python loop: 5x slower here). ``directions`` (N,2) unit image directions: the derivative along each
+    of them instead of along u (a stripe centre fitted along a column moves in v)."""
     p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-    step = np.array([du_px, 0.0])
+    step = np.array([du_px, 0.0]) if directions is None else du_px * np.asarray(directions, dtype=np.float64)
     r3 = pixel_rays(model, np.concatenate([p, p + step, p - step]))
     n = len(p)
     return r3[:n], (r3[n:2 * n] - r3[2 * n:]) / (2.0 * du_px)
@@ -304,19 +305,24 @@ class Triangulator:
         return self._planes[key]
 
     def triangulate(self, pixels: np.ndarray, laser_id: int, laser_step: int, turntable_step: int,
-                    column_sigma_px: np.ndarray | None = None) -> TriangulatedPoints:
+                    column_sigma_px: np.ndarray | None = None,
+                    error_directions: np.ndarray | None = None) -> TriangulatedPoints:
         """Points of stripe pixels (N,2) ``(u, v)`` seen with laser ``laser_id`` at ``laser_step`` and the
         table at ``turntable_step``: turntable frame at step 0, mm (see :class:`TriangulatedPoints`).
 
-        ``column_sigma_px`` (N,) the 1-sigma of each pixel's column (the extractor's
-        ``centre_sigma``); without it the rig's ``stripe_sigma_px`` is used for every pixel. Points get
-        a sigma only where the rig carries uncertainty (of this laser or of the turntable).
+        ``column_sigma_px`` (N,) the 1-sigma of each pixel's measured coordinate (the extractor's
+        ``centre_sigma``): the column, or along ``error_directions`` (N,2) unit image directions where
+        given (a centre fitted along an image column is uncertain in v); without it the rig's
+        ``stripe_sigma_px`` is used for every pixel. Points get a sigma only where the rig carries
+        uncertainty (of this laser or of the turntable).
         """
         px = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
         plane, cov, s_rig = self.plane(laser_id, laser_step)
         want_sigma = self.with_sigma and not (cov is None and not s_rig and self._tt_cov is None)
+        if error_directions is not None and np.shape(error_directions) != px.shape:
+            raise ValueError(f"error_directions has shape {np.shape(error_directions)} for {len(px)} pixels")
         if want_sigma:
-            rays, ray_du = pixel_rays_and_column_derivative(self.model, px)
+            rays, ray_du = pixel_rays_and_column_derivative(self.model, px, directions=error_directions)
         else:
             rays, ray_du = pixel_rays(self.model, px), None
         pts, valid = triangulate_rays(rays, plane, self.min_cos)

@@ -15,6 +15,7 @@ from reconstruct.laser_line import (
     LaserLineInputError,
     estimate_noise_sigma,
     extract_laser_line,
+    extract_stripe,
     fit_stripe_centres,
     laser_candidates,
     laser_channel_pair,
@@ -545,3 +546,73 @@ def test_bad_colour_inputs(kwargs, words) -> None:
     with pytest.raises(LaserLineInputError, match=words) as e:
         extract_laser_line(laser, None, **kwargs)
     assert "\n" not in str(e.value)
+
+
+# ---------------------------------------------------------------- stripes in every direction
+
+
+def _polyline_frame(points: np.ndarray, shape: tuple[int, int], sigma: float, peak: np.ndarray | float,
+                    rng: np.random.Generator, noise: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A grey laser/background pair: a Gaussian line of ``sigma`` px along the polyline ``points`` (K,2)
+    (u, v), peak per segment; read noise ``noise`` DN on a flat background of 20 DN."""
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.zeros((h, w))
+    peaks = np.broadcast_to(np.asarray(peak, dtype=np.float64), (len(points) - 1,))
+    for (a, b), pk in zip(zip(points[:-1], points[1:]), peaks):
+        ab = b - a
+        t = np.clip(((uu - a[0]) * ab[0] + (vv - a[1]) * ab[1]) / (ab @ ab), 0, 1)
+        d2 = (uu - a[0] - t * ab[0]) ** 2 + (vv - a[1] - t * ab[1]) ** 2
+        img = np.maximum(img, pk * np.exp(-0.5 * d2 / sigma**2))
+    laser = np.clip(np.rint(20 + img + rng.normal(0, noise, (h, w))), 0, 255).astype(np.uint8)
+    background = np.clip(np.rint(20 + rng.normal(0, noise, (h, w))), 0, 255).astype(np.uint8)
+    return laser, background
+
+
+def _distance_to_polyline(p: np.ndarray, points: np.ndarray) -> np.ndarray:
+    best = np.full(len(p), np.inf)
+    for a, b in zip(points[:-1], points[1:]):
+        ab = b - a
+        t = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1)
+        best = np.minimum(best, np.linalg.norm(p - a - t[:, None] * ab, axis=1))
+    return best
+
+
+def test_a_shallow_stripe_is_measured_along_columns() -> None:
+    """A cone's side (steep) turning into its top cap seen from a little above (shallow, and 10x dimmer): the
+    row pass alone keeps a few wide, biased rows of the cap; extract_stripe measures the cap along columns,
+    and every centre lies on the true line."""
+    rng = np.random.default_rng(11)
+    line = np.array([[300.0, 420.0], [290.0, 160.0], [200.0, 130.0]])  # side: 26 rows/px; cap: 0.33 rows/px
+    laser, background = _polyline_frame(line, (480, 640), 1.2, np.array([150.0, 15.0]), rng)
+    rows_only = extract_laser_line(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND,
+                                   flag_dimmed=True)
+    both = extract_stripe(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND,
+                          flag_dimmed=True)
+    cap = both.along_column
+    assert cap.sum() >= 75 and np.all(both.u[cap] < 292)  # the cap's 90 columns, from the corner on
+    err = _distance_to_polyline(both.pixels, line)
+    # away from the corner and the ends (where a row or column sees two arms, or a line's round end)
+    clear = np.min(np.linalg.norm(both.pixels[:, None, :] - line[None, :, :], axis=2), axis=1) > 4.0
+    assert (~clear).sum() <= 12
+    assert float(np.sqrt(np.mean(err[cap & clear] ** 2))) < 0.12
+    assert float(np.sqrt(np.mean(err[~cap & clear] ** 2))) < 0.06
+    assert err.max() < 1.5
+    assert not both.dimmed[cap].any()  # a dim surface is no shadow's penumbra
+    # per row the cap is ~3 px long in each row and few of its rows come out at all
+    cap_rows = rows_only.rows < 158
+    assert cap_rows.sum() < 0.5 * cap.sum()
+    assert len(np.unique(both.segment[cap])) <= 2 and not set(both.segment[cap]) & set(both.segment[~cap])
+    # the error of a column fit is in v
+    assert np.array_equal(both.error_directions[cap], np.tile([0.0, 1.0], (int(cap.sum()), 1)))
+
+
+def test_runs_are_cut_where_the_stripe_turns() -> None:
+    from reconstruct.laser_line import _split_at_kinks
+
+    rows = np.arange(40)
+    cols = np.where(rows < 20, 100 + 0.1 * rows, 102 + 2.0 * (rows - 20))
+    piece = _split_at_kinks(np.zeros(40, np.intp), rows, cols)
+    assert np.array_equal(np.unique(piece), [0, 1]) and piece[19] == 0 and piece[21] == 1
+    smooth = 100 + 0.002 * (rows - 20) ** 2 * 10  # a curving stripe (slope changes by 0.04 px/row each row)
+    assert np.unique(_split_at_kinks(np.zeros(40, np.intp), rows, smooth)).size == 1

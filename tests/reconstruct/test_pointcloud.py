@@ -183,3 +183,66 @@ def test_surface_scatter_where_and_bad_inputs() -> None:
         surface_scatter(pos, sig[:-1], frame, radius_mm=1.0)
     with pytest.raises(FabScanError, match="radius_mm must be positive"):
         surface_scatter(pos, sig, frame, radius_mm=0.0)
+
+
+# ---------------------------------------------------------------- the table's stripe, and support from neighbouring steps
+
+
+def _stripe_scan(steps: int = 60, radius: float = 30.0, height: float = 40.0, spr: int = 3200):
+    """A synthetic turntable scan of a cylinder standing on the table: per step, one frame whose stripe
+    runs along the table (flat, z = 0, from r = 95 to the cylinder), up the side (steep) and over the top
+    cap; plus the plate's rim (z 0 to -5 at r = 100). Points in order along each piece; returns positions,
+    frame, segment, frame_steps."""
+    pos, frame, seg = [], [], []
+    for k in range(steps):
+        th = 2 * np.pi * k / steps
+        c, s = np.cos(th), np.sin(th)
+        table = np.column_stack([np.linspace(95, radius + 0.05, 200), np.zeros(200), np.zeros(200)])
+        side = np.column_stack([np.full(300, radius), np.zeros(300), np.linspace(0.0, height, 300)])
+        cap = np.column_stack([np.linspace(radius, 0, 60), np.zeros(60), np.full(60, height)])
+        rim = np.column_stack([np.full(20, 100.0), np.zeros(20), np.linspace(0.0, -5.0, 20)])
+        for j, piece in enumerate((rim, table, side, cap)):
+            p = piece.copy()
+            p[:, :2] = piece[:, :2] @ np.array([[c, s], [-s, c]])
+            pos.append(p)
+            frame.append(np.full(len(p), k))
+            seg.append(np.full(len(p), j))
+    steps_of = np.array([int(round(k * spr / steps)) for k in range(steps)])
+    return np.concatenate(pos), np.concatenate(frame), np.concatenate(seg), steps_of
+
+
+def test_table_cut_keeps_the_side_down_to_the_plate() -> None:
+    from reconstruct.pointcloud import lower_limit_mask, table_points_mask
+
+    p, frame, seg, _ = _stripe_scan(steps=4)
+    table = table_points_mask(p, frame, seg, lower_limit_mm=0.5)
+    assert table[seg == 1].all()                      # the table's own stripe
+    assert table[seg == 0].all()                      # the plate's rim, under the table
+    side = seg == 2
+    assert not table[side].any()                      # the side, all the way down to z = 0
+    assert not table[seg == 3].any()
+    assert (~lower_limit_mask(p, 0.5))[side].sum() > 0  # which the plain height cut takes
+    # a point with no profile (alone in its piece) is judged flat
+    lone = table_points_mask(np.array([[50.0, 0, 0.2]]), np.array([0]), np.array([0]))
+    assert lone.all()
+
+
+def test_unsupported_points_are_outliers_and_a_sparse_cap_is_not() -> None:
+    from reconstruct.pointcloud import statistical_outlier_mask, unsupported_mask
+
+    p, frame, seg, steps_of = _stripe_scan()
+    keep = seg >= 2
+    p, frame = p[keep], frame[keep]
+    spr = 3200
+    stray = np.array([[0.0, 45.0, 20.0], [10.0, -10.0, 70.0]])  # a reflection in frame 7, a speck in frame 30
+    p = np.vstack([p, stray])
+    frame = np.concatenate([frame, [7, 30]])
+    out = unsupported_mask(p, frame, steps_of, spr)
+    assert out[-2:].all() and out[:-2].sum() == 0
+    # PCL's statistical rule takes the sparse cap's points too (they are 5x farther apart than the side's)
+    stat = ~statistical_outlier_mask(p, 16, 2.0)
+    cap = np.concatenate([seg[keep] == 3, [False, False]])
+    assert stat[cap].sum() > 0
+    # one turntable position: nothing to confirm with
+    one = frame == 0
+    assert not unsupported_mask(p[one], frame[one], steps_of, spr).any()
