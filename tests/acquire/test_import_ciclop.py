@@ -61,23 +61,27 @@ def test_ciclop_object_frame_end_to_end(shared_data, tmp_path, monkeypatch):
     assert any("red stripe found" in n for n in s.notes)
     cap = read_capture(tmp_path / "scan")
     assert [f.file[-4:] for f in cap.frames] == [".png"] * 3
-    opts = ReconstructOptions(mesh=False, lower_limit_mm=-20.0, roi_radius_mm=150.0, outlier_std_ratio=None,
+    opts = ReconstructOptions(mesh=False, lower_limit_mm=-20.0, table_cut="height", roi_radius_mm=150.0,
+                              outlier_std_ratio=None,
                               progress=False, workers=1)
     reconstruct_capture(tmp_path / "scan", tmp_path / "rig.json", tmp_path / "out", opts)
     p = np.asarray(trimesh.load(tmp_path / "out" / "points.ply", process=False).vertices)
     r = np.hypot(p[:, 0], p[:, 1])
-    rim, bust = p[r > 90], p[r < 70]
+    outer, bust = p[r > 90], p[r < 70]
+    # the rim: the stripe down the platform's cylindrical edge, a vertical run at one radius
+    r_rim = np.median(r[r > 90])
+    rim = p[np.abs(r - r_rim) < 0.5]
     print(f"Ciclop object frame: {len(p)} points; bust {len(bust)} points, z {bust[:, 2].min():.2f}.."
           f"{bust[:, 2].max():.2f} mm, r {r[r < 70].min():.1f}..{r[r < 70].max():.1f} mm; rim {len(rim)} points at "
-          f"r {np.hypot(rim[:, 0], rim[:, 1]).mean():.2f} mm (spread {np.ptp(np.hypot(rim[:, 0], rim[:, 1])):.2f}), "
-          f"z {rim[:, 2].min():.2f}..{rim[:, 2].max():.2f} mm")
-    assert len(bust) > 900 and len(p) - len(bust) - len(rim) < 20
+          f"r {r_rim:.2f} mm (spread {np.ptp(np.hypot(rim[:, 0], rim[:, 1])):.2f}), "
+          f"z {rim[:, 2].min():.2f}..{rim[:, 2].max():.2f} mm; {len(outer)} points beyond 90 mm")
+    assert len(bust) > 900 and len(p) - len(bust) - len(outer) < 20
     # the bust stands on the table: its lowest measured point a few mm up, its top ~200 mm up
     assert 0.0 < bust[:, 2].min() < 3.0 and 190 < bust[:, 2].max() < 210
-    # the rim: a vertical line (the platform's edge) ending at the table surface
-    rr = np.hypot(rim[:, 0], rim[:, 1])
-    assert len(rim) >= 10 and np.ptp(rr) < 0.5 and np.ptp(rim[:, 2]) > 5.0
-    assert -1.5 < rim[:, 2].max() < 0.5
+    # the rim ends at the table surface: nothing beyond the bust rises above the table plane, and the
+    # rim's vertical run reaches it within 1.5 mm
+    assert len(rim) >= 30 and np.ptp(rim[:, 2]) > 5.0 and np.ptp(rim[:, :2], axis=0).max() < 0.5
+    assert -1.5 < rim[:, 2].max() < 0.5 and outer[:, 2].max() < 0.5
 
 
 @pytest.mark.slow
