@@ -11,6 +11,7 @@ reconstructed with the **true** rig, and scored against the truth:
 - ``cap``: of the (frame, true top-cap sample) pairs where the sample lies on that frame's laser sheet
   (within 0.3 mm of the plane) and is lit and seen (ray casts on the true mesh), the share with a point
   *of that frame* within 1 mm: the lit and visible cap that was measured;
+- ``cap*``: the same, only where laser and camera both meet the cap at >= 5.7 degrees (``MIN_COS``);
 - ``low``: the same for the side's lowest 2 mm (0.1 < height < 2 mm above the base);
 - ``top``/``bottom``: the highest and lowest point's height above the base against the truth (mm).
 
@@ -40,6 +41,9 @@ CACHE = Path(os.environ.get("FABSCAN_BENCH_CACHE", "/tmp/fabscan-bench")) / "sce
 BASE = REPO / "datasets" / "scenes" / "cone.toml"
 SHEET_MM = 0.3
 SEEN_MM = 1.0
+MIN_COS = 0.1
+"""``cap_fair``: only where both the laser and the camera meet the surface at 5.7 degrees or more (a sheet
+grazing the cap at less is spread over 10 sheet widths and gives a stripe at the noise)."""
 
 # name: (changes to the base scene, preset). Changes: cap_view_deg (camera elevation over the cap's
 # centre), laser_deg (laser's angle from the camera about the axis), laser_height_mm, thickness_mm,
@@ -204,15 +208,19 @@ def coverage(capture: Path, cloud, samples: int = 40000) -> dict[str, float]:
             if idx.size == 0:
                 continue
             ok = np.ones(idx.size, bool)
+            square = np.ones(idx.size, bool)
             for origin in (cam, source):
                 dvec = origin - S[idx]
                 dvec /= np.linalg.norm(dvec, axis=1)[:, None]
-                facing = np.einsum("ij,ij->i", dvec, normal[idx]) > 0.02
-                ok &= facing & ~rays.intersects_any(S[idx] + 5e-3 * dvec, dvec)
-            idx = idx[ok]
-            counts[g][1] += idx.size
-            if idx.size and tree is not None:
-                counts[g][0] += int((tree.query(S[idx], distance_upper_bound=SEEN_MM)[0] < SEEN_MM).sum())
+                cos = np.einsum("ij,ij->i", dvec, normal[idx])
+                ok &= (cos > 0.02) & ~rays.intersects_any(S[idx] + 5e-3 * dvec, dvec)
+                square &= cos >= MIN_COS
+            for name, sel_ok in ((g, ok), (g + "_fair", ok & square)):
+                j = idx[sel_ok]
+                counts.setdefault(name, [0, 0])
+                counts[name][1] += j.size
+                if j.size and tree is not None:
+                    counts[name][0] += int((tree.query(S[j], distance_upper_bound=SEEN_MM)[0] < SEEN_MM).sum())
     return {g: (c[0] / c[1] if c[1] else float("nan")) for g, c in counts.items()} | \
         {f"{g}_pairs": c[1] for g, c in counts.items()}
 
@@ -263,16 +271,16 @@ def main() -> int:
         return 2
     rows = []
     print(f"{'scene':28s} {'points':>7s} {'rms':>6s} {'dims':>6s} {'d_bot':>6s} {'d_top':>6s} {'d_h':>6s} "
-          f"{'cap':>5s} {'low':>5s} {'top':>6s} {'bottom':>6s}  target")
+          f"{'cap':>5s} {'cap*':>5s} {'low':>5s} {'top':>6s} {'bottom':>6s}  target")
     for name in names:
         r = score(name, a.steps)
         rows.append(r)
         lim = 0.05 if SCENES[name][1] == "full" else 0.1
-        ok = r["dims"] <= lim and (not np.isfinite(r["cap"]) or r["cap"] >= 0.9)
+        ok = r["dims"] <= lim and (not np.isfinite(r["cap_fair"]) or r["cap_fair"] >= 0.9)
         e = r["errs"]
         print(f"{name:28s} {r['points']:7d} {r['rms']:6.3f} {r['dims']:6.3f} {e['bottom']:+6.3f} {e['top']:+6.3f} "
-              f"{e['height']:+6.3f} {r['cap']:5.0%} {r['low']:5.0%} {r['top']:+6.2f} {r['bottom']:6.2f}  "
-              f"{'ok' if ok else 'MISSED'} (dims {lim} mm, cap 90 %)", flush=True)
+              f"{e['height']:+6.3f} {r['cap']:5.0%} {r['cap_fair']:5.0%} {r['low']:5.0%} {r['top']:+6.2f} "
+              f"{r['bottom']:6.2f}  {'ok' if ok else 'MISSED'} (dims {lim} mm, cap* 90 %)", flush=True)
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1, default=float))
     return 0

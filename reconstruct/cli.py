@@ -41,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="how the table's stripe goes: 'profile' (default) drops the points below --lower-limit "
                         "where the stripe runs flat and keeps an object's side down to the plate; 'height' drops "
                         "everything below it")
+    p.add_argument("--table-from", choices=("auto", "scan", "rig"), default="auto",
+                   help="where the table surface comes from: the rig's, unless it is a guess (auto, default), or "
+                        "the scan's own stripe on the table (scan), or the rig's always (rig)")
     p.add_argument("--no-outliers", action="store_true", help="skip outlier removal")
     p.add_argument("--outlier-std", type=float, default=None,
                    help="PCL's statistical outlier removal at this many std devs instead of the default rule "
@@ -81,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     options = ReconstructOptions(
         point_format=args.format, mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
         positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
-        roi_height_mm=args.roi_height, table_cut=args.table_cut,
+        roi_height_mm=args.roi_height, table_cut=args.table_cut, table_from=args.table_from,
         outlier_std_ratio=None if args.no_outliers else (args.outlier_std or 2.0),
         outlier_rule="statistical" if args.outlier_std is not None else "support",
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
@@ -115,6 +118,14 @@ def summary(result) -> str:
     ]
     for note in r.get("extraction", {}).get("notes", []):
         lines.append(f"note: {note}")
+    tb = r.get("table") or {}
+    if tb.get("scan"):
+        sc = tb["scan"]
+        lines.append(f"table: the scan's stripe on it at {sc['height_mm']:+.3f} ± {sc['sigma_mm']:.3f} mm from the "
+                     f"rig's table surface, tilt {sc['tilt_deg']:.2f}°; "
+                     + (f"used (moved {tb['shift_mm']:+.3f} mm)" if tb["used"] == "scan" else "the rig's kept"))
+    for w in tb.get("warnings", []):
+        lines.append(f"warning: {w}")
     if r["sigma"]:
         sc = r["sigma"].get("surface_scatter")
         extra = f"; surface scatter {sc['sigma_mm']:.3f} mm included" if sc and sc["sigma_mm"] > 0 else ""

@@ -82,6 +82,8 @@ class ReconstructOptions:
     their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
     points file; ``flag_dimmed`` keeps them for the mesh, which they help close).
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
+    table_from: where the table surface (z = 0) comes from: ``auto`` (the rig's, unless it is a guess:
+    then the scan's own table stripe, :mod:`reconstruct.table`), ``scan`` or ``rig``.
     laser_colour: the lasers' colour (``red``, ``green``, ``blue`` or ``white``) for every laser, over what
     the capture says (``lasers[].colour``), else the rig, else red. It picks the signal colour frames are
     extracted on; grey frames are their own signal.
@@ -112,6 +114,7 @@ class ReconstructOptions:
     )
     progress: bool | None = None
     laser_colour: str | None = None
+    table_from: str = "auto"
 
     def check(self) -> None:
         """Refuse options that make no sense, in one line."""
@@ -135,6 +138,8 @@ class ReconstructOptions:
             raise FabScanError(f"outlier rule must be 'support' or 'statistical', not '{self.outlier_rule}'")
         if self.laser_colour is not None:
             laser_colour_name(self.laser_colour, "--laser-colour")
+        if self.table_from not in ("auto", "scan", "rig"):
+            raise FabScanError(f"table-from must be 'auto', 'scan' or 'rig', not '{self.table_from}'")
 
 
 @dataclass
@@ -588,6 +593,51 @@ def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None
     return out, {"filters": filters, "counts": counts}
 
 
+# ---------------------------------------------------------------- the table
+
+
+TABLE_SOURCES_GUESSED = ("lowest board row",)
+"""The rig's ``uncertainty.turntable.table_source`` values that mean its table height is a guess (a turntable
+calibration without the board's base height), which the scan's own table stripe then replaces."""
+
+
+def _place_table(cloud: PointCloud, scan: ScanInput, options: ReconstructOptions) -> tuple[PointCloud, dict[str, Any]]:
+    """The scan's table plane (:func:`reconstruct.table.estimate_table_plane`) against the rig's, and the cloud
+    moved along the axis onto the scan's plane where ``options.table_from`` says so (``auto``: when the rig's
+    table height is a guess, :data:`TABLE_SOURCES_GUESSED`; ``scan``: always; ``rig``: never)."""
+    from reconstruct.table import estimate_table_plane
+
+    tu = (scan.rig.uncertainty or {}).get("turntable") or {}
+    source = tu.get("table_source")
+    rig_sigma = tu.get("table_height_sigma_mm")
+    radius = float((scan.rig.provenance or {}).get("turntable_radius_mm", DEFAULT_ROI_RADIUS_MM)) \
+        if options.roi_radius_mm is None else float(options.roi_radius_mm)
+    plane = estimate_table_plane(cloud, radius)
+    info: dict[str, Any] = {"rig_source": source, "rig_height_sigma_mm": rig_sigma,
+                            "scan": None if plane is None else plane.to_dict(), "used": "rig", "shift_mm": 0.0,
+                            "warnings": []}
+    if plane is None:
+        if options.table_from == "scan":
+            raise FabScanError(f"{scan.capture.path}: no stripe on the table found to place it by (--table-from scan)")
+        if source in TABLE_SOURCES_GUESSED:
+            info["warnings"].append("the rig's table height is a guess (calibrated without the board's base height) "
+                                    "and the scan shows no table stripe to correct it")
+        return cloud, info
+    use = options.table_from == "scan" or (options.table_from == "auto" and source in TABLE_SOURCES_GUESSED)
+    sigma = math.hypot(plane.sigma_mm, float(rig_sigma or 0.0))
+    if not use and abs(plane.height_mm) > max(3.0 * sigma, 0.05):
+        info["warnings"].append(
+            f"the scan's table stripe lies {plane.height_mm:+.2f} mm from the rig's table surface (3 sigma "
+            f"{3.0 * sigma:.2f} mm{'' if rig_sigma is not None else ', the rig states none'}): check the board's "
+            "base height, or use --table-from scan")
+    if use:
+        info.update(used="scan", shift_mm=-plane.height_mm)
+        p = cloud.positions.copy()
+        p[:, 2] -= plane.height_mm
+        cloud = replace(cloud, positions=p)
+    return cloud, info
+
+
 # ---------------------------------------------------------------- the whole run
 
 
@@ -730,6 +780,9 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         raw, stats = _triangulate_all(scan, options, progress)
         seconds.update(stats["seconds"])
         counts = dict(stats["counts"])
+        t = time.perf_counter()
+        raw, table_info = _place_table(raw, scan, options)
+        seconds["table"] = time.perf_counter() - t
 
         t = time.perf_counter()
         task = progress.task("filter", None, f"{len(raw):,} points")
@@ -843,6 +896,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                         "(stripes too far apart)",
                 **asdict(scatter), "estimated": bool(np.isfinite(scatter.median_ratio)),
                 "median_ratio": float(scatter.median_ratio) if np.isfinite(scatter.median_ratio) else None}},
+        "table": table_info,
         "extraction": {"laser_colours": {str(k): v for k, v in scan.colours.items()},
                        "background": BACKGROUND_ESTIMATED if counts.get("estimated_background")
                        else "laser-off frames",

@@ -365,3 +365,32 @@ def test_surface_scatter_is_added_to_both_sigmas(cone_capture, rig_with_uncertai
     np.testing.assert_allclose(on.cloud.sigma_noise**2, off.cloud.sigma_noise**2 + 1e-4, rtol=1e-9)
     np.testing.assert_array_equal(on.cloud.positions, off.cloud.positions)
     assert "surface scatter 0.010 mm included" in cli.summary(on)
+
+
+def test_table_from_the_scan_when_the_rig_guessed_it(cone_capture, tmp_path):
+    """A turntable calibrated without the board's base height puts the table at the board's lowest corners
+    (here 5 mm too high): the scan's own stripe on the table puts it back within 0.1 mm, and the cone's
+    lowest 5 mm survive; with a measured base height the rig is kept and the disagreement is a warning."""
+    rig = read_rig(cone_capture / "truth" / "rig.json")
+    rig.turntable.point = rig.turntable.point + 5.0 * rig.turntable.axis
+    rig.uncertainty = {"turntable": {"table_source": "lowest board row"}}
+    write_rig(tmp_path / "guessed.json", rig)
+    res = reconstruct_capture(cone_capture, tmp_path / "guessed.json", tmp_path / "out",
+                              ReconstructOptions(workers=2, mesh=False))
+    table = res.report["table"]
+    assert table["used"] == "scan" and abs(table["shift_mm"] - 5.0) < 0.1
+    assert abs(table["scan"]["height_mm"] + 5.0) < 0.1 and table["scan"]["tilt_deg"] < 0.1
+    obj, R, t = _truth(cone_capture)
+    d = surface_distance(obj, (res.cloud.positions - t) @ R)  # moved back into the true turntable frame
+    assert float(np.sqrt(np.mean(d**2))) < 0.1 and res.cloud.positions[:, 2].min() < 1.0
+    rig.uncertainty = {"turntable": {"table_source": "base_mm", "table_height_sigma_mm": 0.05}}
+    write_rig(tmp_path / "measured.json", rig)
+    kept = reconstruct_capture(cone_capture, tmp_path / "measured.json", tmp_path / "out2",
+                               ReconstructOptions(workers=2, mesh=False))
+    assert kept.report["table"]["used"] == "rig" and kept.report["table"]["shift_mm"] == 0.0
+    assert any("lies -5.0" in w for w in kept.report["table"]["warnings"])
+    assert "warning: the scan's table stripe lies -5.0" in cli.summary(kept)
+    # the truth: the scan agrees with it, nothing to say
+    true = reconstruct_capture(cone_capture, cone_capture / "truth" / "rig.json", tmp_path / "out3",
+                               ReconstructOptions(workers=2, mesh=False))
+    assert abs(true.report["table"]["scan"]["height_mm"]) < 0.1 and not true.report["table"]["warnings"]
