@@ -899,7 +899,8 @@ def extract_laser_line(
         strongest candidates; a brighter reflection over fewer rows than that is out-voted.
     max_jump: largest column change (px) between neighbouring rows of one run of the stripe;
         default 3 px + 2 median stripe sigmas.
-    min_run: runs of fewer consecutive rows than this are dropped as speckle (1 keeps everything).
+    min_run: runs of fewer rows than this are dropped as speckle (1 keeps everything); a run goes on over
+        up to RUN_GAP rows without a candidate where it continues within max_jump per row.
     dim_ratio: with min_run > 1, a row whose peak is below this fraction of the brightest row of its
         run within +-DIM_ROWS rows is dropped (a stripe cut by a laser shadow's edge or dimmed toward
         the laser's terminator, centred off the plane; see :func:`_dimmed_rows`); 0 (the default: the
@@ -1169,8 +1170,11 @@ def _finish(
     dimmed = None
     piece = None
     if min_run > 1 and rows.size:
-        linked = rows[1:] - rows[:-1] == 1
-        linked &= np.abs(cols[1:] - cols[:-1]) <= jump
+        # a run goes on over up to RUN_GAP rows without a candidate (a dim stripe flickering about the
+        # threshold) where it continues within the jump per row
+        gap = rows[1:] - rows[:-1]
+        linked = (gap >= 1) & (gap <= 1 + RUN_GAP)
+        linked &= np.abs(cols[1:] - cols[:-1]) <= jump * gap
         run_id = np.zeros(rows.size, np.intp)
         np.cumsum(~linked, out=run_id[1:])
         keep = np.bincount(run_id)[run_id] >= min_run
@@ -1206,6 +1210,9 @@ def _finish(
     )
 
 
+RUN_GAP = 2
+"""Rows without a candidate that a run of the stripe may skip (see :func:`_finish`)."""
+
 KINK_SLOPE = 0.6
 """A run of the stripe is cut where its slope (px of column per row, over 3 rows on each side) changes by
 more than this: where the sheet passes from one surface to another (a cone's side onto its top cap: 0.1 to
@@ -1223,10 +1230,11 @@ def _split_at_kinks(run_id: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> n
     if n < 2 * k + 1:
         return run_id.copy()
     c = cols.astype(np.float64)
+    r = rows.astype(np.float64)
     i = np.arange(k, n - k)
     same = (run_id[i - k] == run_id[i]) & (run_id[i + k] == run_id[i])
-    before = (c[i] - c[i - k]) / k
-    after = (c[i + k] - c[i]) / k
+    before = (c[i] - c[i - k]) / np.maximum(r[i] - r[i - k], 1.0)
+    after = (c[i + k] - c[i]) / np.maximum(r[i + k] - r[i], 1.0)
     change = np.where(same, np.abs(after - before), 0.0)
     full = np.zeros(n)
     full[i] = change

@@ -69,7 +69,7 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     d = surface_distance(obj, (p - t) @ R)
     rms = float(np.sqrt(np.mean(d**2)))
     assert len(p) > 5000
-    assert rms < 0.05, rms
+    assert rms < 0.06, rms  # with the top cap, lit at 4 degrees (0.1 mm RMS there)
     local = (p - t) @ R
     side = (local[:, 2] > 2.0) & (local[:, 2] < obj.params["height_mm"] - 2.0)
     assert float(np.sqrt(np.mean(d[side] ** 2))) < 0.04  # where the sheet meets the surface squarely
