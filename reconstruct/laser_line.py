@@ -966,9 +966,10 @@ def extract_laser_line(
         cols, peak, width, conf, sat, csig = fields
         has_near = np.abs(cols - reference) <= jump
     conf = conf * np.where(has_near, 1.0, 0.5)
+    flux = _row_flux(pair.laser, pair.background, pair.channel, line_rows, cols) if dim[0] > 0 else None
     line = _finish(
         line_rows, cols, peak, width, conf, sat, csig, ranked.noise_sigma, ranked.threshold,
-        int(min_run), jump, dim,
+        int(min_run), jump, dim, flux,
     )
     return line if kind == BACKGROUND_FRAME else replace(line, background=kind)
 
@@ -1139,10 +1140,27 @@ def _single_peak(
     if ranked.rows.size == 0:
         return _empty(ranked.noise_sigma, ranked.threshold)
     jump = max_jump if max_jump is not None else 3.0 + 2.0 * _median(ranked.width)
+    flux = _row_flux(laser, background, channel, ranked.rows, ranked.cols) if dim[0] > 0 else None
     return _finish(
         ranked.rows, ranked.cols, ranked.peak, ranked.width, ranked.confidence, ranked.saturated,
-        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump, dim,
+        ranked.centre_sigma, ranked.noise_sigma, ranked.threshold, min_run, jump, dim, flux,
     )
+
+
+FLUX_HALF_PX = 2
+
+
+def _row_flux(laser: np.ndarray, background: np.ndarray, channel: int | None, rows: np.ndarray,
+              cols: np.ndarray) -> np.ndarray:
+    """(N,) the stripe's light in each row: the sum of laser - background over the FLUX_HALF_PX pixels on
+    either side of its centre (DN px). Unlike the fitted peak of a stripe narrower than a pixel, which swings
+    by 1.6x with where the centre falls in the pixel, it is what a shadow takes away."""
+    lc, bc = laser_channel_pair(laser, background, channel)
+    h, w = lc.shape
+    off = np.arange(-FLUX_HALF_PX, FLUX_HALF_PX + 1)
+    c = np.clip(np.rint(np.nan_to_num(cols)).astype(np.intp)[:, None] + off[None, :], 0, w - 1)
+    r = np.asarray(rows, dtype=np.intp)[:, None]
+    return (lc[r, c].astype(np.float64) - bc[r, c]).sum(axis=1)
 
 
 def _track_reference(cols: np.ndarray, detected: np.ndarray, half: int) -> np.ndarray:
@@ -1161,7 +1179,7 @@ def _track_reference(cols: np.ndarray, detected: np.ndarray, half: int) -> np.nd
 def _finish(
     rows: np.ndarray, cols: np.ndarray, peak: np.ndarray, width: np.ndarray, conf: np.ndarray,
     saturated: np.ndarray, centre_sigma: np.ndarray, sigma: float, thr: float, min_run: int,
-    jump: float, dim: tuple[float, float, bool] = (0.0, 0.0, False),
+    jump: float, dim: tuple[float, float, bool] = (0.0, 0.0, False), flux: np.ndarray | None = None,
 ) -> LaserLine:
     """Drop runs of consecutive rows shorter than min_run (speckle), the dim end rows of each run
     (see :func:`_dim_run_ends`) and the rows much dimmer than their run nearby (see
@@ -1184,7 +1202,10 @@ def _finish(
         piece = _split_at_kinks(run_id, rows, cols)
         keep &= ~_dim_run_ends(run_id, peak)  # the ends of the stripe, not of a piece: a kink is no edge
         if dim[0] > 0:
-            dimmed = _dimmed_rows(piece, peak, dim[0], dim[1], DIM_MIN_REFERENCE * thr)
+            # a shadow takes light away: judged by each row's light (:func:`_row_flux`), not its fitted peak
+            light = peak if flux is None else np.maximum(flux, 0.0)
+            ref = _median(light) / max(_median(peak), 1e-9)  # the light of a peak at the threshold
+            dimmed = _dimmed_rows(piece, light, dim[0], dim[1], DIM_MIN_REFERENCE * thr * ref)
             if not dim[2]:
                 keep &= ~dimmed
                 dimmed = None
