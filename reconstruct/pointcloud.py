@@ -24,6 +24,7 @@ __all__ = [
     "merge_clouds",
     "lower_limit_mask",
     "remove_below",
+    "profile_steps",
     "profile_tangents",
     "table_points_mask",
     "unsupported_mask",
@@ -156,24 +157,32 @@ def remove_below(cloud: PointCloud, lower_limit_mm: float = 0.5) -> PointCloud:
     return cloud.select(lower_limit_mask(cloud.positions, lower_limit_mm))
 
 
-def profile_tangents(positions: np.ndarray, frame: np.ndarray, segment: np.ndarray | None) -> np.ndarray:
-    """(N,3) unit tangents of each point's stripe profile in 3D: the direction from the point before it
-    to the point after it in the same piece of the same frame (one-sided at a piece's ends; NaN for a piece
-    of one point). positions (N,3) mm (any frame); frame, segment (N,): a piece's points consecutive and
-    in order along it, as :func:`reconstruct.scan.triangulate_capture` gives them (segment None: one
-    piece per frame)."""
+def profile_steps(positions: np.ndarray, frame: np.ndarray, segment: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(N,3) unit directions from each point to the next and to the previous point of its stripe profile
+    in 3D (NaN at a piece's ends). positions (N,3) mm (any frame); frame, segment (N,): a piece's points
+    consecutive and in order along it, as :func:`reconstruct.scan.triangulate_capture` gives them (segment
+    None: one piece per frame)."""
     p = np.asarray(positions, dtype=np.float64)
     n = len(p)
-    out = np.full((n, 3), np.nan)
     if n < 2:
-        return out
+        return np.full((n, 3), np.nan), np.full((n, 3), np.nan)
     key = np.asarray(frame, dtype=np.int64) * (1 << 20) + (0 if segment is None else np.asarray(segment, np.int64))
     same = key[1:] == key[:-1]
     step = np.where(same[:, None], p[1:] - p[:-1], np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        step = step / np.linalg.norm(step, axis=1)[:, None]
     fwd = np.vstack([step, np.full((1, 3), np.nan)])
-    bwd = np.vstack([np.full((1, 3), np.nan), step])
-    t = np.where(np.isnan(fwd), 0.0, fwd) + np.where(np.isnan(bwd), 0.0, bwd)
-    t[np.isnan(fwd).all(axis=1) & np.isnan(bwd).all(axis=1)] = np.nan
+    bwd = np.vstack([np.full((1, 3), np.nan), -step])
+    return fwd, bwd
+
+
+def profile_tangents(positions: np.ndarray, frame: np.ndarray, segment: np.ndarray | None) -> np.ndarray:
+    """(N,3) unit tangents of each point's stripe profile in 3D: the direction from the point before it
+    to the point after it in the same piece of the same frame (one-sided at a piece's ends; NaN for a piece
+    of one point); see :func:`profile_steps` for the arguments."""
+    fwd, bwd = profile_steps(positions, frame, segment)
+    t = np.where(np.isnan(fwd), 0.0, fwd) - np.where(np.isnan(bwd), 0.0, bwd)
     norm = np.linalg.norm(t, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         out = t / norm[:, None]
@@ -198,8 +207,9 @@ def table_points_mask(positions: np.ndarray, frame: np.ndarray, segment: np.ndar
                       lower_limit_mm: float = 0.5, below_mm: float = BELOW_TABLE_MM,
                       max_slope: float = TABLE_MAX_SLOPE) -> np.ndarray:
     """(N,) bool, True for the table's own stripe and what is under it, in the turntable frame (mm, z = 0
-    the table): points below ``-below_mm``, and points below ``lower_limit_mm`` whose stripe profile there is
-    flat (:func:`profile_tangents`, |t_z| <= ``max_slope``; a point without a profile counts as flat) or
+    the table): points below ``-below_mm``, and points below ``lower_limit_mm`` whose stripe profile runs flat
+    towards either neighbour (:func:`profile_steps`, |t_z| <= ``max_slope``; a missing neighbour counts as
+    flat) or
     whose stretch of stripe between flat points never rises :data:`RISE_MM` above ``lower_limit_mm`` (the
     plate's rim).
 
@@ -211,8 +221,10 @@ def table_points_mask(positions: np.ndarray, frame: np.ndarray, segment: np.ndar
     low = z < lower_limit_mm
     out = z < -below_mm
     if low.any():
-        t = profile_tangents(p, frame, segment)
-        flat = ~(np.abs(t[:, 2]) > max_slope)  # NaN (no profile) counts as flat
+        # flat where the stripe runs flat towards either neighbour: the table's stripe, and the corner where
+        # it meets an object (a centre there mixes both; an object's side rises on both sides of a point)
+        fwd, bwd = profile_steps(p, frame, segment)
+        flat = ~(np.abs(fwd[:, 2]) > max_slope) | ~(np.abs(bwd[:, 2]) > max_slope)  # NaN counts as flat
         # a steep low point belongs to an object when its stretch of stripe rises from there onto it
         # without crossing the table's flat stripe (the plate's own rim, steep too, only falls away below
         # the table, on the far side of the table's stripe)
