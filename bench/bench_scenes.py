@@ -11,7 +11,7 @@ reconstructed with the **true** rig, and scored against the truth:
 - ``cap``: of the (frame, true top-cap sample) pairs where the sample lies on that frame's laser sheet
   (within 0.3 mm of the plane) and is lit and seen (ray casts on the true mesh), the share with a point
   *of that frame* within 1 mm: the lit and visible cap that was measured;
-- ``cap*``: the same, only where laser and camera both meet the cap at >= 5.7 degrees (``MIN_COS``);
+- ``cap*``: the same, only where the stripe's expected peak is 10 noise sigmas or more (``FAIR_SNR``);
 - ``low``: the same for the side's lowest 2 mm (0.1 < height < 2 mm above the base);
 - ``top``/``bottom``: the highest and lowest point's height above the base against the truth (mm).
 
@@ -41,9 +41,10 @@ CACHE = Path(os.environ.get("FABSCAN_BENCH_CACHE", "/tmp/fabscan-bench")) / "sce
 BASE = REPO / "datasets" / "scenes" / "cone.toml"
 SHEET_MM = 0.3
 SEEN_MM = 1.0
-MIN_COS = 0.1
-"""``cap_fair``: only where both the laser and the camera meet the surface at 5.7 degrees or more (a sheet
-grazing the cap at less is spread over 10 sheet widths and gives a stripe at the noise)."""
+FAIR_SNR = 10.0
+"""``cap*``: only where the stripe's expected peak (the simulator's radiometry, before blur and speckle) is at
+least this many noise sigmas of a laser - background difference: a sheet grazing a cap at 4 degrees lights it
+at 7 % (cos of the incidence), at the noise on a dark or coloured object."""
 
 # name: (changes to the base scene, preset). Changes: cap_view_deg (camera elevation over the cap's
 # centre), laser_deg (laser's angle from the camera about the axis), laser_height_mm, thickness_mm,
@@ -208,14 +209,23 @@ def coverage(capture: Path, cloud, samples: int = 40000) -> dict[str, float]:
             if idx.size == 0:
                 continue
             ok = np.ones(idx.size, bool)
-            square = np.ones(idx.size, bool)
             for origin in (cam, source):
                 dvec = origin - S[idx]
                 dvec /= np.linalg.norm(dvec, axis=1)[:, None]
                 cos = np.einsum("ij,ij->i", dvec, normal[idx])
                 ok &= (cos > 0.02) & ~rays.intersects_any(S[idx] + 5e-3 * dvec, dvec)
-                square &= cos >= MIN_COS
-            for name, sel_ok in ((g, ok), (g + "_fair", ok & square)):
+            # the stripe's expected peak there (the simulator's radiometry, before blur and speckle) against
+            # the noise of a laser - background difference
+            to_src = source - S[idx]
+            dist = np.linalg.norm(to_src, axis=1)
+            cos_i = np.maximum(0.0, np.einsum("ij,ij->i", to_src / dist[:, None], normal[idx]))
+            band = int(np.argmax(src.colour_rgb))
+            albedo = scene.object.albedo[band] if scene.object is not None else 0.8
+            peak = 255.0 * scene.sensor.exposure * albedo * src.power * cos_i * (300.0 / dist) * src.colour_rgb[band]
+            ambient = 255.0 * scene.sensor.exposure * scene.sensor.ambient * albedo
+            noise = math.sqrt(2.0 * (scene.sensor.read_noise_dn**2 + scene.sensor.shot_noise_gain * ambient))
+            bright = peak >= FAIR_SNR * noise
+            for name, sel_ok in ((g, ok), (g + "_fair", ok & bright)):
                 j = idx[sel_ok]
                 counts.setdefault(name, [0, 0])
                 counts[name][1] += j.size
@@ -280,7 +290,8 @@ def main() -> int:
         e = r["errs"]
         print(f"{name:28s} {r['points']:7d} {r['rms']:6.3f} {r['dims']:6.3f} {e['bottom']:+6.3f} {e['top']:+6.3f} "
               f"{e['height']:+6.3f} {r['cap']:5.0%} {r['cap_fair']:5.0%} {r['low']:5.0%} {r['top']:+6.2f} "
-              f"{r['bottom']:6.2f}  {'ok' if ok else 'MISSED'} (dims {lim} mm, cap* 90 %)", flush=True)
+              f"{r['bottom']:6.2f}  {'ok' if ok else 'MISSED'} (dims {lim} mm, cap* 90 %; cap* pairs "
+              f"{r['cap_fair_pairs']} of {r['cap_pairs']})", flush=True)
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1, default=float))
     return 0
