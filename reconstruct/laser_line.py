@@ -1079,7 +1079,17 @@ def extract_stripe(
         k = (COLUMN_SMOOTH_PX, 1)
         lt = cv2.transpose(cv2.blur(_check_frame("laser", laser), k))
         bt = None if background is None else cv2.transpose(cv2.blur(_check_frame("background", background), k))
-        mt = None if mask is None else np.ascontiguousarray(_check_mask(mask, laser.shape[:2]).T)
+        # the column pass looks where the row pass found no steep stripe (a steep stripe crossing a column is
+        # a plateau along it: many candidates, no centre), which also keeps its cost to the shallow parts
+        h, w = laser.shape[:2]
+        free = np.ones((h, w), bool) if mask is None else _check_mask(mask, (h, w)).copy()
+        if keep_r.any():
+            reach = int(np.ceil(3.0 + 2.0 * _median(row.width[keep_r])))
+            rr = np.repeat(row.rows[keep_r], 2 * reach + 1)
+            cc = (np.rint(row.cols[keep_r]).astype(np.intp)[:, None] + np.arange(-reach, reach + 1)).ravel()
+            inside = (cc >= 0) & (cc < w)
+            free[rr[inside], cc[inside]] = False
+        mt = np.ascontiguousarray(free.T)
         # the box makes runs of its own width out of single specks of noise: the run a piece needs grows by it
         kw = dict(kwargs)
         kw["min_run"] = int(kwargs.get("min_run", 5)) + COLUMN_SMOOTH_PX - 1
