@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--poses", type=int, default=None, help="board poses (full: 30, small: 24)")
         elif kind == "turntable-calibration":
             s.add_argument("--steps", type=int, default=None,
-                           help="turntable positions over 180 degrees (full: 73, small: 37)")
+                           help="turntable positions over 180 degrees (full: 73, small: 37); with markers on the "
+                                "turntable, over the full turn (full: 72, small: 36)")
     return p
 
 
@@ -148,7 +149,7 @@ def _sequence_options(args: argparse.Namespace) -> dict:
     if args.kind == "camera-calibration":
         return {"board_poses": args.poses}
     if args.kind == "turntable-calibration":
-        return {"turntable_positions": args.steps}
+        return {"turntable_positions": args.steps, "marker_positions": args.steps}
     return {}
 
 

@@ -72,6 +72,9 @@ class Scanner(Protocol):
     def remove_board(self) -> None:
         """Have the board taken away (and the object put back on the table)."""
 
+    def clear_table(self) -> None:
+        """Have board and object taken off the turntable, so that its markers are in view (marker calibration)."""
+
     def restore_state(self, turntable_step: int, laser_steps: dict[int, int]) -> None:
         """Told on resume where the capture left the motors (microsteps from the capture's start).
 
@@ -100,6 +103,9 @@ class PromptingBoardHooks:
 
     def remove_board(self) -> None:
         self._prompt("Take the board off the turntable and put the object on it.")
+
+    def clear_table(self) -> None:
+        self._prompt("Take the board and any object off the turntable: its markers must be in view.")
 
     def restore_state(self, turntable_step: int, laser_steps: dict[int, int]) -> None:
         return None

@@ -18,7 +18,10 @@ Kinds (``capture.json`` roles in brackets):
   board frame (light on), a background and one laser frame per laser (light low); the laser
   sweep alternates as in ``scan``.
 - ``turntable-calibration``: the board on the turntable, board frames over ``turntable_degrees``
-  centred on the start position (the board faces the camera at step 0).
+  centred on the start position (the board faces the camera at step 0). With a marker target
+  (markers on the turntable, ``turntable_target = "markers"``) the table is cleared instead
+  (``clear_table()``) and ``marker_positions`` board frames are taken over ``marker_degrees``
+  (default the full turn, from the start position).
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ from calib.boards import BoardSpec
 from calib.errors import FabScanError
 
 TURNTABLE = "turntable"
+MARKERS = "markers"  # the bare turntable, its markers in view
+TURNTABLE_TARGETS = ("board", "markers")
 LASER_FRAMES = {"blue": 0, "green": 1, "red": 2, "colour": None}  # BGR channel a scan's laser frames keep
 
 
@@ -56,6 +61,9 @@ class SequenceOptions:
     laser_calibration_laser_steps: list[int] = field(default_factory=lambda: [-66, 0, 66])  # movable lasers
     turntable_degrees: float = 180.0
     turntable_positions: int = 73
+    turntable_target: str = "board"  # or "markers": the turntable's own markers (set from the capture's board)
+    marker_degrees: float = 360.0  # a marker target is seen from every side: the full turn
+    marker_positions: int = 72
     scan_light: int = 0  # LED level for background and laser frames
     texture_light: int = 200
     board_light: int = 200
@@ -82,6 +90,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "laser_calibration_degrees": [-40.0, -20.0, 0.0, 20.0, 40.0],
         "laser_calibration_laser_steps": [-66, 0, 66],
         "turntable_positions": 37,
+        "marker_positions": 36,
     },
 }
 
@@ -190,7 +199,14 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
         for k, deg in enumerate(opts.laser_calibration_degrees):
             laser_block(_degrees_to_steps(deg, turntable_spr), sweep(list(opts.laser_calibration_laser_steps), k),
                         opts.scan_light, TURNTABLE, True)
+    elif opts.turntable_target == "markers":
+        n = _positive(opts.marker_positions, "turntable positions")
+        for k in range(n):
+            deg = opts.marker_degrees * k / n  # a full turn's last view would repeat the first
+            shots.append(Shot("board", _degrees_to_steps(deg, turntable_spr), at(0), None, opts.board_light, MARKERS))
     else:
+        if opts.turntable_target not in TURNTABLE_TARGETS:
+            raise FabScanError(f"turntable target '{opts.turntable_target}' is not one of {', '.join(TURNTABLE_TARGETS)}")
         n = _positive(opts.turntable_positions, "turntable positions")
         half = opts.turntable_degrees / 2.0
         for k in range(n):
@@ -265,10 +281,16 @@ def run_capture(
     else:
         options = options or SequenceOptions()
         channel = _laser_channel(options, out)
+        if board is not None and board.is_markers and kind != "scan":
+            if kind != "turntable-calibration":
+                raise FabScanError(f"a marker target ({board.label}) serves turntable calibration only; a {kind} "
+                                   "capture needs a board (e.g. --board chessboard:9x6:15mm)")
+            options = SequenceOptions.from_dict({**options.to_dict(), "turntable_target": "markers"})
         board_entry = None if board is None or kind == "scan" else board.to_dict()
         base = getattr(device, "board_base_mm", None)
         base = base if isinstance(base, (int, float)) else None  # a device without it (or a test double)
-        if board_entry is not None and kind in ("laser-calibration", "turntable-calibration") and base is not None:
+        if (board_entry is not None and kind in ("laser-calibration", "turntable-calibration") and base is not None
+                and not board.is_markers):
             board_entry["base_mm"] = base  # the board's lowest row of points above the table surface
         writer = CaptureWriter.create(
             out, kind, device.image_size, device.turntable_steps_per_revolution,
@@ -318,6 +340,8 @@ def run_capture(
                     device.remove_board()
                 elif shot.board == TURNTABLE:
                     device.mount_board()
+                elif shot.board == MARKERS:
+                    device.clear_table()
                 else:
                     device.present_board(int(shot.board), options.board_poses)
                 board_state = shot.board

@@ -4,6 +4,11 @@ The board frame has its origin at the first detected point (first inner corner f
 chessboard and ChArUco board, first circle for a grid), x along
 a row, y along a column, z into the board (so a board facing the camera has z pointing away
 from it), as OpenCV detects them.
+
+A ``markers`` target is a set of square ArUco or AprilTag markers (one dictionary, one size) on the
+turntable, for ``calibrate turntable`` only: it has no point grid. Its points are the markers'
+corners, point id ``4·marker_id + corner`` (OpenCV's corner order); with a known ``layout`` they have
+coordinates in the layout's frame, else their layout is fitted (see :mod:`calib.markers`).
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ import numpy as np
 
 from calib.errors import FabScanError
 
-BOARD_TYPES = ("chessboard", "circles", "acircles", "charuco")
+BOARD_TYPES = ("chessboard", "circles", "acircles", "charuco", "markers")
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,10 @@ class BoardSpec:
     - acircles: OpenCV's asymmetric grid, ``cols`` x ``rows`` as OpenCV counts them, ``square_mm``
       the distance between neighbouring circles in a row divided by 2 (OpenCV's convention).
     - charuco: ``cols`` x ``rows`` squares, ``square_mm``, ``marker_mm`` and an ArUco ``dictionary``.
+    - markers: ArUco/AprilTag markers of ``dictionary``, each ``marker_mm`` across its black square
+      (``square_mm`` the same, ``cols = rows = 0``); ``ids`` the markers that belong to the target
+      (None: any the dictionary has), ``layout`` their corners if known: ``(id, 12 numbers)`` per
+      marker, its 4 corners (x, y, z mm) in the layout's frame, in OpenCV's corner order.
     """
 
     type: str
@@ -36,10 +45,22 @@ class BoardSpec:
     square_mm: float
     marker_mm: float | None = None
     dictionary: str | None = None
+    ids: tuple[int, ...] | None = None
+    layout: tuple[tuple[int, tuple[float, ...]], ...] | None = None
+
+    @property
+    def is_markers(self) -> bool:
+        return self.type == "markers"
 
     @property
     def label(self) -> str:
+        if self.is_markers:
+            return f"{self.dictionary} markers ({self.marker_mm:g} mm)"
         return f"{self.cols}x{self.rows} {self.type}"
+
+    def marker_corners(self) -> dict[int, np.ndarray]:
+        """A known layout's corners (4,3) mm per marker id (empty: the layout is not known)."""
+        return {i: np.asarray(c, float).reshape(4, 3) for i, c in (self.layout or ())}
 
     @property
     def grid_size(self) -> tuple[int, int]:
@@ -49,6 +70,9 @@ class BoardSpec:
         every other node of a ``2*cols`` x ``rows`` grid; ChArUco has ``(cols-1)`` x ``(rows-1)``
         inner corners. This is the layout mrcal's board model needs (missing nodes get weight -1).
         """
+        if self.is_markers:
+            raise FabScanError(f"a marker target ({self.label}) has no point grid: it serves `calibrate turntable` "
+                               "only; calibrate the camera and the lasers with a board")
         if self.type == "charuco":
             return self.cols - 1, self.rows - 1
         if self.type == "acircles":
@@ -65,7 +89,15 @@ class BoardSpec:
         return np.arange(wn * hn)
 
     def object_points(self) -> np.ndarray:
-        """Board points (N,3) in mm in the board frame (z = 0), in the order the detector returns them."""
+        """Board points (N,3) in mm in the board frame (z = 0), in the order the detector returns them.
+
+        Markers with a known layout: row ``4·id + corner`` holds that corner (NaN for ids not in it)."""
+        if self.is_markers and self.layout:
+            corners = self.marker_corners()
+            out = np.full((4 * (max(corners) + 1), 3), np.nan)
+            for i, c in corners.items():
+                out[4 * i: 4 * i + 4] = c
+            return out
         wn, _ = self.grid_size
         g = self.grid_indices()
         xy = np.stack([g % wn, g // wn], axis=1) * self.square_mm
@@ -73,10 +105,19 @@ class BoardSpec:
 
     @property
     def n_points(self) -> int:
+        if self.is_markers:
+            return len(self.object_points()) if self.layout else 0
         return len(self.grid_indices())
 
     def to_dict(self) -> dict[str, Any]:
         """The ``board`` entry of ``capture.json``."""
+        if self.is_markers:
+            m: dict[str, Any] = {"type": "markers", "dictionary": self.dictionary, "marker_mm": self.marker_mm}
+            if self.ids is not None:
+                m["ids"] = list(self.ids)
+            if self.layout:
+                m["layout"] = [{"id": i, "corners_mm": np.asarray(c).reshape(4, 3).tolist()} for i, c in self.layout]
+            return m
         d: dict[str, Any] = {"type": self.type, "square_mm": self.square_mm}
         if self.type == "chessboard":
             d["inner_corners"] = [self.cols, self.rows]
@@ -91,6 +132,10 @@ class BoardSpec:
 
 def board_from_dict(d: dict[str, Any]) -> BoardSpec:
     """The inverse of :meth:`BoardSpec.to_dict` (the ``board`` entry of ``capture.json``)."""
+    if isinstance(d, dict) and d.get("type") == "markers":
+        from calib.markers import markers_from_dict
+
+        return markers_from_dict(d)
     try:
         t = d["type"]
         key = {"chessboard": "inner_corners", "charuco": "squares"}.get(t, "circles")
@@ -101,6 +146,8 @@ def board_from_dict(d: dict[str, Any]) -> BoardSpec:
 
 
 def _make(t: str, cols: int, rows: int, square: float, marker: Any, dictionary: Any) -> BoardSpec:
+    if t == "markers":
+        raise FabScanError("a marker target is written markers:DICT:SIZEmm, e.g. markers:DICT_4X4_50:20mm")
     if t not in BOARD_TYPES:
         raise FabScanError(f"board type '{t}' is not one of {', '.join(BOARD_TYPES)}")
     if cols < 2 or rows < 2:
@@ -127,12 +174,18 @@ _SPEC = re.compile(
 
 def parse_board(spec: str) -> BoardSpec:
     """Parse a board option such as ``chessboard:9x6:30mm``, ``acircles:4x11:20mm`` or
-    ``charuco:7x5:30mm:22mm:DICT_4X4_50`` (ChArUco counts squares, the others points)."""
+    ``charuco:7x5:30mm:22mm:DICT_4X4_50`` (ChArUco counts squares, the others points); or a marker
+    target ``markers:DICT_4X4_50:20mm[:IDS]`` (IDS e.g. ``0,1,2,3`` or ``0-3``; see
+    :func:`calib.markers.parse_markers`)."""
+    if spec.strip().startswith("markers"):
+        from calib.markers import parse_markers
+
+        return parse_markers(spec)
     m = _SPEC.match(spec.strip())
     if not m:
         raise FabScanError(
             f"cannot read board '{spec}': expected TYPE:COLSxROWS:SIZEmm, e.g. chessboard:9x6:30mm, "
-            "circles:4x11:20mm, charuco:7x5:30mm:22mm:DICT_4X4_50"
+            "circles:4x11:20mm, charuco:7x5:30mm:22mm:DICT_4X4_50, or markers:DICT_4X4_50:20mm"
         )
     return _make(
         m["type"], int(m["cols"]), int(m["rows"]), float(m["sq"]), m["marker"], m["dict"]

@@ -133,7 +133,11 @@ def _add_turntable(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera", type=Path, required=True, help="camera model (.cameramodel)")
     p.add_argument("--rig", type=Path, required=True, help="rig file to update (created if absent)")
     p.add_argument("--board-base-mm", type=float,
-                   help="height of the board's lowest row of corners above the table (default: from the capture)")
+                   help="height of the board's lowest row of corners above the table (default: from the capture); "
+                        "for markers, their height above the table surface (default 0: printed on it)")
+    p.add_argument("--marker-layout", type=Path,
+                   help="markers' layout file (fabscan.marker-layout/1, e.g. a turntable-markers.json written "
+                        "before); default: the capture's, or fitted")
     p.add_argument("--no-step-scale", action="store_true", help="do not fit the step angle (no microstepping check)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run_turntable)
@@ -143,13 +147,20 @@ def _run_turntable(args: argparse.Namespace) -> int:
     from calib.rig_files import calibrate_turntable_capture
 
     run = calibrate_turntable_capture(args.capture, args.camera, args.rig, base_mm=args.board_base_mm,
-                                      fit_step_scale=not args.no_step_scale)
+                                      fit_step_scale=not args.no_step_scale, marker_layout=args.marker_layout)
     c = run.calibration
     a, pt = c.turntable.axis, c.turntable.point
     print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) ± {c.axis_sigma_deg:.4f}°, through "
           f"({pt[0]:.2f}, {pt[1]:.2f}, {pt[2]:.2f}) ± {c.point_sigma_mm:.3f} mm, direction {c.turntable.direction:+d}")
     print(f"  step scale {c.step_scale:.5f} ± {c.step_scale_sigma:.5f}; reprojection RMS {c.rms_px:.3f} px over "
           f"{len(c.frame_rms_px)} poses spanning {c.angle_span_deg:.0f}°, {c.rejected} outlier corners rejected")
+    print(f"  noise {c.pixel_sigma:.3f} px per axis, {c.fit_ratio:.2f} times that of free per-view poses")
+    sigma = "" if c.table_sigma_mm is None else f" ± {c.table_sigma_mm:.3f} mm"
+    if c.table_source == "markers":
+        print(f"  table surface: the markers' plane at the axis{sigma} (tilt {c.table_tilt_deg:.3f}° from "
+              f"the axis' normal, corners {c.table_plane_rms_mm:.3f} mm RMS from it), {len(c.marker_corners)} markers")
+    else:
+        print(f"  table surface: {c.table_source}{sigma}")
     for w in c.warnings:
         print(f"  warning: {w}")
     print("wrote: " + ", ".join(str(p) for p in run.written))

@@ -1,4 +1,4 @@
-"""Board detection in images: chessboards, circle grids and ChArUco boards (OpenCV detects).
+"""Board detection in images: chessboards, circle grids, ChArUco boards and marker targets (OpenCV detects).
 
 A :class:`Detection` holds the image coordinates (px, centre-of-pixel convention) of the
 board points found in one image, and their indices into :meth:`BoardSpec.object_points`.
@@ -174,6 +174,10 @@ def detect_board(grey: np.ndarray, board: BoardSpec, opt: DetectorOptions | None
     """Find ``board`` in a grey image (H,W) uint8; a miss is a Detection with ``error`` set."""
     opt = opt or DetectorOptions()
     size = (grey.shape[1], grey.shape[0])
+    if board.is_markers:
+        from calib.markers import detect_markers
+
+        return detect_markers(grey, board, path)
     all_ids = np.arange(board.n_points)
     if board.type == "chessboard":
         pts, method = detect_chessboard(grey, board, opt)

@@ -271,19 +271,44 @@ def calibrate_turntable_capture(
     rig_path: Path | str,
     base_mm: float | None = None,
     fit_step_scale: bool = True,
+    marker_layout: Path | str | None = None,
 ) -> TurntableRun:
     """Solve the turntable axis from a ``turntable-calibration`` capture and write it into ``rig_path``.
 
-    ``base_mm`` (default: the capture's ``board.base_mm``) is the height of the board's lowest row
-    of points above the table surface. If ``rig_path`` does not exist, a rig without lasers is written.
+    The capture's target is a board standing on the table or markers on the table (``board.type`` =
+    ``markers``). For a board, ``base_mm`` (default: the capture's ``board.base_mm``) is the height of
+    its lowest row of points above the table surface. Markers give the table surface themselves (their
+    plane at the axis; ``base_mm``, default 0, is how far above the table surface they lie); their
+    layout is the capture's ``board.layout``, or the ``marker_layout`` file (``fabscan.marker-layout/1``),
+    or else fitted, and is written next to the report (``turntable-markers.json``, turntable frame), so
+    that it can be given next time. If ``rig_path`` does not exist, a rig without lasers is written.
+    Nothing is written when the target is not found or the solve fails.
     """
+    from calib.turntable import calibrate_turntable_markers
+
     cap, model, board = _open(capture_dir, "turntable-calibration", camera)
+    if marker_layout is not None:
+        if not board.is_markers:
+            raise FabScanError(f"{cap.path}: its target is a {board.label}, not markers: a marker layout does not apply")
+        from calib.markers import make_markers, read_marker_layout
+
+        board = make_markers(board.dictionary, board.marker_mm, board.ids, read_marker_layout(marker_layout, board.marker_mm))
     boards, missing = detect_board_frames(cap, board)
+    if board.is_markers and not boards:
+        raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames; nothing written")
     if base_mm is None:
         base_mm = (cap.board or {}).get("base_mm")
     obs = [BoardObservation(b.turntable_step, b.pixels, b.ids, b.file) for b in boards]
-    cal = calibrate_turntable(model, board.object_points(), obs, cap.turntable_steps_per_revolution,
-                              base_mm=base_mm, fit_step_scale=fit_step_scale)
+    spr = cap.turntable_steps_per_revolution
+    if board.is_markers and board.layout:
+        cal = calibrate_turntable(model, board.object_points(), obs, spr, base_mm=base_mm,
+                                  fit_step_scale=fit_step_scale, markers=True)
+    elif board.is_markers:
+        cal = calibrate_turntable_markers(model, obs, board.marker_mm, spr, base_mm=base_mm,
+                                          fit_step_scale=fit_step_scale)
+    else:
+        cal = calibrate_turntable(model, board.object_points(), obs, spr, base_mm=base_mm,
+                                  fit_step_scale=fit_step_scale)
     rig_path = Path(rig_path)
     rig = read_rig(rig_path) if rig_path.exists() else Rig(camera=Path(camera).resolve(), turntable=None, lasers=[])
     rig.turntable = cal.turntable
@@ -294,62 +319,96 @@ def calibrate_turntable_capture(
         "step_scale_sigma": cal.step_scale_sigma, "axis_sigma_deg": cal.axis_sigma_deg,
         "point_sigma_mm": cal.point_sigma_mm, "pixel_sigma_px": cal.pixel_sigma,
         "covariance_kind": cal.covariance_kind,
+        "table_source": cal.table_source, "table_height_sigma_mm": cal.table_sigma_mm,
     }
     rig.uncertainty = unc
     prov = dict(rig.provenance)
     prov.setdefault("tool", "fabscan calibrate")
     prov["turntable"] = {"capture": str(Path(capture_dir).resolve()), "board_frames_without_board": missing,
-                         "rms_px": cal.rms_px, "step_scale": cal.step_scale}
+                         "rms_px": cal.rms_px, "step_scale": cal.step_scale, "target": board.to_dict(),
+                         "fit_ratio": cal.fit_ratio}
     rig.provenance = prov
-    write_rig(rig_path, rig)
     report = {
         "format": "fabscan.turntable-report/1",
+        "target": board.to_dict(),
         "axis": cal.turntable.axis, "point": cal.turntable.point, "direction": cal.turntable.direction,
         "axis_sigma_deg": cal.axis_sigma_deg, "point_sigma_mm": cal.point_sigma_mm,
         "step_scale": cal.step_scale, "step_scale_sigma": cal.step_scale_sigma,
         "rms_px": cal.rms_px, "pixel_sigma_px": cal.pixel_sigma, "angle_span_deg": cal.angle_span_deg,
+        "noise_free_poses_px": cal.noise_px, "fit_ratio": cal.fit_ratio,
+        "table": {"source": cal.table_source, "height_sigma_mm": cal.table_sigma_mm, "base_mm": base_mm,
+                  "markers_tilt_deg": cal.table_tilt_deg, "markers_plane_rms_mm": cal.table_plane_rms_mm},
         "corners_rejected": cal.rejected, "covariance_kind": cal.covariance_kind,
         "frames": [{"file": o.name, "turntable_step": o.turntable_step, "rms_px": float(r)} for o, r in zip(obs, cal.frame_rms_px)],
         "board_frames_without_board": missing, "warnings": cal.warnings,
     }
     rpath = rig_path.with_name("turntable-report.json")
+    written = [rig_path, rpath]
+    if board.is_markers:
+        from calib.markers import layout_document
+
+        report["markers"] = {str(k): v for k, v in cal.marker_corners.items()}
+        lpath = rig_path.with_name("turntable-markers.json")
+        write_json_atomic(lpath, layout_document(
+            cal.marker_corners, board, "turntable frame at step 0 of the rig written with it (calib.rig.Turntable."
+            "T_cam_table), mm; the table surface is z = 0"))
+        written.append(lpath)
+    write_rig(rig_path, rig)
     write_json_atomic(rpath, _jsonable(report))
     png = _plot_turntable(cal, obs, model, board, rig_path.with_name("turntable-report.png"))
-    return TurntableRun(rig, cal, report, [rig_path, rpath, png])
+    return TurntableRun(rig, cal, report, written + [png])
 
 
 def _plot_turntable(cal: TurntableCalibration, obs: list[BoardObservation], model: mrcal.cameramodel,
                     board: BoardSpec, path: Path) -> Path:
     """Board origins seen at each step, in the fitted turntable frame (they should lie on one
-    circle about the axis at one height), and the reprojection RMS per frame."""
+    circle about the axis at one height), and the reprojection RMS per frame; for markers, their
+    fitted corners on the table (top view) instead of the board origins."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    obj = board.object_points()
-    pts = []
-    for o in obs:
-        rt, _ = board_pose(model, obj[o.ids], o.pixels)
-        pts.append(cal.turntable.camera_to_object(rt[3:], 0))  # the origin where it was seen, table frame
-    P = np.array(pts)
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
-    r = np.hypot(P[:, 0], P[:, 1])
-    axes[0].scatter(P[:, 0], P[:, 1], c=[o.turntable_step for o in obs], s=14, cmap="viridis")
     th = np.linspace(0, 2 * np.pi, 200)
-    axes[0].plot(np.mean(r) * np.cos(th), np.mean(r) * np.sin(th), "k--", lw=0.7)
+    steps = [o.turntable_step for o in obs]
+    if board.is_markers:
+        for mid, c in sorted(cal.marker_corners.items()):
+            loop = np.vstack([c, c[:1]])
+            axes[0].plot(loop[:, 0], loop[:, 1], "-")
+            axes[0].plot(c[0, 0], c[0, 1], "k.", ms=4)
+            axes[0].annotate(str(mid), c.mean(axis=0)[:2], ha="center", va="center")
+        allc = np.concatenate(list(cal.marker_corners.values()))
+        r = np.hypot(allc[:, 0], allc[:, 1]).max()
+        axes[0].plot(r * np.cos(th), r * np.sin(th), "k--", lw=0.7)
+        axes[0].set_title("markers on the table, turntable frame (top view)")
+        heights = [float(np.mean(c[:, 2])) for _, c in sorted(cal.marker_corners.items())]
+        axes[1].bar([str(k) for k in sorted(cal.marker_corners)], heights)
+        axes[1].set_xlabel("marker id")
+        axes[1].set_ylabel("height above the table surface (mm)")
+        axes[1].set_title(f"markers' plane: tilt {cal.table_tilt_deg:.3f}°")
+    else:
+        obj = board.object_points()
+        pts = []
+        for o in obs:
+            rt, _ = board_pose(model, obj[o.ids], o.pixels)
+            pts.append(cal.turntable.camera_to_object(rt[3:], 0))  # the origin where it was seen, table frame
+        P = np.array(pts)
+        r = np.hypot(P[:, 0], P[:, 1])
+        axes[0].scatter(P[:, 0], P[:, 1], c=steps, s=14, cmap="viridis")
+        axes[0].plot(np.mean(r) * np.cos(th), np.mean(r) * np.sin(th), "k--", lw=0.7)
+        axes[0].set_title("board origin per frame, table frame (top view)")
+        axes[1].plot(steps, r - np.mean(r), "o", ms=3, label="radius − mean")
+        axes[1].plot(steps, P[:, 2] - np.mean(P[:, 2]), "s", ms=3, label="height − mean")
+        axes[1].set_xlabel("turntable step")
+        axes[1].set_ylabel("mm")
+        axes[1].set_title("circle fit: per-frame deviations")
+        axes[1].legend()
     axes[0].plot(0, 0, "r+")
     axes[0].set_aspect("equal")
-    axes[0].set_title("board origin per frame, table frame (top view)")
     axes[0].set_xlabel("x (mm)")
     axes[0].set_ylabel("y (mm)")
-    axes[1].plot([o.turntable_step for o in obs], r - np.mean(r), "o", ms=3, label="radius − mean")
-    axes[1].plot([o.turntable_step for o in obs], P[:, 2] - np.mean(P[:, 2]), "s", ms=3, label="height − mean")
-    axes[1].set_xlabel("turntable step")
-    axes[1].set_ylabel("mm")
-    axes[1].set_title("circle fit: per-frame deviations")
-    axes[1].legend()
-    axes[2].plot([o.turntable_step for o in obs], cal.frame_rms_px, "o-", ms=3)
+    axes[2].plot(steps, cal.frame_rms_px, "o-", ms=3)
     axes[2].set_xlabel("turntable step")
     axes[2].set_ylabel("RMS reprojection error (px)")
     axes[2].set_title(f"all frames: {cal.rms_px:.3f} px")

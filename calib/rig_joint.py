@@ -388,6 +388,9 @@ def refine_rig(
         cam_cap, cam_board = _open(camera_capture, "camera-calibration", "--camera-capture", model)
     las_cap, las_board = _open(laser_capture, "laser-calibration", "--laser-capture", model)
     tt_cap, tt_board = _open(turntable_capture, "turntable-calibration", "--turntable-capture", model)
+    if tt_board.is_markers:
+        raise FabScanError(f"{tt_cap.path}: its target is {tt_board.label}: `calibrate rig` refines a board's "
+                           "turntable capture only; keep the turntable from `calibrate turntable`")
     seed = read_rig(rig_path)
     seed.require_turntable()
     if not seed.lasers:

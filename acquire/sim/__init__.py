@@ -63,8 +63,10 @@ def simulate_capture(
         where = "hand" if isinstance(shot.board, int) else ("turntable" if shot.board else "none")
         started[0].record(frame, device.board_pose(), where)
 
+    # a turntable with markers printed on it is its own turntable-calibration target
+    board = device.marker_spec if kind == "turntable-calibration" and device.marker_spec is not None else device.board_spec
     summary = run_capture(
-        kind, device, out, opts, board=device.board_spec, resume=resume, overwrite=overwrite,
+        kind, device, out, opts, board=board, resume=resume, overwrite=overwrite,
         on_frame=on_frame, progress=progress, stop_after=stop_after,
     )
     if not started:

@@ -57,6 +57,11 @@ class SimScanner:
         """The board the scene's user holds."""
         return self.scene.board.spec
 
+    @property
+    def marker_spec(self) -> BoardSpec | None:
+        """The marker target printed on the scene's turntable (None: a plain table)."""
+        return None if self.scene.markers is None else self.scene.markers.spec
+
     # ------------------------------------------------------------------ Scanner
     def _laser(self, laser: int) -> int:
         if laser not in self._index:
@@ -137,6 +142,12 @@ class SimScanner:
     def remove_board(self) -> None:
         self.board = None
         self.object_visible = True
+        self.table_visible = True
+
+    def clear_table(self) -> None:
+        """Take board and object off: the bare turntable (its markers) in view."""
+        self.board = None
+        self.object_visible = False
         self.table_visible = True
 
     def restore_state(self, turntable_step: int, laser_steps: dict[int, int]) -> None:

@@ -100,6 +100,26 @@ class Fields:
             raise self.fail(key, f"must be at least {lo:g} in every entry, got {v!r}")
         return a
 
+    def integer_list(self, key: str, default: Any = _MISSING) -> list[int]:
+        """A non-empty list of integers."""
+        v = self._get(key, default)
+        if not isinstance(v, list) or not v or not all(isinstance(i, int) and not isinstance(i, bool) for i in v):
+            raise self.fail(key, f"must be a list of integers, got {v!r}")
+        return [int(i) for i in v]
+
+    def vectors(self, key: str, n: int, count: int, default: Any = _MISSING) -> np.ndarray:
+        """``count`` lists of ``n`` finite numbers each, as an array (count, n)."""
+        v = self._get(key, default)
+        ok = isinstance(v, list) and len(v) == count and all(
+            isinstance(p, list) and len(p) == n and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
+            for p in v)
+        if not ok:
+            raise self.fail(key, f"must be {count} lists of {n} numbers, got {v!r}")
+        a = np.asarray(v, dtype=float).reshape(count, n)
+        if not np.all(np.isfinite(a)):
+            raise self.fail(key, "must be finite")
+        return a
+
     def string(self, key: str, default: Any = _MISSING, choices: tuple[str, ...] | None = None) -> str:
         v = self._get(key, default)
         if not isinstance(v, str):

@@ -162,6 +162,8 @@ class Renderer:
         kind[idx] = TABLE
         normal[idx] = ax if ax @ pt < 0 else -ax
         albedo[idx] = sc.table_albedo
+        if sc.markers is not None and len(idx):
+            self._marker_pass(state.turntable_step, tt, idx, albedo)
 
         T_board = None
         if state.board is not None:
@@ -243,6 +245,55 @@ class Renderer:
         fv_in, fv_sig = _box_filtered_grid(uv[:, 1], width[:, 1], -sq, b.spec.rows * sq, sq)
         black = 0.5 * (fu_in * fv_in + fu_sig * fv_sig)  # fraction of the footprint on black squares
         return (b.white - (b.white - b.black) * black).astype(np.float32)
+
+    def _marker_pass(self, step: int, tt: np.ndarray, idx: np.ndarray, albedo: np.ndarray) -> None:
+        """The markers printed on the table: their print box-filtered over each table pixel's footprint.
+
+        ``tt`` (N,) is every pixel's ray length to the table plane, ``idx`` the pixels that see the
+        table. As for the board, each pixel's footprint is a box in the marker's own coordinates with
+        the extent of its neighbours' differences; the box average of the printed cells is exact
+        (a summed-area table of the cell grid, bilinear between its nodes).
+        """
+        mk = self.scene.markers
+        ttab = self.scene.turntable
+        with np.errstate(invalid="ignore"):
+            P = self.rays * np.where(np.isfinite(tt) & (tt > 0), tt, np.nan)[:, None]
+        xy_all = ttab.camera_to_object(P, step)[:, :2]  # table frame at step 0, where the markers are drawn
+        XY = xy_all.reshape(self.height, self.width, 2)
+        with np.errstate(invalid="ignore"):
+            Jx = np.empty_like(XY)
+            Jx[:, 1:-1] = 0.5 * (XY[:, 2:] - XY[:, :-2])
+            Jx[:, 0], Jx[:, -1] = XY[:, 1] - XY[:, 0], XY[:, -1] - XY[:, -2]
+            Jy = np.empty_like(XY)
+            Jy[1:-1] = 0.5 * (XY[2:] - XY[:-2])
+            Jy[0], Jy[-1] = XY[1] - XY[0], XY[-1] - XY[-2]
+        xy = xy_all[idx]
+        jx, jy = Jx.reshape(-1, 2)[idx], Jy.reshape(-1, 2)[idx]
+        size, margin = mk.spec.marker_mm, mk.margin_mm
+        half_sheet = size / 2 + margin
+        base = albedo[idx].astype(float)  # the table's own colour
+        for centre, angle, cells in zip(mk.centres, mk.angles, mk.cells):
+            d = xy - centre
+            reach = half_sheet * math.sqrt(2) + 2 * np.max(np.abs(np.concatenate([jx, jy], axis=1)), axis=1)
+            near = np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) < reach)
+            if not len(near):
+                continue
+            c, s = math.cos(angle), math.sin(angle)
+            # marker coordinates (u right, v down the printed marker): R^T d with R = Rz(angle) diag(1, -1, -1)
+            def to_uv(v):
+                return np.column_stack([c * v[:, 0] + s * v[:, 1], -(-s * v[:, 0] + c * v[:, 1])])
+            uv = to_uv(d[near])
+            wu_wv = np.sqrt(to_uv(jx[near]) ** 2 + to_uv(jy[near]) ** 2)  # box widths along u and v, mm
+            wu_wv[~np.isfinite(wu_wv)] = 0.0
+            half = np.maximum(wu_wv, 1e-6 * size) / 2
+            lo, hi = uv - half, uv + half
+            area = np.prod(hi - lo, axis=1)
+            sheet = np.prod(np.clip(np.minimum(hi, half_sheet) - np.maximum(lo, -half_sheet), 0, None), axis=1) / area
+            black = _box_average_cells(1 - cells, lo, hi, size) / area
+            on = sheet > 0
+            a = (base[near[on]] * (1 - sheet[on, None]) + mk.white * (sheet[on] - black[on])[:, None]
+                 + mk.black * black[on][:, None])
+            albedo[idx[near[on]]] = a.astype(np.float32)
 
     # ---------------------------------------------------------------- shading pass
     def radiance(self, state: SimState, rng: np.random.Generator, details: dict | None = None) -> np.ndarray:
@@ -374,6 +425,27 @@ def _box_filtered_grid(u: np.ndarray, w: np.ndarray, lo: float, hi: float, sq: f
         inside[point] = ins
         signed[point] = ins * np.where(np.mod(np.floor(up / sq), 2) == 0, 1.0, -1.0)
     return inside, signed
+
+
+def _box_average_cells(cells: np.ndarray, lo: np.ndarray, hi: np.ndarray, size: float) -> np.ndarray:
+    """The integral (mm²) of a cell grid (n,n) over boxes ``[lo, hi]`` (M,2) in (u, v) mm, the grid
+    spanning ``[-size/2, size/2]²`` (row index along v): exact, from the grid's summed-area table
+    interpolated bilinearly (the integral of a piecewise-constant grid is bilinear within each cell)."""
+    n = cells.shape[0]
+    cell = size / n
+    sat = np.zeros((n + 1, n + 1))
+    sat[1:, 1:] = np.cumsum(np.cumsum(cells.astype(float), axis=0), axis=1) * cell * cell
+
+    def S(u, v):
+        x = np.clip((u + size / 2) / cell, 0, n)
+        y = np.clip((v + size / 2) / cell, 0, n)
+        i0 = np.minimum(np.floor(y).astype(int), n - 1)
+        j0 = np.minimum(np.floor(x).astype(int), n - 1)
+        fy, fx = y - i0, x - j0
+        return ((1 - fy) * ((1 - fx) * sat[i0, j0] + fx * sat[i0, j0 + 1])
+                + fy * ((1 - fx) * sat[i0 + 1, j0] + fx * sat[i0 + 1, j0 + 1]))
+
+    return S(hi[:, 0], hi[:, 1]) - S(lo[:, 0], hi[:, 1]) - S(hi[:, 0], lo[:, 1]) + S(lo[:, 0], lo[:, 1])
 
 
 def state_seed(seed: int, state: SimState, board_index: int) -> list[int]:

@@ -81,6 +81,32 @@ class BoardSetup:
 
 
 @dataclass
+class TableMarkers:
+    """ArUco/AprilTag markers printed on the turntable plate, each on a white square ``margin_mm`` wider.
+
+    ``spec`` is the marker target (``calib.boards.BoardSpec`` of type ``markers``, with its ids);
+    ``centres`` (N,2) mm and ``angles`` (N,) rad place each marker in the turntable frame at step 0,
+    lying face up on the table surface (see :func:`calib.markers.flat_marker_corners`); ``cells`` the
+    printed patterns, 1 white and 0 black, border included.
+    """
+
+    spec: BoardSpec
+    centres: np.ndarray
+    angles: np.ndarray
+    margin_mm: float
+    white: float
+    black: float
+    cells: list[np.ndarray]
+
+    def corners_table(self) -> dict[int, np.ndarray]:
+        """Each marker's corners (4,3) mm in the turntable frame at step 0 (on the table surface, z = 0)."""
+        from calib.markers import flat_marker_corners
+
+        return {int(i): flat_marker_corners(c, math.degrees(a), self.spec.marker_mm)
+                for i, c, a in zip(self.spec.ids, self.centres, self.angles)}
+
+
+@dataclass
 class PlacedObject:
     """The object and its pose on the table: ``x_table = R x_obj + t`` (turntable frame, step 0)."""
 
@@ -109,6 +135,7 @@ class Scene:
     object: PlacedObject | None
     T_cam_world: tuple[np.ndarray, np.ndarray]
     hand_poses: dict[str, float] = field(default_factory=dict)
+    markers: TableMarkers | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -228,12 +255,14 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
         raise t.fail("direction", f"must be 1 or -1, got {direction}")
     table_radius = t.number("radius_mm", 100.0, positive=True)
     table_albedo = t.vector("albedo", 3, [0.35, 0.35, 0.35], lo=0.0)
+    marker_fields = t.table("markers") if t.has("markers") else None
     t.done()
     turntable = Turntable(point=to_cam(np.zeros(3)), axis=R_cw @ [0.0, 0.0, 1.0],
                           steps_per_revolution=spr, direction=direction)
     R_ct, t_ct = turntable.T_cam_table()
     # table-from-world: both frames share origin and z; they differ by a turn about z
     R_tw = R_ct.T @ R_cw
+    markers = None if marker_fields is None else _table_markers(marker_fields, R_tw, table_radius)
 
     # lasers
     lasers = []
@@ -318,12 +347,44 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
         path=path.resolve(), name=name, preset=preset, camera=model, turntable=turntable,
         table_radius_mm=table_radius, table_albedo=table_albedo, lasers=lasers,
         light_cam=to_cam(light_world), light_power=light_power, sensor=sensor, board=board,
-        object=obj, T_cam_world=(R_cw, t_cw), hand_poses=hand_poses,
+        object=obj, T_cam_world=(R_cw, t_cw), hand_poses=hand_poses, markers=markers,
     )
     if preset == "small":
         scene.camera = scale_camera(model, 0.5)
         scene.sensor.blur_px = max(0.5, sensor.blur_px * 0.5)
     return scene
+
+
+def _table_markers(m: Fields, R_tw: np.ndarray, table_radius: float) -> TableMarkers:
+    """``[turntable.markers]``: the markers printed on the plate (positions in the world frame at step 0)."""
+    from calib.markers import make_markers, marker_cells
+
+    dictionary = m.string("dictionary", "DICT_4X4_50")
+    size = m.number("size_mm", positive=True)
+    ids_raw = m.integer_list("ids")
+    if len(set(ids_raw)) != len(ids_raw):
+        raise m.fail("ids", f"repeat an id: {ids_raw}")
+    n = len(ids_raw)
+    pos = m.vectors("positions_mm", 2, n)
+    angles = m.vector("angles_deg", (n,), [0.0] * n)
+    margin = m.number("margin_mm", size / 4, lo=0.0)
+    white = m.number("white", 0.85, lo=0.0, hi=1.0)
+    black = m.number("black", 0.04, lo=0.0, hi=1.0)
+    m.done()
+    try:
+        spec = make_markers(dictionary, size, ids_raw)
+    except FabScanError as e:
+        raise m.fail("ids" if "ids" in str(e) else "dictionary", f"is wrong: {e}") from None
+    order = np.argsort(ids_raw)
+    pos_w = pos[order]
+    centres = np.column_stack([pos_w, np.zeros(n)]) @ R_tw.T
+    turn = math.atan2(R_tw[1, 0], R_tw[0, 0])
+    reach = np.linalg.norm(centres[:, :2], axis=1) + (size / 2 + margin) * math.sqrt(2)
+    if np.any(reach > table_radius):
+        raise m.fail("positions_mm", f"put a marker past the table's edge (radius {table_radius:g} mm)")
+    ids = [int(ids_raw[i]) for i in order]
+    return TableMarkers(spec, centres[:, :2], np.radians(angles[order]) + turn, margin, white, black,
+                        [marker_cells(dictionary, i) for i in ids])
 
 
 def _resting_pose(mesh, offset: np.ndarray, yaw: float, tilt: float, tilt_az: float) -> tuple[np.ndarray, np.ndarray]:

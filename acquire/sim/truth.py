@@ -6,6 +6,8 @@
   that frame (for the analytic objects a fine tessellation; score against the definition).
 - ``board_poses.json`` (``fabscan.board-poses/1``): per board frame, the camera-from-board pose
   ``x_cam = R x_board + t`` (mm, board frame of :mod:`calib.boards`).
+- ``markers.json`` (``fabscan.marker-layout/1``, scenes with markers on the turntable only): each
+  marker's corners (mm) in the turntable frame at step 0, on the table surface (z = 0).
 - ``scene.toml``: a verbatim copy of the scene file the capture was made from, for the record: its
   object ``file`` is relative to the original's folder, which ``capture.json``'s ``device.scene``
   names (load that one; the object itself is in ``object.json`` / ``object.ply``).
@@ -43,6 +45,12 @@ def write_static_truth(capture_dir: Path | str, scene: Scene) -> Path:
     write_rig(tdir / "rig.json", scene.rig(cam_path))
     if scene.path.is_file():
         shutil.copyfile(scene.path, tdir / "scene.toml")
+    if scene.markers is not None:
+        from calib.markers import layout_document
+
+        write_json_atomic(tdir / "markers.json", layout_document(
+            scene.markers.corners_table(), scene.markers.spec,
+            "turntable frame at step 0 (calib.rig.Turntable.T_cam_table of rig.json), mm; the table surface is z = 0"))
     if scene.object is not None:
         po = scene.object
         R, t = po.T_table_obj
