@@ -12,6 +12,12 @@ the seeds' mean error per corner is 0.050 px against 0.007 px from the image noi
 in every seed, so 20 seeds test one draw of it: the turntable axis came out -0.004° off in all of them.
 
 Run: ``uv run python bench/bench_rig_seeds.py [--seeds 20]`` (a few minutes; captures cached in /tmp).
+
+``--markers``: the marker turntable instead (``datasets/scenes/cone-markers.toml``, small preset, a full
+turn of the bare marker table, its layout fitted, no base offset): per seed the axis, the axis point
+across the axis and the table surface's height (along it, from the markers) against the truth and
+their reported covariances (χ²), each seed's views moved by turning a little less than the full turn
+(340-360°). Only the turntable is solved.
 """
 
 from __future__ import annotations
@@ -34,7 +40,10 @@ from calib.rig_joint import refine_rig  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--markers", action="store_true", help="the marker turntable (see the module's docstring)")
     args = ap.parse_args()
+    if args.markers:
+        return markers_main(args.seeds)
     from acquire.sim import simulate_capture
 
     from acquire.sequences import preset_options
@@ -91,6 +100,60 @@ def main() -> int:
         v = np.array(v)
         # honest: mean 2 (a 20-seed mean scatters by about +-0.45), 95 % below 5.99
         print(f"{name}: mean chi^2 {v.mean():.2f} (2 dof: 2 if honest), {int(np.sum(v < 5.99))}/{len(v)} below 5.99 (95 %)")
+    return 0
+
+
+def markers_main(seeds: int) -> int:
+    import time
+
+    from acquire.sim import simulate_capture
+
+    scene = REPO / "datasets" / "scenes" / "cone-markers.toml"
+    chi_axis, chi_point, z_err, z_sig, rows = [], [], [], [], []
+    t_solve = []
+    for seed in range(seeds):
+        root = Path(f"/tmp/fabscan-bench/markers/{seed}")
+        rng = np.random.default_rng(2000 + seed)
+        degrees = 360.0 - rng.uniform(0.0, 20.0)
+        if not (root / "tt" / "capture.json").exists():
+            simulate_capture("turntable-calibration", root / "tt", scene=scene, preset="small", seed=seed,
+                             overwrite=True, marker_degrees=degrees)
+        cam = root / "tt" / "truth" / "camera.cameramodel"
+        rig_path = root / "rig.json"
+        rig_path.unlink(missing_ok=True)
+        t0 = time.monotonic()
+        run = calibrate_turntable_capture(root / "tt", cam, rig_path)
+        t_solve.append(time.monotonic() - t0)
+        c, tt = run.calibration, read_rig(root / "tt" / "truth" / "rig.json").turntable
+        da = c.turntable.axis - tt.axis
+        d = c.turntable.point - tt.point
+        dz = float(d @ tt.axis)
+        d = d - dz * tt.axis
+        chi_axis.append(float(da @ np.linalg.pinv(c.covariance["axis"], 1e-9) @ da))
+        chi_point.append(float(d @ np.linalg.pinv(c.covariance["point"], 1e-9) @ d))
+        z_err.append(dz)
+        z_sig.append(c.table_sigma_mm)
+        rows.append((math.degrees(math.acos(min(1.0, c.turntable.axis @ tt.axis))), c.axis_sigma_deg,
+                     float(np.linalg.norm(d)), c.point_sigma_mm, c.rms_px, c.fit_ratio, len(c.warnings)))
+        print(f"seed {seed}: axis {rows[-1][0]:.4f}° (σ {c.axis_sigma_deg:.4f}), point across {rows[-1][2]:.4f} mm "
+              f"(σ {c.point_sigma_mm:.4f}), table {dz:+.4f} mm (σ {c.table_sigma_mm:.4f}), RMS {c.rms_px:.3f} px, "
+              f"fit ratio {c.fit_ratio:.2f}, {len(c.warnings)} warnings", file=sys.stderr)
+    r = np.array(rows)
+    z_err, z_sig = np.array(z_err), np.array(z_sig)
+    print(f"{seeds} seeds, marker turntable (cone-markers.toml), small preset 640x480, full turn of 36 views, "
+          "layout fitted, true camera")
+    print(f"axis: RMS error {np.sqrt(np.mean(r[:, 0] ** 2)):.4f}° against RMS σ {np.sqrt(np.mean(r[:, 1] ** 2)):.4f}° "
+          f"(largest direction); mean χ² {np.mean(chi_axis):.2f} (2 dof: 2 if honest, ±{2 / math.sqrt(seeds):.2f}), "
+          f"{int(np.sum(np.array(chi_axis) < 5.99))}/{seeds} below 5.99")
+    print(f"point across the axis: RMS error {np.sqrt(np.mean(r[:, 2] ** 2)):.4f} mm against RMS σ "
+          f"{np.sqrt(np.mean(r[:, 3] ** 2)):.4f} mm; mean χ² {np.mean(chi_point):.2f}, "
+          f"{int(np.sum(np.array(chi_point) < 5.99))}/{seeds} below 5.99")
+    print(f"table surface height (from the markers, no base offset): mean error {np.mean(z_err):+.4f} mm, RMS "
+          f"{np.sqrt(np.mean(z_err ** 2)):.4f} mm, max |error| {np.max(np.abs(z_err)):.4f} mm "
+          f"({int(np.sum(np.abs(z_err) < 0.1))}/{seeds} within 0.1 mm); RMS σ {np.sqrt(np.mean(z_sig ** 2)):.4f} mm, "
+          f"mean χ² {np.mean((z_err / z_sig) ** 2):.2f} (1 dof: 1 if honest)")
+    print(f"reprojection RMS {np.mean(r[:, 4]):.3f} px, fit ratio {np.mean(r[:, 5]):.2f} (mean), "
+          f"{int(np.sum(r[:, 6]))} warnings in all; solve {np.mean(t_solve):.1f} s per capture (detection included)")
     return 0
 
 

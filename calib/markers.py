@@ -187,10 +187,10 @@ def marker_cells(dictionary: str, marker_id: int) -> np.ndarray:
     return (img > 127).astype(np.uint8)
 
 
-REFINEMENTS = {"edges": cv2.aruco.CORNER_REFINE_SUBPIX, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+REFINEMENTS = {"edges": cv2.aruco.CORNER_REFINE_CONTOUR, "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
                "contour": cv2.aruco.CORNER_REFINE_CONTOUR, "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
                "none": cv2.aruco.CORNER_REFINE_NONE}
-"""Corner refinements: ``edges`` (the default: OpenCV's cornerSubPix, then :func:`refine_corners_by_edges`)
+"""Corner refinements: ``edges`` (the default: OpenCV's contour refinement, then :func:`refine_corners_by_edges`)
 or one of OpenCV's own. On rendered 640x480 markers (30 mm, 270-390 mm away, seen 25-36 degrees from the
 table; 148 markers of a full turn) the corners' error against the truth is, RMS per axis:
 edges 0.04 px (max 0.16), OpenCV's subpix 0.32 / 0.20 px (max 2.6), contour 0.66 / 0.55, none 0.68 / 0.61,
@@ -283,7 +283,7 @@ def detect_markers(grey: np.ndarray, board: BoardSpec, path: str = "", refine: s
     size = (grey.shape[1], grey.shape[0])
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = REFINEMENTS[refine]
-    if refine in ("subpix", "edges"):
+    if refine == "subpix":
         params.cornerRefinementWinSize = max(3, int(round(grey.shape[1] / 240)))
         params.cornerRefinementMaxIterations = 50
         params.cornerRefinementMinAccuracy = 0.01

@@ -352,10 +352,18 @@ def _solve_parts(model, pts: _Points, steps: np.ndarray, spr: float, n_parts: in
                    table_points, part_poses, resid)
 
 
-def _free_noise(sq_sum: float, n_points: int, n_views: int) -> float:
-    """Per-axis noise of free per-view poses: their squared residuals over their degrees of freedom."""
-    dof = 2 * n_points - 6 * n_views
-    return math.sqrt(sq_sum / dof) if dof > 0 else float("nan")
+def _free_noise(sq_sums: Sequence[float], n_points: Sequence[int]) -> float:
+    """Per-axis noise of free per-view poses: their squared residuals (px², one sum per view) over their
+    degrees of freedom (2 per point, 6 per pose), leaving out views more than 10 times the median's noise
+    (a misdetected corner there would otherwise set the scale the solve is judged against)."""
+    sq = np.asarray(sq_sums, float)
+    dof = 2 * np.asarray(n_points, float) - 6
+    ok = dof > 0
+    if not ok.any():
+        return float("nan")
+    per = sq[ok] / dof[ok]
+    keep = per <= 100 * np.median(per)
+    return math.sqrt(float(np.sum(sq[ok][keep]) / np.sum(dof[ok][keep])))
 
 
 def _finish(model, solved: _Solved, pts: _Points, obs: Sequence[BoardObservation], steps: np.ndarray, spr: float,
@@ -549,8 +557,7 @@ def calibrate_turntable(
     spr = float(steps_per_revolution)
     fitted = [board_pose(model, obj[o.ids], o.pixels) for o in obs]
     poses = np.array([f[0] for f in fitted])
-    noise_px = _free_noise(sum(f[1] ** 2 * len(o.ids) for f, o in zip(fitted, obs)),
-                           sum(len(o.ids) for o in obs), len(obs))
+    noise_px = _free_noise([f[1] ** 2 * len(o.ids) for f, o in zip(fitted, obs)], [len(o.ids) for o in obs])
     warnings: list[str] = []
     if markers:
         # markers are seen from above the table: up is the camera's side of the target
@@ -718,16 +725,15 @@ def calibrate_turntable_markers(
     steps = np.array([o.turntable_step for o in obs], float)
 
     # per view and marker: its pose from its own corners (both planar solutions), for the start
-    views = []  # (view k, marker id, [rt candidates], err)
-    sq_sum, n_pts = 0.0, 0
+    views = []  # (view k, marker id, [rt candidates])
+    sq_sums = []
     for k, o in enumerate(obs):
         for j, mid in enumerate(per[k]):
             q = o.pixels[4 * j: 4 * j + 4]
             cands, err = _marker_view_poses(model, square, q)
             views.append((k, mid, cands))
-            sq_sum += err
-            n_pts += 4
-    noise_px = _free_noise(sq_sum, n_pts, len(views))
+            sq_sums.append(err)
+    noise_px = _free_noise(sq_sums, [4] * len(sq_sums))
 
     # the axis from the markers' centre tracks: their circles' common plane and centre
     C = np.array([v[2][0][3:] for v in views])
