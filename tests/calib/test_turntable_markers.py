@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import mrcal
 import numpy as np
@@ -186,3 +187,46 @@ def test_too_few_markers_or_views():
         o.pixels, o.ids = o.pixels[:0], o.ids[:0]
     with pytest.raises(FabScanError, match="no marker was seen in 3 or more views"):
         calibrate_turntable_markers(model, obs, MARKER_MM, 3200)
+
+
+def test_marker_target_strings_and_capture_entries_round_trip():
+    from calib.boards import board_from_dict, parse_board
+    from calib.markers import flat_marker_corners, make_markers
+
+    for text in ("markers:DICT_4X4_50:20mm", "markers:DICT_APRILTAG_36h11:30mm:0-3,7", "markers:DICT_5X5_100:12.5"):
+        b = parse_board(text)
+        assert b.is_markers and board_from_dict(b.to_dict()) == b
+    b = parse_board("markers:DICT_APRILTAG_36h11:30mm:0-3,7")
+    assert b.ids == (0, 1, 2, 3, 7) and b.marker_mm == 30.0 and b.to_dict()["ids"] == [0, 1, 2, 3, 7]
+    layout = {i: flat_marker_corners(np.array([60.0 * math.cos(i), 60.0 * math.sin(i)]), 20.0 * i, 25.0) for i in range(3)}
+    b = make_markers("DICT_4X4_50", 25.0, None, layout)
+    again = board_from_dict(b.to_dict())
+    assert again == b and np.allclose(again.object_points()[8:12], layout[2])
+    assert np.allclose(np.linalg.norm(np.diff(layout[1], axis=0), axis=1), 25.0)
+    for bad, message in (("markers:DICT_NOPE:20mm", "unknown marker dictionary"),
+                         ("markers:DICT_4X4_50:0mm", "must be positive"),
+                         ("markers:DICT_4X4_50:20mm:49-51", "marker ids [50, 51] are not in DICT_4X4_50"),
+                         ("markers:4x4:20mm", "expected markers:DICT:SIZEmm")):
+        with pytest.raises(FabScanError, match=re.escape(message)):
+            parse_board(bad)
+    with pytest.raises(FabScanError, match="marker board entry"):
+        board_from_dict({"type": "markers", "marker_mm": 20.0})
+
+
+def test_markers_are_detected_by_detect_board():
+    import cv2
+
+    from calib.boards import parse_board
+    from calib.detect import detect_board
+    from calib.markers import marker_dictionary
+
+    board = parse_board("markers:DICT_4X4_50:20mm:0-1")
+    d = marker_dictionary("DICT_4X4_50")
+    img = np.full((200, 400), 230, np.uint8)
+    for k, mid in enumerate((1, 5)):  # 5 is not in the target
+        img[40:140, 40 + 180 * k: 140 + 180 * k] = cv2.aruco.generateImageMarker(d, mid, 100)
+    det = detect_board(img, board)
+    assert det.found and list(det.ids) == [4, 5, 6, 7]
+    # the black square's corners, pixel centres: the marker spans pixels 40..139
+    assert np.allclose(det.points, [[39.5, 39.5], [139.5, 39.5], [139.5, 139.5], [39.5, 139.5]], atol=0.1), det.points
+    assert not detect_board(np.full((200, 400), 230, np.uint8), board).found

@@ -15,6 +15,7 @@ from reconstruct.laser_line import (
     LaserLineInputError,
     estimate_noise_sigma,
     extract_laser_line,
+    extract_stripe,
     fit_stripe_centres,
     laser_candidates,
     laser_channel_pair,
@@ -446,3 +447,172 @@ def test_real_ciclop_frame() -> None:
     )
     assert np.isin(extended.rows, default.rows).all()  # their fading neighbours too: 40 rows in all
     assert np.setdiff1d(obj_rows, default.rows).size < np.setdiff1d(obj_rows, extended.rows).size <= 45
+
+
+# ---------------------------------------------------------------- laser colour and laser-on-only frames
+
+
+@pytest.mark.parametrize("colour,channel", [("red", 2), ("green", 1), ("blue", 0)])
+def test_colour_lasers_on_their_own_channel(colour: str, channel: int) -> None:
+    """A green or blue stripe is measured on its channel as well as a red one is on red, with or without
+    a laser-off frame; without one the result says its background was estimated."""
+    rng = np.random.default_rng(7)
+    x0 = random_track(rng, 480, 640)
+    laser, background = synthetic_stripe_pair(x0, 640, sigma=1.8, peak=120.0, rng=rng, stripe_channel=channel,
+                                              leak=0.1, texture=8.0, background_level=80.0)
+    paired = extract_laser_line(laser, background, colour=colour, dim_ratio=0)
+    alone = extract_laser_line(laser, None, colour=colour, dim_ratio=0)
+    for line, limit in ((paired, 0.06), (alone, 0.11)):
+        err = line.cols - x0[line.rows]
+        assert len(line) >= 475 and float(np.sqrt(np.mean(err**2))) < limit, (colour, line.background)
+        assert abs(float(np.mean(err))) < 0.02
+    assert paired.background == "laser-off frame" and alone.background.startswith("estimated")
+    # the channel index and the colour name are the same thing
+    by_index = extract_laser_line(laser, background, channel=channel, dim_ratio=0)
+    assert np.array_equal(by_index.cols, paired.cols)
+
+
+def test_laser_on_only_takes_no_chessboard_gap_for_the_stripe() -> None:
+    """A green stripe across a chessboard in a laser-on frame alone: the white squares narrow to nothing
+    at every corner (ridges of any width along a row), yet no row's stripe lands on them, because they are
+    as bright in every channel; and the centres are as good as with a laser-off frame."""
+    h, w, sq = 480, 640, 40
+    yy, xx = np.mgrid[0:h, 0:w]
+    th = np.radians(8)
+    u = (xx - 100) * np.cos(th) + (yy - 60) * np.sin(th)
+    v = -(xx - 100) * np.sin(th) + (yy - 60) * np.cos(th)
+    white = (np.floor(u / sq) + np.floor(v / sq)) % 2 == 0
+    on_board = (u > 0) & (u < 9 * sq) & (v > 0) & (v < 7 * sq)
+    albedo = cv2.GaussianBlur(np.where(on_board, np.where(white, 0.85, 0.08), 0.4).astype(np.float32), (0, 0), 0.8)
+    x0 = 300 + 0.15 * np.arange(h)
+    from scipy.special import erf
+
+    c = np.arange(w)[None, :]
+    stripe = (erf((c + 0.5 - x0[:, None]) / (1.5 * np.sqrt(2))) - erf((c - 0.5 - x0[:, None]) / (1.5 * np.sqrt(2)))) / 2
+    rng = np.random.default_rng(0)
+    scene = np.repeat((albedo * 180 + 10)[:, :, None], 3, axis=2)
+    lit = scene.copy()
+    lit[:, :, 1] += albedo * stripe * 600 + 30 * stripe
+    lit[:, :, [0, 2]] += (albedo * stripe * 60)[:, :, None]
+    laser = np.clip(lit + rng.normal(0, 2, lit.shape), 0, 255).astype(np.uint8)
+    off = np.clip(scene + rng.normal(0, 2, scene.shape), 0, 255).astype(np.uint8)
+    alone = extract_laser_line(laser, None, colour="green", dim_ratio=0)
+    paired = extract_laser_line(laser, off, colour="green", dim_ratio=0)
+    for line in (alone, paired):
+        err = np.abs(line.cols - x0[line.rows])
+        assert len(line) >= 470
+        assert (err > 1.0).sum() <= 10  # rows where the stripe crosses a square's edge inside its profile
+    assert np.median(np.abs(alone.cols - x0[alone.rows])) < 1.3 * np.median(np.abs(paired.cols - x0[paired.rows]))
+    extra = laser_candidates(laser, None, colour="green", k=3).valid.sum(axis=1) - 1
+    assert extra.mean() < 0.05  # nothing else in the rows looks like a stripe
+    # on the grey green channel alone (no other channels to tell white from green) the gaps do compete
+    grey = extract_laser_line(np.ascontiguousarray(laser[:, :, 1]), None, dim_ratio=0)
+    assert (np.abs(grey.cols - x0[grey.rows]) > 1.0).sum() > (np.abs(alone.cols - x0[alone.rows]) > 1.0).sum()
+
+
+def test_flank_background_follows_a_slope_and_leaves_the_stripe() -> None:
+    from reconstruct.stripe_background import flank_background
+
+    cols = np.arange(200, dtype=np.float64)
+    slope = 40.0 + 0.8 * cols
+    stripe = 90.0 * np.exp(-0.5 * ((cols - 101.3) / 1.6) ** 2)
+    img = np.tile(slope + stripe, (3, 1))
+    under = flank_background(img, np.array([0, 1, 2]), np.array([101, 101, 101]), np.array([101.3] * 3), 5.8, 12)
+    assert np.allclose(under, slope[89:114][None, :], atol=0.01)  # the slope (the Gaussian tail beyond 3.6 sigma: 0.1 DN)
+    edge = flank_background(img, np.array([0]), np.array([3]), np.array([3.0]), 5.8, 12)
+    assert np.isnan(edge).all()  # no flank on the left: no estimate
+
+
+def test_detect_laser_colour() -> None:
+    from reconstruct.laser_line import detect_laser_colour
+
+    rng = np.random.default_rng(3)
+    x0 = random_track(rng, 240, 320)
+    for channel, name in ((0, "blue"), (1, "green"), (2, "red")):
+        laser, background = synthetic_stripe_pair(x0, 320, peak=100.0, rng=rng, stripe_channel=channel, leak=0.1)
+        assert detect_laser_colour(laser)[0] == name
+        assert detect_laser_colour(laser, background)[0] == name
+    assert detect_laser_colour(laser[:, :, 2])[0] is None  # a grey frame has no colour
+    flat = np.full((240, 320, 3), 60, np.uint8)
+    assert detect_laser_colour(flat)[0] is None  # no stripe
+
+
+@pytest.mark.parametrize("kwargs,words", [
+    ({"colour": "purple"}, "laser colour 'purple'"),
+    ({"channel": 3}, "channel 3 is out of range"),
+])
+def test_bad_colour_inputs(kwargs, words) -> None:
+    laser, _ = synthetic_stripe_pair(np.full(40, 50.0), 100, rng=np.random.default_rng(0))
+    with pytest.raises(LaserLineInputError, match=words) as e:
+        extract_laser_line(laser, None, **kwargs)
+    assert "\n" not in str(e.value)
+
+
+# ---------------------------------------------------------------- stripes in every direction
+
+
+def _polyline_frame(points: np.ndarray, shape: tuple[int, int], sigma: float, peak: np.ndarray | float,
+                    rng: np.random.Generator, noise: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A grey laser/background pair: a Gaussian line of ``sigma`` px along the polyline ``points`` (K,2)
+    (u, v), peak per segment; read noise ``noise`` DN on a flat background of 20 DN."""
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.zeros((h, w))
+    peaks = np.broadcast_to(np.asarray(peak, dtype=np.float64), (len(points) - 1,))
+    for (a, b), pk in zip(zip(points[:-1], points[1:]), peaks):
+        ab = b - a
+        t = np.clip(((uu - a[0]) * ab[0] + (vv - a[1]) * ab[1]) / (ab @ ab), 0, 1)
+        d2 = (uu - a[0] - t * ab[0]) ** 2 + (vv - a[1] - t * ab[1]) ** 2
+        img = np.maximum(img, pk * np.exp(-0.5 * d2 / sigma**2))
+    laser = np.clip(np.rint(20 + img + rng.normal(0, noise, (h, w))), 0, 255).astype(np.uint8)
+    background = np.clip(np.rint(20 + rng.normal(0, noise, (h, w))), 0, 255).astype(np.uint8)
+    return laser, background
+
+
+def _distance_to_polyline(p: np.ndarray, points: np.ndarray) -> np.ndarray:
+    best = np.full(len(p), np.inf)
+    for a, b in zip(points[:-1], points[1:]):
+        ab = b - a
+        t = np.clip(((p - a) @ ab) / (ab @ ab), 0, 1)
+        best = np.minimum(best, np.linalg.norm(p - a - t[:, None] * ab, axis=1))
+    return best
+
+
+def test_a_shallow_stripe_is_measured_along_columns() -> None:
+    """A cone's side (steep) turning into its top cap seen from a little above (shallow, and 10x dimmer): the
+    row pass alone keeps a few wide, biased rows of the cap; extract_stripe measures the cap along columns,
+    and every centre lies on the true line."""
+    rng = np.random.default_rng(11)
+    line = np.array([[300.0, 420.0], [290.0, 160.0], [200.0, 130.0]])  # side: 26 rows/px; cap: 0.33 rows/px
+    laser, background = _polyline_frame(line, (480, 640), 1.2, np.array([150.0, 15.0]), rng)
+    rows_only = extract_laser_line(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND,
+                                   flag_dimmed=True)
+    both = extract_stripe(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND,
+                          flag_dimmed=True)
+    cap = both.along_column
+    assert cap.sum() >= 75 and np.all(both.u[cap] < 292)  # the cap's 90 columns, from the corner on
+    err = _distance_to_polyline(both.pixels, line)
+    # away from the corner and the ends (where a row or column sees two arms, or a line's round end)
+    clear = np.min(np.linalg.norm(both.pixels[:, None, :] - line[None, :, :], axis=2), axis=1) > 4.0
+    assert (~clear).sum() <= 12
+    assert float(np.sqrt(np.mean(err[cap & clear] ** 2))) < 0.12
+    assert float(np.sqrt(np.mean(err[~cap & clear] ** 2))) < 0.06
+    assert err.max() < 1.5
+    assert not both.dimmed[cap].any()  # a dim surface is no shadow's penumbra
+    # per row the cap is ~3 px long in each row and few of its rows come out at all
+    cap_rows = rows_only.rows < 158
+    assert cap_rows.sum() < 0.5 * cap.sum()
+    assert len(np.unique(both.segment[cap])) <= 2 and not set(both.segment[cap]) & set(both.segment[~cap])
+    # the error of a column fit is in v
+    assert np.array_equal(both.error_directions[cap], np.tile([0.0, 1.0], (int(cap.sum()), 1)))
+
+
+def test_runs_are_cut_where_the_stripe_turns() -> None:
+    from reconstruct.laser_line import _split_at_kinks
+
+    rows = np.arange(40)
+    cols = np.where(rows < 20, 100 + 0.1 * rows, 102 + 2.0 * (rows - 20))
+    piece = _split_at_kinks(np.zeros(40, np.intp), rows, cols)
+    assert np.array_equal(np.unique(piece), [0, 1]) and piece[19] == 0 and piece[21] == 1
+    smooth = 100 + 0.002 * (rows - 20) ** 2 * 10  # a curving stripe (slope changes by 0.04 px/row each row)
+    assert np.unique(_split_at_kinks(np.zeros(40, np.intp), rows, smooth)).size == 1
