@@ -13,7 +13,7 @@ in every seed, so 20 seeds test one draw of it: the turntable axis came out -0.0
 
 Run: ``uv run python bench/bench_rig_seeds.py [--seeds 20]`` (a few minutes; captures cached in /tmp).
 
-``--markers``: the marker turntable instead (``datasets/scenes/cone-markers.toml``, small preset, a full
+``--markers [--preset full]``: the marker turntable instead (``datasets/scenes/cone-markers.toml``, a full
 turn of the bare marker table, its layout fitted, no base offset): per seed the axis, the axis point
 across the axis and the table surface's height (along it, from the markers) against the truth and
 their reported covariances (χ²), each seed's views moved by turning a little less than the full turn
@@ -41,9 +41,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--markers", action="store_true", help="the marker turntable (see the module's docstring)")
+    ap.add_argument("--preset", default="small", choices=("small", "full"), help="--markers: the image size")
     args = ap.parse_args()
     if args.markers:
-        return markers_main(args.seeds)
+        return markers_main(args.seeds, args.preset)
     from acquire.sim import simulate_capture
 
     from acquire.sequences import preset_options
@@ -103,7 +104,7 @@ def main() -> int:
     return 0
 
 
-def markers_main(seeds: int) -> int:
+def markers_main(seeds: int, preset: str = "small") -> int:
     import time
 
     from acquire.sim import simulate_capture
@@ -112,12 +113,12 @@ def markers_main(seeds: int) -> int:
     chi_axis, chi_point, z_err, z_sig, rows = [], [], [], [], []
     t_solve = []
     for seed in range(seeds):
-        root = Path(f"/tmp/fabscan-bench/markers/{seed}")
+        root = Path(f"/tmp/fabscan-bench/markers{'' if preset == 'small' else '-' + preset}/{seed}")
         rng = np.random.default_rng(2000 + seed)
         degrees = 360.0 - rng.uniform(0.0, 20.0)
         if not (root / "tt" / "capture.json").exists():
-            simulate_capture("turntable-calibration", root / "tt", scene=scene, preset="small", seed=seed,
-                             overwrite=True, marker_degrees=degrees)
+            simulate_capture("turntable-calibration", root / "tt", scene=scene, preset=preset, seed=seed,
+                             overwrite=True, marker_degrees=degrees, marker_positions=36)
         cam = root / "tt" / "truth" / "camera.cameramodel"
         rig_path = root / "rig.json"
         rig_path.unlink(missing_ok=True)
@@ -140,7 +141,8 @@ def markers_main(seeds: int) -> int:
               f"fit ratio {c.fit_ratio:.2f}, {len(c.warnings)} warnings", file=sys.stderr)
     r = np.array(rows)
     z_err, z_sig = np.array(z_err), np.array(z_sig)
-    print(f"{seeds} seeds, marker turntable (cone-markers.toml), small preset 640x480, full turn of 36 views, "
+    size = "640x480" if preset == "small" else "1280x960"
+    print(f"{seeds} seeds, marker turntable (cone-markers.toml), {preset} preset {size}, full turn of 36 views, "
           "layout fitted, true camera")
     print(f"axis: RMS error {np.sqrt(np.mean(r[:, 0] ** 2)):.4f}° against RMS σ {np.sqrt(np.mean(r[:, 1] ** 2)):.4f}° "
           f"(largest direction); mean χ² {np.mean(chi_axis):.2f} (2 dof: 2 if honest, ±{2 / math.sqrt(seeds):.2f}), "

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import mrcal
 import numpy as np
 
 from calib.boards import BoardSpec
@@ -198,7 +199,7 @@ apriltag 0.46 (a +0.45 px offset in x and y)."""
 
 
 def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray, cells: int, samples: int = 24,
-                            passes: int = 3) -> np.ndarray | None:
+                            passes: int = 3, model: mrcal.cameramodel | None = None) -> np.ndarray | None:
     """A marker's outer corners (4,2) px, as the intersections of its four sides, each fitted to sub-pixel
     edge points; or None where a side shows no clear edge.
 
@@ -212,18 +213,24 @@ def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray, cells: int, s
     least squares); ``passes`` times, each pass sampling about the last one's sides (the
     detector's corners may be off by more than the sampling reaches). ``cells`` is the marker's width in
     cells, border included.
+
+    With the camera ``model`` the sides are fitted as straight lines where they are straight: in the
+    undistorted (normalised) image, the corners projected back through the lens. Without it a side
+    curved by the lens is fitted by its chord: on the simulated C270-like lens (k1 = 0.07) that tilted
+    the turntable axis fitted from a full turn by 0.0014° at either image size.
     """
     c0 = np.asarray(corners, float).reshape(4, 2)
     img = grey.astype(np.float32)
+    lens = None if model is None else model.intrinsics()
     c = c0
     for _ in range(passes):
-        c = _edge_pass(img, c, cells, samples)
+        c = _edge_pass(img, c, cells, samples, lens)
         if c is None or np.max(np.linalg.norm(c - c0, axis=1)) > 3.0:  # far from the detection: not to be trusted
             return None
     return c
 
 
-def _edge_pass(img: np.ndarray, c: np.ndarray, cells: int, samples: int) -> np.ndarray | None:
+def _edge_pass(img: np.ndarray, c: np.ndarray, cells: int, samples: int, lens=None) -> np.ndarray | None:
     lines = []
     for i in range(4):
         p0, p1 = c[i], c[(i + 1) % 4]
@@ -261,6 +268,9 @@ def _edge_pass(img: np.ndarray, c: np.ndarray, cells: int, samples: int) -> np.n
             return None
         edge = base + ((offs[j] + np.clip(frac, 0, 1) * (offs[1] - offs[0]))[:, None]) * nrm
         edge = edge[strong]
+        if lens is not None:
+            v = mrcal.unproject(edge, *lens)
+            edge = v[:, :2] / v[:, 2:3]
         m = edge.mean(axis=0)
         _, _, vt = np.linalg.svd(edge - m)
         lines.append((m, vt[0]))  # a point on the side and its direction
@@ -272,14 +282,19 @@ def _edge_pass(img: np.ndarray, c: np.ndarray, cells: int, samples: int) -> np.n
             return None
         s_, _ = np.linalg.solve(A, m1 - m0)
         out[i] = m0 + s_ * u0
+    if lens is not None:
+        out = mrcal.project(np.column_stack([out, np.ones(4)]), *lens)
     return out
 
 
-def detect_markers(grey: np.ndarray, board: BoardSpec, path: str = "", refine: str = "edges") -> Detection:
+def detect_markers(grey: np.ndarray, board: BoardSpec, path: str = "", refine: str = "edges",
+                   model: mrcal.cameramodel | None = None) -> Detection:
     """The target's markers in a grey image (H,W) uint8: corners (4N,2) px (centre-of-pixel convention)
     with point ids ``4·id + corner``; markers not in the target's ``ids`` (or layout) are left out, and so
     is any id seen twice in one image (two prints of one id cannot be told apart). None found: a
-    Detection with ``error``. ``refine``: OpenCV's corner refinement (:data:`REFINEMENTS`)."""
+    Detection with ``error``. ``refine``: the corner refinement (:data:`REFINEMENTS`); with the camera
+    ``model`` the ``edges`` refinement fits the sides in the undistorted image (see
+    :func:`refine_corners_by_edges`)."""
     size = (grey.shape[1], grey.shape[0])
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = REFINEMENTS[refine]
@@ -305,7 +320,7 @@ def detect_markers(grey: np.ndarray, board: BoardSpec, path: str = "", refine: s
             c = np.asarray(c, float).reshape(4, 2)
             if refine == "edges":
                 # a marker whose sides show no clear edge (no white margin, a shadow) keeps OpenCV's corners
-                refined = refine_corners_by_edges(grey, c, cells)
+                refined = refine_corners_by_edges(grey, c, cells, model=model)
                 c = c if refined is None else refined
             pts.append(c)
             pids.append(4 * i + np.arange(4))

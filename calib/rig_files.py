@@ -91,6 +91,32 @@ def detect_board_frames(
     return found, missing
 
 
+def detect_marker_frames(cap: Capture, board: BoardSpec, model: mrcal.cameramodel) -> tuple[list[BoardFrame], list[str]]:
+    """The markers of a marker target in the capture's ``board`` frames, their sides fitted through the
+    camera's lens (:func:`calib.markers.detect_markers`); and the files where none was found."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from calib.markers import detect_markers
+
+    frames = cap.frames_with_role("board")
+    if not frames:
+        raise FabScanError(f"{cap.path}: capture has no board frames")
+
+    def work(f):
+        img = cap.image(f)
+        grey = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return detect_markers(grey, board, f.file, model=model)
+
+    found, missing = [], []
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for f, d in zip(frames, pool.map(work, frames)):
+            if d.found:
+                found.append(BoardFrame(f.turntable_step, f.laser_step, f.file, d.points, d.ids))
+            else:
+                missing.append(f.file)
+    return found, missing
+
+
 def off_edge(albedo: np.ndarray, rows: np.ndarray, cols: np.ndarray, width: np.ndarray, max_contrast: float = 0.35) -> np.ndarray:
     """Bool (M,): stripe points whose profile lies on one shade of the board.
 
@@ -293,7 +319,7 @@ def calibrate_turntable_capture(
         from calib.markers import make_markers, read_marker_layout
 
         board = make_markers(board.dictionary, board.marker_mm, board.ids, read_marker_layout(marker_layout, board.marker_mm))
-    boards, missing = detect_board_frames(cap, board)
+    boards, missing = detect_marker_frames(cap, board, model) if board.is_markers else detect_board_frames(cap, board)
     if board.is_markers and not boards:
         raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames; nothing written")
     if base_mm is None:

@@ -562,7 +562,11 @@ def calibrate_turntable(
     if markers:
         # markers are seen from above the table: up is the camera's side of the target
         up_hint = -np.mean(poses[:, 3:], axis=0)
-    a0, p0, rate, _ = _initial_from_poses(poses, steps, up_hint, spr, fit_step_scale)
+    # the start from the views that pin their pose down (one marker alone may show its mirror pose)
+    sure = np.array([len(o.ids) >= 8 for o in obs]) if markers else np.ones(len(obs), bool)
+    sure = sure if sure.sum() >= MIN_POSES else np.ones(len(obs), bool)
+    a0, p0, rate, _ = _initial_from_poses(poses[sure], steps[sure], up_hint, spr, fit_step_scale)
+    first = int(np.flatnonzero(sure)[0])
     if not markers and abs(a0 @ up_hint) / np.linalg.norm(up_hint) < 0.3:
         warnings.append("the axis is nearly perpendicular to the up hint: which way is up (and so the sign of the "
                         "rotation) may be wrong")
@@ -574,11 +578,11 @@ def calibrate_turntable(
     scale0 = abs(rate.rate) if fit_step_scale else 1.0
 
     def solve(direction: int) -> _Solved:
-        # the target's pose on the table from the first frame
+        # the target's pose on the table from the first (sure) frame
         R_ct, _ = Turntable(p0, a0).T_cam_table()
-        theta0 = direction * scale0 * 2 * math.pi * steps[0] / spr
+        theta0 = direction * scale0 * 2 * math.pi * steps[first] / spr
         Rz = cv2.Rodrigues(np.array([0.0, 0.0, theta0]))[0]
-        T_cb = _T(cv2.Rodrigues(poses[0, :3])[0], poses[0, 3:])
+        T_cb = _T(cv2.Rodrigues(poses[first, :3])[0], poses[first, 3:])
         T_tb = np.linalg.inv(_T(R_ct @ Rz, p0)) @ T_cb
         part0 = np.concatenate([cv2.Rodrigues(T_tb[:3, :3])[0].ravel(), T_tb[:3, 3]])
         return _solve_parts(model, pts, steps, spr, 1, a0, p0, direction, part0[None], scale0, fit_step_scale,

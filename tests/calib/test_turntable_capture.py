@@ -146,12 +146,13 @@ def test_calibrate_rig_refuses_a_marker_capture(marker_capture, tmp_path, capsys
     assert rc == 2 and err.count("\n") == 1 and "`calibrate rig` refines a board's turntable capture only" in err, err
 
 
-def test_marker_target_elsewhere_is_refused(tmp_path, capsys):
+def test_marker_target_elsewhere_is_refused(marker_capture, tmp_path, capsys):
     from calib.boards import parse_board
+    from calib.errors import FabScanError
 
-    board = parse_board("markers:DICT_4X4_50:20mm")
-    with pytest.raises(Exception, match="has no point grid: it serves `calibrate turntable` only"):
-        board.object_points()
-    rc = calibrate_main(["camera", str(tmp_path), "--board", "markers:DICT_4X4_50:20mm", "-o", str(tmp_path / "c.cameramodel")])
+    with pytest.raises(FabScanError, match="has no point grid: it serves `calibrate turntable` only"):
+        parse_board("markers:DICT_4X4_50:20mm").object_points()
+    rc = calibrate_main(["camera", str(marker_capture), "-o", str(tmp_path / "c.cameramodel")])
     err = capsys.readouterr().err
-    assert rc == 2 and err.count("\n") == 1, err
+    assert rc == 2 and err.count("\n") == 1 and "has no point grid: it serves `calibrate turntable` only" in err, err
+    assert not (tmp_path / "c.cameramodel").exists()
