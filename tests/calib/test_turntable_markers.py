@@ -213,15 +213,16 @@ def test_marker_target_strings_and_capture_entries_round_trip():
         board_from_dict({"type": "markers", "marker_mm": 20.0})
 
 
-def test_markers_are_detected_by_detect_board():
+@pytest.mark.parametrize("dictionary", ["DICT_4X4_50", "DICT_APRILTAG_36h11"])
+def test_markers_are_detected_by_detect_board(dictionary):
     import cv2
 
     from calib.boards import parse_board
     from calib.detect import detect_board
     from calib.markers import marker_dictionary
 
-    board = parse_board("markers:DICT_4X4_50:20mm:0-1")
-    d = marker_dictionary("DICT_4X4_50")
+    board = parse_board(f"markers:{dictionary}:20mm:0-1")
+    d = marker_dictionary(dictionary)
     img = np.full((200, 400), 230, np.uint8)
     for k, mid in enumerate((1, 5)):  # 5 is not in the target
         img[40:140, 40 + 180 * k: 140 + 180 * k] = cv2.aruco.generateImageMarker(d, mid, 100)
