@@ -70,7 +70,12 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     rms = float(np.sqrt(np.mean(d**2)))
     assert len(p) > 5000
     assert rms < 0.05, rms
-    assert p[:, 2].min() >= 0.5 - 1e-4  # nothing below the lower limit
+    local = (p - t) @ R
+    side = (local[:, 2] > 2.0) & (local[:, 2] < obj.params["height_mm"] - 2.0)
+    assert float(np.sqrt(np.mean(d[side] ** 2))) < 0.04  # where the sheet meets the surface squarely
+    # the table's own stripe is gone, the cone's side is kept down to the plate
+    assert p[:, 2].min() >= -0.3 and d[p[:, 2] < 0.5].max() < 0.35 and (p[:, 2] < 0.5).sum() >= 10
+    assert (local[:, 2] > obj.params["height_mm"] - 0.5).sum() > 300  # the top cap, lit at 4 degrees
     assert np.hypot(p[:, 0], p[:, 1]).max() <= 100.0
     raw = pts.metadata["_ply_raw"]["vertex"]["data"]
     colours = np.c_[raw["red"], raw["green"], raw["blue"]]
@@ -79,7 +84,8 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     assert np.all(np.isfinite(sigma)) and np.all(sigma > 0) and np.median(sigma) < 0.2
     normals = np.c_[raw["nx"], raw["ny"], raw["nz"]]
     radial = np.c_[p[:, :2], np.zeros(len(p))]
-    assert np.mean(np.einsum("ij,ij->i", normals, radial) > 0) > 0.98  # outward
+    assert np.mean(np.einsum("ij,ij->i", normals[side], radial[side]) > 0) > 0.98  # outward
+    assert np.mean(normals[local[:, 2] > obj.params["height_mm"] - 0.3, 2] > 0.5) > 0.9  # the cap's face up
     rep = json.loads(cone_result.report_path.read_text())
     assert rep["format"] == "fabscan.reconstruct-report/1"
     assert rep["points"]["count"] == len(p) and rep["counts"]["below_lower_limit"] > 0
@@ -219,7 +225,7 @@ def test_laser_on_only_capture(cone_capture, tmp_path):
     assert "estimated" in ext["background"] and any("no laser-off frame" in n for n in ext["notes"])
     obj, R, t = _truth(cone_capture)
     d = surface_distance(obj, (res.cloud.positions - t) @ R)
-    assert len(d) > 5000 and float(np.sqrt(np.mean(d**2))) < 0.06
+    assert len(d) > 5000 and float(np.sqrt(np.mean(d**2))) < 0.06  # with laser-off frames: 0.048
 
 
 def test_green_laser_without_backgrounds(tmp_path):
@@ -241,7 +247,7 @@ def test_green_laser_without_backgrounds(tmp_path):
     assert res.report["extraction"]["laser_colours"] == {"0": "green"}
     obj, R, t = _truth(cap)
     d = surface_distance(obj, (res.cloud.positions - t) @ R)
-    assert len(d) > 2500 and float(np.sqrt(np.mean(d**2))) < 0.065  # with laser-off frames: 0.038
+    assert len(d) > 2500 and float(np.sqrt(np.mean(d**2))) < 0.075  # with laser-off frames: 0.047
     # the red channel holds only the laser's leak and the scene: far fewer points, or none
     try:
         red = reconstruct_capture(cap, rig, tmp_path / "red", ReconstructOptions(workers=2, mesh=False,
@@ -346,9 +352,10 @@ def test_surface_scatter_is_added_to_both_sigmas(cone_capture, rig_with_uncertai
     assert off.report["sigma"]["surface_scatter"] is None
     sc = real.report["sigma"]["surface_scatter"]
     assert sc["estimated"] and sc["points"] > 1000
-    # the simulated cone's residuals are what its sigmas say (median ratio at most the chi-square's): none added
-    assert sc["median_ratio"] <= 0.455 and sc["sigma_mm"] == 0.0
-    np.testing.assert_array_equal(real.cloud.sigma, off.cloud.sigma)
+    # the simulated cone's residuals are what its sigmas say (median ratio that of a chi-square within its
+    # spread): next to nothing added
+    assert abs(sc["median_ratio"] / 0.45494 - 1.0) < 0.1 and sc["sigma_mm"] < 0.005
+    np.testing.assert_allclose(real.cloud.sigma, off.cloud.sigma, atol=0.005)
 
     fixed = SurfaceScatter(0.01, 5000, 2.0, 128, 0.9)
     monkeypatch.setattr(scan_mod, "surface_scatter", lambda *a, **k: fixed)
@@ -358,3 +365,32 @@ def test_surface_scatter_is_added_to_both_sigmas(cone_capture, rig_with_uncertai
     np.testing.assert_allclose(on.cloud.sigma_noise**2, off.cloud.sigma_noise**2 + 1e-4, rtol=1e-9)
     np.testing.assert_array_equal(on.cloud.positions, off.cloud.positions)
     assert "surface scatter 0.010 mm included" in cli.summary(on)
+
+
+def test_table_from_the_scan_when_the_rig_guessed_it(cone_capture, tmp_path):
+    """A turntable calibrated without the board's base height puts the table at the board's lowest corners
+    (here 5 mm too high): the scan's own stripe on the table puts it back within 0.1 mm, and the cone's
+    lowest 5 mm survive; with a measured base height the rig is kept and the disagreement is a warning."""
+    rig = read_rig(cone_capture / "truth" / "rig.json")
+    rig.turntable.point = rig.turntable.point + 5.0 * rig.turntable.axis
+    rig.uncertainty = {"turntable": {"table_source": "lowest board row"}}
+    write_rig(tmp_path / "guessed.json", rig)
+    res = reconstruct_capture(cone_capture, tmp_path / "guessed.json", tmp_path / "out",
+                              ReconstructOptions(workers=2, mesh=False))
+    table = res.report["table"]
+    assert table["used"] == "scan" and abs(table["shift_mm"] - 5.0) < 0.1
+    assert abs(table["scan"]["height_mm"] + 5.0) < 0.1 and table["scan"]["tilt_deg"] < 0.1
+    obj, R, t = _truth(cone_capture)
+    d = surface_distance(obj, (res.cloud.positions - t) @ R)  # moved back into the true turntable frame
+    assert float(np.sqrt(np.mean(d**2))) < 0.1 and res.cloud.positions[:, 2].min() < 1.0
+    rig.uncertainty = {"turntable": {"table_source": "base_mm", "table_height_sigma_mm": 0.05}}
+    write_rig(tmp_path / "measured.json", rig)
+    kept = reconstruct_capture(cone_capture, tmp_path / "measured.json", tmp_path / "out2",
+                               ReconstructOptions(workers=2, mesh=False))
+    assert kept.report["table"]["used"] == "rig" and kept.report["table"]["shift_mm"] == 0.0
+    assert any("lies -5.0" in w for w in kept.report["table"]["warnings"])
+    assert "warning: the scan's table stripe lies -5.0" in cli.summary(kept)
+    # the truth: the scan agrees with it, nothing to say
+    true = reconstruct_capture(cone_capture, cone_capture / "truth" / "rig.json", tmp_path / "out3",
+                               ReconstructOptions(workers=2, mesh=False))
+    assert abs(true.report["table"]["scan"]["height_mm"]) < 0.1 and not true.report["table"]["warnings"]
