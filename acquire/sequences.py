@@ -212,7 +212,8 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
             shots.append(Shot("board", _degrees_to_steps(deg, turntable_spr), at(0), None, opts.board_light, MARKERS))
     else:
         if opts.turntable_target not in TURNTABLE_TARGETS:
-            raise FabScanError(f"turntable target '{opts.turntable_target}' is not one of {', '.join(TURNTABLE_TARGETS)}")
+            raise FabScanError(f"turntable target '{opts.turntable_target}' is not one of "
+                               f"{', '.join(TURNTABLE_TARGETS)}")
         n = _positive(opts.turntable_positions, "turntable positions")
         half = opts.turntable_degrees / 2.0
         for k in range(n):

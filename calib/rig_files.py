@@ -91,7 +91,8 @@ def detect_board_frames(
     return found, missing
 
 
-def detect_marker_frames(cap: Capture, board: BoardSpec, model: mrcal.cameramodel) -> tuple[list[BoardFrame], list[str]]:
+def detect_marker_frames(cap: Capture, board: BoardSpec,
+                         model: mrcal.cameramodel) -> tuple[list[BoardFrame], list[str]]:
     """The markers of a marker target in the capture's ``board`` frames, their sides fitted through the
     camera's lens (:func:`calib.markers.detect_markers`); and the files where none was found."""
     from concurrent.futures import ThreadPoolExecutor
@@ -315,13 +316,16 @@ def calibrate_turntable_capture(
     cap, model, board = _open(capture_dir, "turntable-calibration", camera)
     if marker_layout is not None:
         if not board.is_markers:
-            raise FabScanError(f"{cap.path}: its target is a {board.label}, not markers: a marker layout does not apply")
+            raise FabScanError(f"{cap.path}: its target is a {board.label}, not markers: "
+                               "a marker layout does not apply")
         from calib.markers import make_markers, read_marker_layout
 
-        board = make_markers(board.dictionary, board.marker_mm, board.ids, read_marker_layout(marker_layout, board.marker_mm))
+        layout = read_marker_layout(marker_layout, board.marker_mm)
+        board = make_markers(board.dictionary, board.marker_mm, board.ids, layout)
     boards, missing = detect_marker_frames(cap, board, model) if board.is_markers else detect_board_frames(cap, board)
     if board.is_markers and not boards:
-        raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames; nothing written")
+        raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames; "
+                           "nothing written")
     if base_mm is None:
         base_mm = (cap.board or {}).get("base_mm")
     obs = [BoardObservation(b.turntable_step, b.pixels, b.ids, b.file) for b in boards]

@@ -496,7 +496,8 @@ def _solve_with_sign(solve: Callable[[int], _Solved], rate: TurnRate, noise_px: 
             "the turntable's rotation sign is ambiguous: the views fit both directions (e.g. views half a turn "
             "apart); take views closer together, at least every 90 degrees")
     if hi.cost >= 2.0 * lo.cost:
-        warnings.append("the rotation sign was close to ambiguous from the views' turns; the better-fitting one was kept")
+        warnings.append("the rotation sign was close to ambiguous from the views' turns; "
+                        "the better-fitting one was kept")
     return lo
 
 

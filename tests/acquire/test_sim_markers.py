@@ -90,7 +90,7 @@ def test_marker_turntable_calibration_capture(tmp_path, capsys):
 
 def test_a_marker_target_serves_turntable_calibration_only(tmp_path):
     dev = SimScanner(MARKERS, preset="small")
-    with pytest.raises(FabScanError, match="serves turntable calibration only; a laser-calibration capture needs a board"):
+    with pytest.raises(FabScanError, match="turntable calibration only; a laser-calibration capture needs a board"):
         run_capture("laser-calibration", dev, tmp_path / "x", board=dev.marker_spec)
     assert not (tmp_path / "x" / "capture.json").exists()
 
@@ -101,7 +101,8 @@ def test_a_marker_target_serves_turntable_calibration_only(tmp_path):
         (r"^size_mm = .*$", "size_mm = -3.0", "turntable.markers.size_mm must be positive"),
         (r"^ids = .*$", "ids = [0, 1, 2]", "turntable.markers.positions_mm must be 3 lists of 2 numbers"),
         (r"^ids = .*$", "ids = [0, 1, 2, 2]", "turntable.markers.ids repeat an id"),
-        (r"^ids = .*$", "ids = [0, 1, 2, 99]", "turntable.markers.ids is wrong: marker ids [99] are not in DICT_4X4_50"),
+        (r"^ids = .*$", "ids = [0, 1, 2, 99]",
+         "turntable.markers.ids is wrong: marker ids [99] are not in DICT_4X4_50"),
         (r'^dictionary = .*$', 'dictionary = "DICT_9X9_1"', "unknown marker dictionary 'DICT_9X9_1'"),
         (r"^positions_mm = .*$", "positions_mm = [[95.0, 0.0], [0.0, 60.0], [-60.0, 0.0], [0.0, -60.0]]",
          "turntable.markers.positions_mm put a marker past the table's edge"),
@@ -112,7 +113,8 @@ def test_bad_marker_fields_are_named(tmp_path, old, new, message):
     text = MARKERS.read_text()
     assert re.search(old, text, flags=re.M), old
     p = tmp_path / "scene.toml"
-    p.write_text(re.sub(old, new, text, count=1, flags=re.M).replace("../objects/", str(REPO / "datasets/objects") + "/"))
+    text = re.sub(old, new, text, count=1, flags=re.M)
+    p.write_text(text.replace("../objects/", str(REPO / "datasets/objects") + "/"))
     with pytest.raises(FabScanError) as e:
         load_scene(p)
     assert message in str(e.value) and "\n" not in str(e.value), str(e.value)

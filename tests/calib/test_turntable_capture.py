@@ -99,7 +99,8 @@ def test_markers_not_found_or_too_few_views(marker_capture, tmp_path, capsys):
     rig = tmp_path / "rig.json"
     blank = _copy(marker_capture, tmp_path / "blank", lambda f, im: np.full_like(im, 40))
     rc, _, err = run(["turntable", str(blank), "--camera", str(cam), "--rig", str(rig)], capsys)
-    assert "no DICT_4X4_50 markers (30 mm) found in any of its 18 board frames; nothing written" in one_line_error(rc, err)
+    message = "no DICT_4X4_50 markers (30 mm) found in any of its 18 board frames; nothing written"
+    assert message in one_line_error(rc, err)
     two = _copy(marker_capture, tmp_path / "two", lambda f, im: im if f.turntable_step < 300 else None)
     rc, _, err = run(["turntable", str(two), "--camera", str(cam), "--rig", str(rig)], capsys)
     assert "no marker was seen in 3 or more views" in one_line_error(rc, err)
@@ -113,13 +114,16 @@ def test_bad_marker_layouts(marker_capture, tmp_path, capsys):
     cases = {
         "missing.json": (None, "no such file"),
         "notjson.json": ("{", "not a valid marker layout file"),
-        "other.json": (json.dumps({"format": "fabscan.rig/1"}), "is a 'fabscan.rig/1' file, expected fabscan.marker-layout/1"),
+        "other.json": (json.dumps({"format": "fabscan.rig/1"}),
+                       "is a 'fabscan.rig/1' file, expected fabscan.marker-layout/1"),
         "size.json": (json.dumps({**truth, "marker_mm": 25.0}), "its markers are 25.0 mm, the target's 30 mm"),
-        "entry.json": (json.dumps({"format": "fabscan.marker-layout/1", "markers": [{"id": 1}]}), "markers[0] needs 'id'"),
+        "entry.json": (json.dumps({"format": "fabscan.marker-layout/1", "markers": [{"id": 1}]}),
+                       "markers[0] needs 'id'"),
         "twice.json": (json.dumps({"format": "fabscan.marker-layout/1", "markers": [
             {"id": 1, "centre_mm": [0, 0]}, {"id": 1, "centre_mm": [50, 0]}]}), "marker id 1 is listed twice"),
         "small.toml": ('format = "fabscan.marker-layout/1"\n[[markers]]\nid = 0\ncorners_mm = '
-                       '[[0, 0, 0], [20, 0, 0], [20, 20, 0], [0, 20, 0]]\n', "marker 0 of the layout is 20.00 mm across"),
+                       '[[0, 0, 0], [20, 0, 0], [20, 20, 0], [0, 20, 0]]\n',
+                       "marker 0 of the layout is 20.00 mm across"),
         "unknown.json": (json.dumps({"format": "fabscan.marker-layout/1", "markers": [{"id": 7, "centre_mm": [0, 0]}]}),
                          "the marker layout names ids [7] that are not in the target"),
     }

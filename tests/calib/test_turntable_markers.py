@@ -139,7 +139,8 @@ def test_fitted_marker_layout(degrees, direction):
     assert err_point < 0.1 and err_point < 4 * cal.point_sigma_mm
     # the table surface from the markers, with no base offset: along the axis too
     dz = (cal.turntable.point - tt.point) @ tt.axis
-    assert cal.table_source == "markers" and abs(dz) < 0.05 and abs(dz) < 4 * cal.table_sigma_mm, (dz, cal.table_sigma_mm)
+    assert cal.table_source == "markers" and abs(dz) < 0.05, dz
+    assert abs(dz) < 4 * cal.table_sigma_mm, (dz, cal.table_sigma_mm)
     assert cal.table_tilt_deg < 0.2 and cal.table_plane_rms_mm < 0.05
     for i in range(len(layout)):
         assert np.max(np.abs(cal.marker_corners[i] - layout[i])) < 0.2
@@ -198,7 +199,8 @@ def test_marker_target_strings_and_capture_entries_round_trip():
         assert b.is_markers and board_from_dict(b.to_dict()) == b
     b = parse_board("markers:DICT_APRILTAG_36h11:30mm:0-3,7")
     assert b.ids == (0, 1, 2, 3, 7) and b.marker_mm == 30.0 and b.to_dict()["ids"] == [0, 1, 2, 3, 7]
-    layout = {i: flat_marker_corners(np.array([60.0 * math.cos(i), 60.0 * math.sin(i)]), 20.0 * i, 25.0) for i in range(3)}
+    layout = {i: flat_marker_corners(np.array([60.0 * math.cos(i), 60.0 * math.sin(i)]), 20.0 * i, 25.0)
+              for i in range(3)}
     b = make_markers("DICT_4X4_50", 25.0, None, layout)
     again = board_from_dict(b.to_dict())
     assert again == b and np.allclose(again.object_points()[8:12], layout[2])
