@@ -32,8 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh-format", choices=tuple(MESH_FORMATS), default="stl", help="mesh format (default binary STL)")
     p.add_argument("--mesh-depth", type=int, default=None, help="Poisson octree depth (default: from the point spacing)")
     p.add_argument("--positive-octant", action="store_true", help="move the mesh to x, y, z >= 1 mm (STL rule)")
-    p.add_argument("--lower-limit", type=float, default=0.5, metavar="MM",
-                   help="drop points lower than this above the table (default 0.5 mm)")
+    p.add_argument("--lower-limit", type=float, default=None, metavar="MM",
+                   help="the table's stripe below this height goes (default 1 mm with --table-cut profile, where "
+                        "an object's side is kept below it; 0.5 mm with --table-cut height)")
     p.add_argument("--roi-radius", type=float, default=None, metavar="MM",
                    help="region-of-interest cylinder radius about the axis (default 100 mm)")
     p.add_argument("--roi-height", type=float, default=None, metavar="MM", help="ROI height (default unlimited)")

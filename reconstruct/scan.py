@@ -67,8 +67,8 @@ class ReconstructOptions:
     point_format: ``ply`` (binary), ``ply-ascii``, ``pcd`` or ``pts``; mesh / mesh_format: ``stl``,
     ``stl-ascii`` or ``obj``; positive_octant: move the mesh to x, y, z >= 1 mm (STL's rule).
     lower_limit_mm / table_cut: the table's own stripe goes: with ``profile`` (default) the points below
-    lower_limit_mm where their stripe runs flat (an object's side rising from the plate stays), with
-    ``height`` every point below it (see :func:`filter_cloud`);
+    lower_limit_mm (default 1 mm) where their stripe runs flat (an object's side rising from the plate
+    stays), with ``height`` every point below it (default 0.5 mm, FabScan's) (see :func:`filter_cloud`);
     roi_radius_mm / roi_height_mm: the region-of-interest cylinder about the axis (radius: the rig's
     turntable radius if it states one, else 100 mm; height: unlimited); outlier_rule: ``support`` (points no
     neighbouring turntable position confirms) or ``statistical`` (outlier_k / outlier_std_ratio, PCL's);
@@ -93,7 +93,7 @@ class ReconstructOptions:
     mesh: bool = True
     mesh_format: str = "stl"
     positive_octant: bool = False
-    lower_limit_mm: float = 0.5
+    lower_limit_mm: float | None = None
     table_cut: str = "profile"
     roi_radius_mm: float | None = None
     roi_height_mm: float | None = None
@@ -130,7 +130,7 @@ class ReconstructOptions:
             raise FabScanError(f"the ROI radius must be positive, got {self.roi_radius_mm} mm")
         if self.roi_height_mm is not None and not self.roi_height_mm > 0:
             raise FabScanError(f"the ROI height must be positive, got {self.roi_height_mm} mm")
-        if not math.isfinite(self.lower_limit_mm):
+        if self.lower_limit_mm is not None and not math.isfinite(self.lower_limit_mm):
             raise FabScanError("the lower limit must be a finite height in mm")
         if self.table_cut not in ("profile", "height"):
             raise FabScanError(f"table cut must be 'profile' or 'height', not '{self.table_cut}'")
@@ -533,6 +533,15 @@ class _nullcontext:
 # ---------------------------------------------------------------- filtering
 
 
+PROFILE_LOWER_LIMIT_MM = 1.0
+"""The default ``lower_limit_mm`` of the profile table cut: a flat stretch of stripe below it is the table's
+(its points scatter by 0.1 mm, and by 0.5 mm where the stripe crosses the edge of a print on the plate, a
+marker's); an object's side, which rises, is kept below it."""
+
+HEIGHT_LOWER_LIMIT_MM = 0.5
+"""The default ``lower_limit_mm`` of the plain height cut (FabScan's)."""
+
+
 def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None = None,
                  frame_steps: np.ndarray | None = None) -> tuple[PointCloud, dict[str, Any]]:
     """The table, the ROI cylinder, outliers (in that order), with how many each dropped.
@@ -552,10 +561,13 @@ def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None
         radius = float((getattr(rig, "provenance", None) or {}).get("turntable_radius_mm", DEFAULT_ROI_RADIUS_MM))
     height = options.roi_height_mm
     profile = options.table_cut == "profile" and cloud.frame is not None
+    limit = options.lower_limit_mm
+    if limit is None:
+        limit = PROFILE_LOWER_LIMIT_MM if profile else HEIGHT_LOWER_LIMIT_MM
     if profile:
-        keep = ~table_points_mask(cloud.positions, cloud.frame, cloud.segment, options.lower_limit_mm)
+        keep = ~table_points_mask(cloud.positions, cloud.frame, cloud.segment, limit)
     else:
-        keep = lower_limit_mask(cloud.positions, options.lower_limit_mm)
+        keep = lower_limit_mask(cloud.positions, limit)
     n_low = int((~keep).sum())
     roi = cylinder_roi_mask(cloud.positions, radius, height or np.inf)
     n_roi = int((keep & ~roi).sum())
@@ -580,7 +592,7 @@ def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None
                 inl[dim] = statistical_outlier_mask(out.positions, k, ratio)[dim]
         n_out = int((~inl).sum())
         out = out.select(inl)
-    filters = {"lower_limit_mm": options.lower_limit_mm, "table_cut": "profile" if profile else "height",
+    filters = {"lower_limit_mm": limit, "table_cut": "profile" if profile else "height",
                "roi_radius_mm": radius, "roi_height_mm": height,
                "outlier_rule": None if options.outlier_std_ratio is None else rule,
                "outlier_k": options.outlier_k if options.outlier_std_ratio is not None and rule == "statistical"
@@ -589,7 +601,7 @@ def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None
     counts = {"below_lower_limit": n_low, "outside_roi": n_roi, "outliers": n_out, "kept": len(out)}
     if len(out) == 0:
         raise FabScanError(f"no points left after filtering ({n_low} on or under the table below "
-                           f"{options.lower_limit_mm} mm, {n_roi} outside the ROI of radius {radius} mm)")
+                           f"{limit} mm, {n_roi} outside the ROI of radius {radius} mm)")
     return out, {"filters": filters, "counts": counts}
 
 
