@@ -1126,6 +1126,11 @@ def extract_stripe(
                     np.column_stack([col.rows[keep_c], col.cols[keep_c]]), distance_upper_bound=reach)[0]
                 keep_c[np.flatnonzero(keep_c)[np.isfinite(near)]] = False
             if keep_c.any():
+                # what the gates leave of a piece is a piece only when it is still a run: a few columns
+                # left over where a stripe crosses a print's edge are no surface
+                left = np.bincount(seg_c[keep_c], minlength=int(seg_c.max()) + 1)
+                keep_c &= left[seg_c] >= kw["min_run"]
+            if keep_c.any():
                 first = int(seg_r.max()) + 1 if seg_r.size else 0
                 parts.append((col.rows[keep_c].astype(np.float64), col.cols[keep_c], np.ones(int(keep_c.sum()), bool),
                               col.centre_sigma[keep_c], col.peak[keep_c], col.width[keep_c], col.confidence[keep_c],
