@@ -91,6 +91,11 @@ def _add_laser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="rig file to write or update (rig.json)")
     p.add_argument("--fit-step-scale", action="store_true",
                    help="also fit the laser motor's step angle (detects a wrong microstepping setting)")
+    p.add_argument("--laser-colour", choices=("red", "green", "blue", "white"),
+                   help="the lasers' colour (default: the capture's lasers[].colour, else red); stored in the rig")
+    p.add_argument("--board-margin-mm", type=float,
+                   help="white margin of the printed board beyond its outer squares, where the stripe is also "
+                        "measured (default: the capture's board.margin_mm, else 0)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run_laser)
 
@@ -98,12 +103,20 @@ def _add_laser(sub: argparse._SubParsersAction) -> None:
 def _run_laser(args: argparse.Namespace) -> int:
     from calib.rig_files import calibrate_laser_capture
 
-    run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale)
+    with _progress(args.quiet, "finding the stripes") as progress:
+        run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale,
+                                      progress=progress, laser_colour=args.laser_colour,
+                                      board_margin_mm=args.board_margin_mm)
     for lid, c in sorted(run.calibrations.items()):
         _print_laser(lid, c.laser, c.normal_sigma_deg, c.distance_sigma_mm,
                      c.axis_sigma_deg if c.laser.axis is not None else None, f", step scale {c.step_scale:.4f}")
+        lr = run.report["lasers"][str(lid)]
+        bg = ", ".join(f"{n} against a {k}" if k == "laser-off frame" else f"{n} {k}" for k, n in lr["backgrounds"].items())
+        print(f"  {c.laser.colour} laser; {lr['views_used']} board poses used, {lr['views_rejected']} left out; "
+              f"stripes: {bg}; sigma {c.covariance_kind}")
         print(f"  residuals: stripe {c.laser_rms_px:.3f} px across the line, corners {c.corner_rms_px:.3f} px, "
-              f"points {c.plane_rms_mm:.4f} mm from the plane; {len(c.per_observation)} board poses")
+              f"points {c.plane_rms_mm:.4f} mm from the plane; {c.rejected_points.get('stripe_pixels', 0)} stripe "
+              f"pixels rejected")
         for w in c.warnings:
             print(f"  warning: {w}")
     print("wrote: " + ", ".join(str(p) for p in run.written))

@@ -545,6 +545,7 @@ def calibrate_laser(
     camera_uncertainty: bool = True,
     reject_k: float = REJECT_K,
     colour: str = "red",
+    max_iterations: int = MAX_ITERATIONS,
 ) -> LaserCalibration:
     """Solve a laser's plane (and, with ``stepper``, its rotation axis) from stripes on a board.
 
@@ -553,7 +554,7 @@ def calibrate_laser(
     laser steps. The plane at step 0, the axis and every board pose are refined jointly in image
     space (corners against their projections; stripe pixels against the image of the line where
     the laser plane cuts the board), each residual group weighted by its own fitted noise.
-    Residuals beyond ``reject_k`` robust sigmas of their group are dropped, and a view whose
+    Residuals beyond ``reject_k`` robust sigmas of their group are dropped (0: none), and a view whose
     inlier stripe RMS is more than :data:`VIEW_REJECT_RATIO` times the median view's (and above
     the noise) is left out; both are reported. A fit whose stripes stay more than
     :data:`BAD_FIT_PX` px RMS from their lines is refused; residuals far above the stripe's own
@@ -569,7 +570,7 @@ def calibrate_laser(
     axis covariance describes the axis within the plane.
     With ``camera_uncertainty`` the covariances include what the camera calibration's own
     uncertainty adds (when the model keeps its optimization inputs). ``colour`` is stored in the
-    returned :class:`calib.rig.Laser`.
+    returned :class:`calib.rig.Laser`. ``max_iterations``: Levenberg-Marquardt iterations per solve.
     """
     obj = np.asarray(object_points, float)
     lens = model.intrinsics()
@@ -659,9 +660,9 @@ def calibrate_laser(
                 keep[np.flatnonzero((prob.view_of_row == j) & prob.is_corner)] = np.repeat(cm, 2)
                 keep[np.flatnonzero((prob.view_of_row == j) & ~prob.is_corner)] = smk
         sig = _group_sigmas(r, keep, prob.is_corner, robust=first)
-        if first:  # at the seed: drop gross outliers only
+        if first and reject_k > 0:  # at the seed: drop gross outliers only
             keep &= _inliers(r, prob.is_corner, sig, 6.0)
-        x, iterations, converged, w, keep = _solve_reweighted(prob, x, keep, reject_k)
+        x, iterations, converged, w, keep = _solve_reweighted(prob, x, keep, reject_k, max_iterations)
         xg = x[: prob.ng]
         for j, k in enumerate(active):
             x_pose[k] = x[prob.ng + 6 * j : prob.ng + 6 * j + 6]
@@ -677,7 +678,7 @@ def calibrate_laser(
                for j in range(len(active)) if view_rms[j] > VIEW_REJECT_RATIO * floor]
         bad += [(j, f"{100 * out_frac[j]:.0f}% of its stripe pixels are outliers")
                 for j in range(len(active)) if out_frac[j] > 0.3 and j not in {b for b, _ in bad}]
-        if not bad or len(active) - len(bad) < MIN_POSES:
+        if not bad or reject_k <= 0 or len(active) - len(bad) < MIN_POSES:
             break
         worst = max(bad, key=lambda b: view_rms[b[0]])  # one at a time: a bad view inflates the others' residuals
         rejected_views[active[worst[0]]] = worst[1]
@@ -793,9 +794,10 @@ def calibrate_laser(
     if rejected_points["stripe_pixels"] > 0.05 * n_stripe:
         warnings.append(f"{rejected_points['stripe_pixels']} of {n_stripe} stripe pixels rejected as outliers")
     if laser_rms > BAD_FIT_PX:
+        limit = "" if converged else f" (the solver stopped at its iteration limit, {iterations})"
         raise FabScanError(
-            f"the laser stripes do not fit one plane: {laser_rms:.1f} px RMS across the line after rejecting outliers "
-            f"(expected a fraction of a pixel) — are the stripes the laser's (not board edges or reflections), "
+            f"the laser stripes do not fit one plane: {laser_rms:.1f} px RMS across the line after rejecting outliers"
+            f"{limit}, expected a fraction of a pixel — are the stripes the laser's (not board edges or reflections), "
             "and is the camera model the one of these images?"
         )
     if not converged:
@@ -861,7 +863,7 @@ def _inliers(r: np.ndarray, is_corner: np.ndarray, sig: dict[str, float], k: flo
     return keep
 
 
-def _solve_reweighted(prob: _Problem, x: np.ndarray, keep: np.ndarray, reject_k: float
+def _solve_reweighted(prob: _Problem, x: np.ndarray, keep: np.ndarray, reject_k: float, max_iterations: int
                       ) -> tuple[np.ndarray, int, bool, np.ndarray, np.ndarray]:
     """Solve with each group weighted by 1/its noise, re-estimate the noise and the outliers, repeat
     until both settle (at most 6 rounds). Returns x, the last solve's iterations and convergence,
@@ -876,7 +878,7 @@ def _solve_reweighted(prob: _Problem, x: np.ndarray, keep: np.ndarray, reject_k:
             rr, JJ = prob.residuals(xx, jacobian=jac)
             return w * rr, (sp.diags(w) @ JJ if jac else None)
 
-        x, iterations, converged = _levenberg_marquardt(fun, x, prob.ng)
+        x, iterations, converged = _levenberg_marquardt(fun, x, prob.ng, max_iterations)
         r, _ = prob.residuals(x)
         new_sig = _group_sigmas(r, keep, prob.is_corner, robust=False)
         new_keep = _inliers(r, prob.is_corner, new_sig, reject_k) if reject_k > 0 else keep

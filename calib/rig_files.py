@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import math
+
 import cv2
 import mrcal
 import numpy as np
@@ -91,39 +93,151 @@ def detect_board_frames(
     return found, missing
 
 
-def off_edge(albedo: np.ndarray, rows: np.ndarray, cols: np.ndarray, width: np.ndarray, max_contrast: float = 0.35) -> np.ndarray:
-    """Bool (M,): stripe points whose profile lies on one shade of the board.
+DEFAULT_BOARD_MARGIN_MM = 0.0
+"""The white margin (mm) assumed around a board's outermost squares when neither the capture
+(``board.margin_mm``) nor ``--board-margin-mm`` gives it: none, so a stripe is never taken from beyond
+the board's printed squares on a board whose margin is unknown."""
 
-    ``albedo`` (H,W) is the board frame (lit, laser off). A stripe centre measured across a
-    black/white square edge is pulled towards the white side (by up to its width); points whose
-    window ``col ± 2.5·width`` spans an albedo contrast ``(max − min)/max`` above ``max_contrast``
-    are dropped.
-    """
-    a = cv2.GaussianBlur(albedo.astype(np.float32), (0, 0), 0.7)
-    h, w = a.shape
-    half = np.clip(np.ceil(2.5 * np.nan_to_num(width, nan=2.0)), 2, 15).astype(int)
-    keep = np.zeros(len(rows), bool)
-    for i, (r, c, hw) in enumerate(zip(rows, cols, half)):
-        c0, c1 = max(int(round(c)) - hw, 0), min(int(round(c)) + hw + 1, w)
-        seg = a[int(r), c0:c1]
-        if seg.size:
-            keep[i] = (seg.max() - seg.min()) <= max_contrast * max(seg.max(), 1e-6)
-    return keep
+
+def board_outline(board: BoardSpec, margin_mm: float = 0.0) -> tuple[float, float, float, float]:
+    """``(u0, u1, v0, v1)`` mm: the printed board in its own frame, one square (pitch) beyond the
+    outermost points on every side, plus a white margin of ``margin_mm``."""
+    wn, hn = board.grid_size
+    s, m = board.square_mm, float(margin_mm)
+    return -s - m, wn * s + m, -s - m, hn * s + m
 
 
 def board_region_mask(model: mrcal.cameramodel, rt_cam_board: np.ndarray, board: BoardSpec,
-                      size: tuple[int, int], border_squares: float = 0.7) -> np.ndarray:
-    """Bool mask (H,W) of the board's image: its point grid grown by ``border_squares`` squares."""
-    wn, hn = board.grid_size
-    s = board.square_mm
-    b = border_squares * s
-    outline = np.array([[-b, -b, 0], [(wn - 1) * s + b, -b, 0], [(wn - 1) * s + b, (hn - 1) * s + b, 0], [-b, (hn - 1) * s + b, 0]])
-    # sample the edges so the mask follows the lens distortion
+                      size: tuple[int, int], margin_mm: float = 0.0) -> np.ndarray:
+    """Bool mask (H,W) of the board's image: its printed outline (:func:`board_outline`) at pose
+    ``rt_cam_board``, through the lens (the outline's edges are sampled so the mask follows the
+    distortion)."""
+    u0, u1, v0, v1 = board_outline(board, margin_mm)
+    outline = np.array([[u0, v0, 0], [u1, v0, 0], [u1, v1, 0], [u0, v1, 0]], float)
     edge = np.concatenate([np.linspace(outline[i], outline[(i + 1) % 4], 20, endpoint=False) for i in range(4)])
     q = mrcal.project(mrcal.transform_point_rt(rt_cam_board, edge), *model.intrinsics())
     mask = np.zeros((size[1], size[0]), np.uint8)
     cv2.fillPoly(mask, [np.round(q).astype(np.int32)], 1)
     return mask.astype(bool)
+
+
+def board_coordinates(model: mrcal.cameramodel, rt_cam_board: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """Board-frame ``(u, v)`` (..., 2) mm where the rays of ``pixels`` (..., 2) meet the board plane at
+    pose ``rt_cam_board``; NaN where a ray misses it."""
+    from calib.pose import board_plane, intersect_rays_plane, rt_to_Rt
+
+    q = np.asarray(pixels, float)
+    rays = mrcal.unproject(q.reshape(-1, 2), *model.intrinsics(), normalize=True)
+    X, _ = intersect_rays_plane(rays, board_plane(rt_cam_board))
+    R, t = rt_to_Rt(rt_cam_board)
+    return ((X - t) @ R)[:, :2].reshape(q.shape)
+
+
+SHADE_MARGIN, SHADE_OFF_BOARD, SHADE_PATTERN = -1, -2, -3
+
+
+def board_shade(board: BoardSpec, uv: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
+    """A label (...,) per board-frame point ``uv`` (..., 2) mm saying which uniformly printed patch
+    it lies on: a square's index (chessboard, ChArUco), the white ground between a circle grid's
+    circles (0), :data:`SHADE_MARGIN` for the white margin, :data:`SHADE_OFF_BOARD` beyond the board
+    or NaN, :data:`SHADE_PATTERN` inside a ChArUco marker or a circle (never one shade).
+
+    Circles are taken as discs of 0.3 times the distance between neighbouring centres (the board
+    spec does not give their size; OpenCV's patterns use 0.25).
+    """
+    u, v = uv[..., 0], uv[..., 1]
+    s = board.square_mm
+    u0, u1, v0, v1 = board_outline(board, margin_mm)
+    wn, hn = board.grid_size
+    inside = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)  # NaN compares False
+    squares = (u >= -s) & (u <= wn * s) & (v >= -s) & (v <= hn * s)
+    label = np.where(inside, SHADE_MARGIN, SHADE_OFF_BOARD)
+    with np.errstate(invalid="ignore"):
+        iu = np.floor(np.nan_to_num(u) / s).astype(int) + 1
+        iv = np.floor(np.nan_to_num(v) / s).astype(int) + 1
+    if board.type in ("chessboard", "charuco"):
+        label = np.where(squares, iv * (wn + 2) + iu, label)
+        if board.type == "charuco":
+            du = np.abs(np.nan_to_num(u) - (iu - 0.5) * s)
+            dv = np.abs(np.nan_to_num(v) - (iv - 0.5) * s)
+            half = 0.5 * float(board.marker_mm)
+            label = np.where(squares & (du < half) & (dv < half), SHADE_PATTERN, label)
+    else:
+        pts = board.object_points()[:, :2]
+        spacing = s * (math.sqrt(2) if board.type == "acircles" else 1.0)
+        flat = np.nan_to_num(uv.reshape(-1, 2), nan=1e9)
+        d2 = np.min(np.sum((flat[:, None, :] - pts[None]) ** 2, axis=2), axis=1).reshape(u.shape)
+        label = np.where(squares, 0, label)
+        label = np.where(squares & (d2 < (0.3 * spacing) ** 2), SHADE_PATTERN, label)
+    return label
+
+
+def on_one_shade(model: mrcal.cameramodel, rt_cam_board: np.ndarray, board: BoardSpec, rows: np.ndarray,
+                 cols: np.ndarray, width: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
+    """Bool (M,): stripe centres (``rows``, sub-pixel ``cols``) whose profile window along the row,
+    ``col ± 2.5·width`` px (2 to 15 px), lies on the board and on one printed shade of it, from the
+    board model at pose ``rt_cam_board`` (:func:`board_shade`).
+
+    A stripe centre measured across a black/white edge is pulled towards the white side (by up to
+    its width), and one at the board's edge by the background; this needs no laser-off image of the
+    board, so it works on laser-on-only captures (where the board frame may be the laser frame).
+    """
+    half = np.clip(np.ceil(2.5 * np.nan_to_num(np.asarray(width, float), nan=2.0)), 2, 15).astype(int)
+    hmax = int(half.max()) if len(half) else 2
+    offs = np.arange(-hmax, hmax + 1)
+    q = np.stack([np.asarray(cols, float)[:, None] + offs, np.broadcast_to(np.asarray(rows, float)[:, None], (len(rows), len(offs)))], axis=-1)
+    labels = board_shade(board, board_coordinates(model, rt_cam_board, q), margin_mm)
+    centre = labels[:, hmax]
+    in_window = np.abs(offs)[None, :] <= half[:, None]
+    same = np.all((labels == centre[:, None]) | ~in_window, axis=1)
+    return same & (centre != SHADE_OFF_BOARD) & (centre != SHADE_PATTERN)
+
+
+@dataclass
+class BoardStripe:
+    """The laser stripe found on a board in one laser frame: centre pixels (M,2) px (x, y) kept;
+    ``noise_px`` the median of the extractor's centre sigma; ``found``: rows the extractor gave in
+    the board's outline; ``background``: what the stripe was measured against (the extractor's
+    ``LaserLine.background``)."""
+
+    pixels: np.ndarray
+    noise_px: float | None
+    found: int
+    background: str
+
+
+def board_stripe(laser: np.ndarray, background: np.ndarray | None, colour: str, model: mrcal.cameramodel,
+                 rt_cam_board: np.ndarray, board: BoardSpec, margin_mm: float = 0.0) -> BoardStripe:
+    """The laser stripe on the board in one laser frame (uint8 grey or BGR, with its laser-off
+    ``background`` frame or None for a laser-on-only frame), the laser of ``colour``: searched
+    within the board's printed outline (:func:`board_region_mask`), then kept where it lies on one
+    shade of the board (:func:`on_one_shade`)."""
+    from reconstruct.laser_line import extract_laser_line
+
+    h, w = laser.shape[:2]
+    mask = board_region_mask(model, rt_cam_board, board, (w, h), margin_mm)
+    line = extract_laser_line(laser, background, colour=colour, mask=mask)
+    if len(line.rows) == 0:
+        return BoardStripe(np.zeros((0, 2)), None, 0, line.background)
+    keep = on_one_shade(model, rt_cam_board, board, line.rows, line.cols, line.width, margin_mm)
+    q = np.column_stack([line.cols[keep], line.rows[keep].astype(float)])
+    noise = float(np.median(line.centre_sigma[keep])) if keep.any() else None
+    return BoardStripe(q, noise, len(line.rows), line.background)
+
+
+@dataclass
+class LaserObservations:
+    """What :func:`laser_observations` found: ``views`` per laser id; ``missing``: board frames
+    without a board; ``backgrounds``: per laser, how many stripes were measured against each kind
+    of background; ``colours``: each laser's colour as extracted; ``margin_mm``: the board margin
+    used; ``without_board``: laser frames whose pose has no detected board."""
+
+    views: dict[int, list[LaserView]]
+    missing: list[str]
+    backgrounds: dict[int, dict[str, int]]
+    colours: dict[int, str]
+    margin_mm: float
+    without_board: list[str]
 
 
 @dataclass
@@ -134,54 +248,84 @@ class LaserRun:
     written: list[Path] = field(default_factory=list)
 
 
+def laser_observations(
+    cap: Capture, model: mrcal.cameramodel, board: BoardSpec, progress: Callable[[int, int], None] | None = None,
+    cache_file: Path | None = None, laser_colour: str | None = None, margin_mm: float | None = None,
+) -> LaserObservations:
+    """The board detections and laser stripes of a laser-calibration capture, per laser id.
+
+    A view is a board pose: the frames sharing a ``pose`` (a hand-held board) or else a turntable
+    step (``Frame.pose_key``), its board from the pose's first board frame with a detection, its
+    stripes from the pose's laser frames — against their laser-off partners, or, where a laser
+    frame has none, against the background the extractor estimates. ``laser_colour`` overrides
+    the capture's ``lasers[].colour`` for every laser; ``margin_mm`` the capture's
+    ``board.margin_mm`` (else :data:`DEFAULT_BOARD_MARGIN_MM`).
+    """
+    from calib.rig import laser_colour_name
+
+    if margin_mm is None:
+        margin_mm = (cap.board or {}).get("margin_mm", DEFAULT_BOARD_MARGIN_MM)
+    try:
+        margin_mm = float(margin_mm)
+    except (TypeError, ValueError):
+        raise FabScanError(f"{cap.path}: board margin '{margin_mm}' is not a number of mm") from None
+    if not margin_mm >= 0:
+        raise FabScanError(f"{cap.path}: the board margin must be 0 mm or more, got {margin_mm:g}")
+    override = None if laser_colour is None else laser_colour_name(laser_colour, "--laser-colour")
+    boards, missing = detect_board_frames(cap, board, cache_file=cache_file)
+    key_of = {f.file: f.pose_key for f in cap.frames_with_role("board")}
+    obj = board.object_points()
+    poses: dict[tuple[str, int], tuple[BoardFrame, np.ndarray]] = {}
+    for bf in boards:
+        key = key_of[bf.file]
+        if key not in poses or len(bf.ids) > len(poses[key][0].ids):
+            poses[key] = (bf, board_pose(model, obj[bf.ids], bf.pixels)[0])
+    if not poses:
+        raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames")
+    pairs = list(cap.laser_pairs(require_background=False))
+    if not pairs:
+        raise FabScanError(f"{cap.path}: capture has no laser frames")
+    colours = {int(lf.laser): override or cap.laser_colour(lf.laser) for lf, _ in pairs if lf.laser is not None}
+    stripes: dict[int, dict[tuple[str, int], list[Stripe]]] = {}
+    backgrounds: dict[int, dict[str, int]] = {}
+    without_board = []
+    for i, (lf, bg) in enumerate(pairs):
+        if progress:
+            progress(i + 1, len(pairs))
+        if lf.laser is None:
+            continue
+        if lf.pose_key not in poses:
+            without_board.append(lf.file)
+            continue
+        bf, rt = poses[lf.pose_key]
+        lid = int(lf.laser)
+        found = board_stripe(cap.image(lf), None if bg is None else cap.image(bg), colours[lid], model, rt, board,
+                             margin_mm)
+        if len(found.pixels) < 5:
+            continue
+        counts = backgrounds.setdefault(lid, {})
+        counts[found.background] = counts.get(found.background, 0) + 1
+        stripes.setdefault(lid, {}).setdefault(lf.pose_key, []).append(Stripe(int(lf.laser_step), found.pixels, found.noise_px))
+    if not stripes:
+        named = ", ".join(sorted(set(colours.values())))
+        raise FabScanError(f"{cap.path}: no {named} laser stripe found on the board in any laser frame — is the laser on "
+                           "and aimed at the board, and is its colour right (--laser-colour)?")
+    views = {
+        lid: [LaserView(poses[key][0].pixels, poses[key][0].ids, st, poses[key][0].turntable_step, poses[key][0].file,
+                        key[1] if key[0] == "pose" else None)
+              for key, st in sorted(by_pose.items())]
+        for lid, by_pose in sorted(stripes.items())
+    }
+    return LaserObservations(views, missing, backgrounds, colours, margin_mm, without_board)
+
+
 def laser_views(
     cap: Capture, model: mrcal.cameramodel, board: BoardSpec, progress: Callable[[int, int], None] | None = None,
     cache_file: Path | None = None,
 ) -> tuple[dict[int, list[LaserView]], list[str]]:
-    """The board detections and laser stripes of a laser-calibration capture, per laser id.
-
-    Each laser's views are the board frames (one per turntable step) with the stripes found on
-    the board in the laser/background pairs at that step; and the board frames without a board.
-    """
-    from reconstruct.laser_line import extract_laser_line
-
-    boards, missing = detect_board_frames(cap, board, cache_file=cache_file)
-    obj = board.object_points()
-    poses = {}
-    board_file = {}
-    for bf in boards:
-        rt, rms = board_pose(model, obj[bf.ids], bf.pixels)
-        poses[bf.turntable_step] = (bf, rt)
-        board_file[bf.turntable_step] = bf.file
-    if not poses:
-        raise FabScanError(f"{cap.path}: no {board.label} found in any of its {len(missing)} board frames")
-    stripes: dict[int, dict[int, list[Stripe]]] = {}
-    pairs = list(cap.laser_pairs())
-    if not pairs:
-        raise FabScanError(f"{cap.path}: capture has no laser/background frame pairs")
-    for i, (lf, bg) in enumerate(pairs):
-        if lf.turntable_step not in poses:
-            continue
-        bf, rt = poses[lf.turntable_step]
-        mask = board_region_mask(model, rt, board, cap.image_size)
-        line = extract_laser_line(cap.image(lf), cap.image(bg), mask=mask)
-        if len(line.rows) == 0:
-            continue
-        shade = cv2.imread(str(cap.path / board_file[lf.turntable_step]), cv2.IMREAD_GRAYSCALE)
-        keep = off_edge(shade, line.rows, line.cols, line.width)
-        if keep.sum() < 5:
-            continue
-        q = np.column_stack([line.cols[keep], line.rows[keep].astype(float)])
-        stripes.setdefault(int(lf.laser), {}).setdefault(lf.turntable_step, []).append(Stripe(int(lf.laser_step), q))
-        if progress:
-            progress(i + 1, len(pairs))
-    if not stripes:
-        raise FabScanError(f"{cap.path}: no laser stripe found on the board in any laser frame — is the laser on and aimed at the board?")
-    views = {
-        lid: [LaserView(poses[tt][0].pixels, poses[tt][0].ids, st, tt, poses[tt][0].file) for tt, st in sorted(by_tt.items())]
-        for lid, by_tt in sorted(stripes.items())
-    }
-    return views, missing
+    """The views of :func:`laser_observations` per laser id, and the board frames without a board."""
+    obs = laser_observations(cap, model, board, progress, cache_file)
+    return obs.views, obs.missing
 
 
 def calibrate_laser_capture(
@@ -190,25 +334,34 @@ def calibrate_laser_capture(
     output: Path | str,
     fit_step_scale: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    laser_colour: str | None = None,
+    board_margin_mm: float | None = None,
 ) -> LaserRun:
     """Solve every laser of a ``laser-calibration`` capture and write ``output`` (``fabscan.rig/1``).
 
-    A laser whose frames span more than one laser step (or that the capture marks ``movable``) is
-    solved as a stepper laser (plane at step 0 and its axis); otherwise as a fixed plane. If
-    ``output`` exists, its lasers are replaced and its turntable kept.
+    A laser whose frames span more than one laser step is solved as a stepper laser (plane at
+    step 0 and its axis); otherwise as a fixed plane. If ``output`` exists, its lasers are replaced
+    and its turntable kept. ``laser_colour`` (``red``, ``green``, ``blue``, ``white``) overrides the
+    capture's colours and is stored with each laser; ``board_margin_mm`` the capture's
+    ``board.margin_mm`` (see :func:`laser_observations`). Writes ``laser-report.json`` and
+    ``laser-report.png`` next to ``output``.
     """
     cap, model, board = _open(capture_dir, "laser-calibration", camera)
     obj = board.object_points()
-    views_by_laser, missing = laser_views(cap, model, board, progress)
+    obs = laser_observations(cap, model, board, progress, laser_colour=laser_colour, margin_mm=board_margin_mm)
     lasers_meta = {int(l_["id"]): l_ for l_ in cap.lasers} or {0: {"id": 0, "steps_per_revolution": 3200}}
     cals: dict[int, LaserCalibration] = {}
-    for lid, views in sorted(views_by_laser.items()):
+    for lid, views in sorted(obs.views.items()):
         meta = lasers_meta.get(lid, {"steps_per_revolution": 3200})
         n_steps = len({s.laser_step for v in views for s in v.stripes})
         stepper = n_steps > 1  # a laser seen at one step only is solved as a fixed plane
         cals[lid] = calibrate_laser(model, obj, views, stepper=stepper,
                                     steps_per_revolution=int(meta.get("steps_per_revolution", 3200)),
-                                    fit_step_scale=fit_step_scale and stepper, laser_id=lid)
+                                    fit_step_scale=fit_step_scale and stepper, laser_id=lid, colour=obs.colours[lid])
+        estimated = sum(n for kind, n in obs.backgrounds.get(lid, {}).items() if kind != "laser-off frame")
+        if estimated:
+            cals[lid].warnings.append(f"{estimated} of {sum(obs.backgrounds[lid].values())} stripes had no laser-off "
+                                      "frame: measured against a background estimated from the laser frame")
     output = Path(output)
     if output.exists():
         rig = read_rig(output)
@@ -227,28 +380,39 @@ def calibrate_laser_capture(
             "distance_sigma_mm": c.distance_sigma_mm,
             "axis_sigma_deg": c.axis_sigma_deg,
             "stripe_sigma_px": c.laser_rms_px,
+            "covariance_kind": c.covariance_kind,
         }
         for lid, c in cals.items()
     }
     rig.uncertainty = unc
     prov = dict(rig.provenance)
     prov.setdefault("tool", "fabscan calibrate")
-    prov["laser"] = {"capture": str(Path(capture_dir).resolve()), "board_frames_without_board": missing}
+    prov["laser"] = {"capture": str(Path(capture_dir).resolve()), "board_frames_without_board": obs.missing,
+                     "board_margin_mm": obs.margin_mm, "backgrounds": {str(k): v for k, v in obs.backgrounds.items()}}
     rig.provenance = prov
     report = {
         "format": "fabscan.laser-report/1",
         "lasers": {
             str(lid): {
+                "colour": c.laser.colour,
                 "plane": c.laser.plane, "axis": None if c.laser.axis is None else
                 {"point": c.laser.axis.point, "direction": c.laser.axis.direction},
                 "normal_sigma_deg": c.normal_sigma_deg, "distance_sigma_mm": c.distance_sigma_mm,
                 "axis_sigma_deg": c.axis_sigma_deg, "step_scale": c.step_scale,
+                "covariance_kind": c.covariance_kind,
                 "plane_rms_mm": c.plane_rms_mm, "laser_rms_px": c.laser_rms_px, "corner_rms_px": c.corner_rms_px,
+                "stripe_noise_px": c.stripe_noise_px, "rejected_points": c.rejected_points,
+                "views_used": sum("rejected" not in v for v in c.per_observation),
+                "views_rejected": sum("rejected" in v for v in c.per_observation),
+                "solver": {"iterations": c.iterations, "converged": c.converged},
+                "backgrounds": obs.backgrounds.get(lid, {}),
                 "per_view": c.per_observation, "warnings": c.warnings,
             }
             for lid, c in cals.items()
         },
-        "board_frames_without_board": missing,
+        "board_margin_mm": obs.margin_mm,
+        "board_frames_without_board": obs.missing,
+        "laser_frames_without_board": obs.without_board,
     }
     write_rig(output, rig)
     rpath = output.with_name("laser-report.json")
@@ -369,8 +533,11 @@ def _plot_laser(cals: dict[int, LaserCalibration], path: Path) -> Path:
     for lid, c in cals.items():
         P = np.concatenate(c.points_cam)
         axes[0].scatter(P[:, 0], P[:, 2], s=1, label=f"laser {lid}")
-        res = [v["plane_rms_mm"] for v in c.per_observation]
+        res = [v.get("plane_rms_mm", np.nan) for v in c.per_observation]
         axes[1].plot(res, "o-", label=f"laser {lid}")
+        out = [i for i, v in enumerate(c.per_observation) if "rejected" in v]
+        if out:
+            axes[1].plot(out, np.zeros(len(out)), "rx", label=f"laser {lid}: left out")
     axes[0].set_xlabel("x (mm, camera)")
     axes[0].set_ylabel("z (mm, camera)")
     axes[0].set_title("laser points on the boards (top view)")

@@ -387,6 +387,9 @@ def refine_rig(
     if camera_capture is not None:
         cam_cap, cam_board = _open(camera_capture, "camera-calibration", "--camera-capture", model)
     las_cap, las_board = _open(laser_capture, "laser-calibration", "--laser-capture", model)
+    if any(f.pose is not None for f in las_cap.frames):
+        raise FabScanError(f"{las_cap.path}: is a hand-held laser calibration (frames grouped by 'pose'); the joint "
+                           "refinement needs the laser-calibration board standing on the turntable")
     tt_cap, tt_board = _open(turntable_capture, "turntable-calibration", "--turntable-capture", model)
     seed = read_rig(rig_path)
     seed.require_turntable()

@@ -240,3 +240,121 @@ def test_stripes_on_one_line_are_refused():
     assert len(views) >= 5
     with pytest.raises(FabScanError, match="lie on one line"):
         calibrate_laser(model, BOARD.object_points(), views)
+
+
+def test_jacobian_is_exact():
+    """The solve's analytic sparse Jacobian against central differences of its residuals, for a fixed
+    laser and a stepper laser with the step scale and the axis out of the plane free."""
+    from calib import laser as L
+    from calib.pose import board_pose
+
+    for stepper in (False, True):
+        truth = stepper_laser() if stepper else fixed_laser()
+        board = LARGE_BOARD if stepper else BOARD
+        model, obs = observations(2, truth, laser_steps=(-150, 0, 150) if stepper else (0,),
+                                  tt_steps=np.arange(-622, 623, 311), stripe_points=40, board=board)
+        obj = board.object_points()
+        lm = L._LaserModel(truth.plane, stepper, not stepper, stepper, truth.axis.direction if stepper else None,
+                           truth.axis.point if stepper else None, 1.0, 3200)
+        prob = L._Problem(model, obj, obs, lm)
+        rng = np.random.default_rng(0)
+        x = np.concatenate([lm.x0 + 1e-3 * rng.normal(size=lm.size)]
+                           + [board_pose(model, obj[v.board_ids], v.board_pixels)[0] for v in obs])
+        J = prob.residuals(x, jacobian=True)[1].toarray()
+        Jn = np.empty_like(J)
+        for i in range(len(x)):
+            h = 1e-6 * max(1.0, abs(x[i]))
+            xp, xm = x.copy(), x.copy()
+            xp[i] += h
+            xm[i] -= h
+            Jn[:, i] = (prob.residuals(xp)[0] - prob.residuals(xm)[0]) / (2 * h)
+        scale = np.abs(Jn).max(axis=0) + 1e-9
+        assert np.max(np.abs(J - Jn) / scale) < 1e-5, stepper  # the differences' own error
+        assert np.count_nonzero(J) < 0.5 * J.size  # and sparse: a view's rows touch its own pose only
+
+
+def with_view_errors(views, rng, sigma_px):
+    """The views with each view's stripes moved by one random offset across the line (x), the same
+    for all its pixels: an error a view's pixels share (its speckle, its pose, the print)."""
+    out = []
+    for v in views:
+        dx = rng.normal(0, sigma_px)
+        out.append(LaserView(v.board_pixels, v.board_ids, [Stripe(s.laser_step, s.pixels + [dx, 0.0]) for s in v.stripes],
+                             v.turntable_step))
+    return out
+
+
+def test_sigma_counts_errors_a_view_shares():
+    """Stripe errors shared by a view's pixels (0.3 px per view on top of 0.1 px per pixel): over 24
+    seeds the plane scatters as the covariance clustered by view says (within 30 %), while the white
+    one, which takes the pixels as independent, is several times too small."""
+    truth = fixed_laser()
+    errs, clustered, white, kinds = [], [], [], set()
+    for seed in range(24):
+        model, obs = observations(900 + seed, truth, tt_steps=np.arange(-622, 623, 104))
+        obs = with_view_errors(obs, np.random.default_rng(seed), 0.3)
+        cal = calibrate_laser(model, BOARD.object_points(), obs, camera_uncertainty=False)
+        kinds.add(cal.covariance_kind)
+        point = turntable().point
+        g = np.concatenate([point, [-1.0]])  # the plane's offset where the object stands
+        errs.append(g @ (aligned(cal.laser.plane, truth.plane) - truth.plane))
+        clustered.append(g @ cal.covariance["plane_given_camera"] @ g)
+        white.append(g @ cal.covariance["plane_given_camera_white"] @ g)
+    assert kinds == {"clustered by view"}
+    rms = math.sqrt(np.mean(np.square(errs)))
+    assert 0.7 < rms / math.sqrt(np.mean(clustered)) < 1.3, rms / math.sqrt(np.mean(clustered))
+    assert rms / math.sqrt(np.mean(white)) > 1.8, rms / math.sqrt(np.mean(white))
+
+
+def test_a_bad_view_is_left_out_and_junk_pixels_rejected():
+    """One view's stripe 4 px off (a reflection, a stripe on the wrong surface), and 8 % of every
+    view's stripe pixels thrown 2-6 px off: the view is left out and named, the pixels rejected, and
+    the plane stays within the targets."""
+    truth = fixed_laser()
+    model, obs = observations(5, truth)
+    rng = np.random.default_rng(5)
+    bad = []
+    for k, v in enumerate(obs):
+        stripes = []
+        for s in v.stripes:
+            q = s.pixels.copy()
+            junk = rng.random(len(q)) < 0.08
+            q[junk, 0] += rng.choice([-1, 1], junk.sum()) * rng.uniform(2, 6, junk.sum())
+            if k == 7:
+                q[:, 0] += 4.0
+            stripes.append(Stripe(s.laser_step, q))
+        bad.append(LaserView(v.board_pixels, v.board_ids, stripes, v.turntable_step, f"view{k}"))
+    cal = calibrate_laser(model, BOARD.object_points(), bad)
+    left_out = [p["name"] for p in cal.per_observation if "rejected" in p]
+    assert left_out == ["view7"]
+    n_pix = sum(len(s.pixels) for v in bad for s in v.stripes) - len(bad[7].stripes[0].pixels)
+    assert 0.06 * n_pix < cal.rejected_points["stripe_pixels"] < 0.12 * n_pix
+    assert any("left out" in w for w in cal.warnings)
+    assert normal_angle_deg(cal.laser.plane, truth.plane) < 0.05
+    assert offset_error_at(cal.laser.plane, truth.plane, turntable().point) < 0.05
+    assert abs(cal.laser_rms_px - 0.1) < 0.02
+    # and without rejection the same data is visibly worse
+    raw = calibrate_laser(model, BOARD.object_points(), bad, reject_k=0)
+    assert raw.laser_rms_px > 2 * cal.laser_rms_px
+
+
+def test_stripes_that_fit_no_plane_fail_in_plain_words():
+    """Stripes that are not the laser's (here: scattered 10 px either way): a one-line error, not a plane."""
+    truth = fixed_laser()
+    model, obs = observations(6, truth)
+    rng = np.random.default_rng(6)
+    junk = [LaserView(v.board_pixels, v.board_ids,
+                      [Stripe(s.laser_step, s.pixels + np.column_stack([rng.normal(0, 10, len(s.pixels)),
+                                                                        np.zeros(len(s.pixels))])) for s in v.stripes],
+                      v.turntable_step) for v in obs]
+    with pytest.raises(FabScanError, match="do not fit one plane"):
+        calibrate_laser(model, BOARD.object_points(), junk)
+
+
+def test_iteration_limit_is_reported():
+    truth = fixed_laser()
+    model, obs = observations(7, truth)
+    cal = calibrate_laser(model, BOARD.object_points(), obs, max_iterations=1)
+    assert not cal.converged
+    assert any("iteration limit" in w for w in cal.warnings)
+    assert calibrate_laser(model, BOARD.object_points(), obs).converged
