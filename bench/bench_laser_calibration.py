@@ -8,13 +8,15 @@ the stepper laser at 3 steps, then with the true camera model:
 - times finding the boards and stripes, and the solve;
 - prints the plane's errors against the truth (the normal's angle, the offset where the object
   stands) beside the predicted 1-sigma (given the camera, as `reconstruct` uses it);
-- splits the views into K interleaved subsets, solves each, and prints the scatter of the K planes
-  over their own predicted sigmas: ``sqrt(chi2 / (K - 1))`` per quantity (normal tilt about two
-  axes, offset), pooled — 1 when the sigma is honest (the target is within x1.5) — for the
-  clustered covariance the solve reports and for the white ``(JᵀJ)⁻¹σ²`` one.
+- splits the views into K disjoint subsets (interleaved, then in blocks of turntable angle), solves
+  each, and prints the scatter of the K planes over their own predicted covariances,
+  ``sqrt(chi2 / dof)`` (Mahalanobis over the normal's tilts about two axes and the offset, dof =
+  3 (K - 1)): 1 when the sigma is honest, the target is within x1.5; for the covariance the solve
+  reports (the larger in every direction of the clustered and the white one), the white
+  ``(JᵀJ)⁻¹σ²`` and the one clustered by view.
 
-Run: ``uv run python bench/bench_laser_calibration.py [--views 25,50,100] [--subsets 4] [--preset small]``
-(100 views: ~700 frames to render the first time, about a minute).
+Run: ``uv run python bench/bench_laser_calibration.py [--views 25,50,125] [--subsets 4] [--preset small]``
+(125 angles, 104 views: 875 frames to render the first time, one to two minutes).
 """
 
 from __future__ import annotations
@@ -63,19 +65,18 @@ def plane_quantities(plane: np.ndarray, cov: np.ndarray, ref: np.ndarray, point:
 
 
 def scatter_ratio(values: list[np.ndarray], covs: list[np.ndarray]) -> float:
-    """sqrt(chi2 / dof) of K estimates of the same quantities about their weighted mean, pooled over
-    the quantities: 1 when each estimate's covariance describes its scatter."""
-    V = np.array(values)
-    S = np.array([np.sqrt(np.diag(c)) for c in covs])
-    w = 1 / S**2
-    mean = np.sum(w * V, axis=0) / np.sum(w, axis=0)
-    chi2 = np.sum(((V - mean) / S) ** 2)
-    return math.sqrt(chi2 / (V.size - V.shape[1]))
+    """``sqrt(chi2 / dof)`` of K estimates (q) of the same quantities, each with its covariance (q,q),
+    about their covariance-weighted mean (Mahalanobis, so correlated quantities count once):
+    1 when each estimate's covariance describes its scatter; dof = q (K - 1)."""
+    infos = [np.linalg.inv(c) for c in covs]
+    mean = np.linalg.solve(sum(infos), sum(i @ v for i, v in zip(infos, values)))
+    chi2 = sum(float((v - mean) @ i @ (v - mean)) for v, i in zip(values, infos))
+    return math.sqrt(chi2 / (len(values[0]) * (len(values) - 1)))
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--views", default="25,50,100", help="board angles per capture, comma-separated")
+    ap.add_argument("--views", default="25,50,125", help="board angles per capture, comma-separated")
     ap.add_argument("--subsets", type=int, default=4)
     ap.add_argument("--preset", default="small", choices=("small", "full"))
     ap.add_argument("--seed", type=int, default=0)
@@ -84,7 +85,8 @@ def main() -> int:
     print(f"preset {args.preset}, default scene (stepper laser, 3 steps), true camera; "
           f"{'laser-on-only frames' if args.no_background else 'laser-off frames'}")
     print(f"{'angles':>6} {'views':>5} {'find s':>7} {'solve s':>7} {'normal err':>10} {'sigma':>7} "
-          f"{'offset err':>10} {'sigma':>7}   {'K':>2} scatter/sigma: interleaved (white), blocks (white)")
+          f"{'offset err':>10} {'sigma':>7}   {'K':>2} scatter/sigma: interleaved (white, clustered), "
+          "blocks (white, clustered)")
     for n in [int(v) for v in args.views.split(",")]:
         root = capture(n, args.preset, args.seed, not args.no_background)
         cap = read_capture(root)
@@ -109,16 +111,18 @@ def main() -> int:
         K = args.subsets
         ratios = []
         for split in ("interleaved", "blocks"):
-            vals, covs, covs_w = [], [], []
+            vals, covs, covs_w, covs_c = [], [], [], []
             for i in range(K):
                 sub = used[i::K] if split == "interleaved" else used[i * len(used) // K : (i + 1) * len(used) // K]
                 c = calibrate_laser(model, board.object_points(), sub, stepper=stepper, camera_uncertainty=False)
                 v, cc = plane_quantities(c.laser.plane, c.covariance["plane_given_camera"], ref, point)
                 _, cw = plane_quantities(c.laser.plane, c.covariance["plane_given_camera_white"], ref, point)
+                _, cc2 = plane_quantities(c.laser.plane, c.covariance["plane_given_camera_clustered"], ref, point)
                 vals.append(v)
                 covs.append(cc)
                 covs_w.append(cw)
-            ratios += [scatter_ratio(vals, covs), scatter_ratio(vals, covs_w)]
+                covs_c.append(cc2)
+            ratios += [scatter_ratio(vals, covs), scatter_ratio(vals, covs_w), scatter_ratio(vals, covs_c)]
         print(f"{n:>6} {len(views):>5} {t_find:>7.1f} {t_solve:>7.2f} {normal_err:>9.4f}° {normal_sig:>6.4f}° "
               f"{abs(q[2] - qt[2]):>8.4f}mm {math.sqrt(C[2, 2]):>5.4f}mm   {K:>2} " + " ".join(f"{r:>6.2f}" for r in ratios))
     return 0

@@ -10,12 +10,15 @@ The refinement (:func:`calibrate_laser`) is a sparse least-squares problem: a vi
 depend on its own pose (6 parameters) and on the laser's 3 to 8. Its Jacobian is exact — carried
 through the residuals by forward-mode differentiation in numpy (:mod:`calib.forward_mode`), the lens
 by mrcal's own projection gradients, so every mrcal lens model works — and sparse (scipy CSR, about
-14 non-zeros a row); the Levenberg-Marquardt steps solve the (6·views + 8)-square normal equations.
-Measured on 100 simulated 640x480 views (56k residuals): the exact sparse Jacobian takes 0.05 s, the
-dense finite-difference one it replaces 1.1 s and 0.45 GB; casadi (listed as a dependency, never
-used) evaluates the same Jacobian of the lens-free part alone in 1.2 s through ``Function.map`` and
-cannot differentiate mrcal's lens models, so it is not used here (``bench/bench_laser_calibration.py``,
-``docs/calibration.md``).
+10 non-zeros a row); each Levenberg-Marquardt step solves the normal equations by the Schur
+complement on the laser's parameters (:class:`_NormalEquations`), never a dense system over the
+poses. Measured on 104 simulated 640x480 views (32k residuals, 629 parameters; a shared 2-core
+machine): the whole solve 9.6 s against 123 s for the dense finite-difference Jacobian and MINPACK's
+dense Levenberg-Marquardt it replaces (a 162 MB Jacobian); the exact Jacobian takes 0.24 s.
+casadi, once listed as a dependency and never imported, was measured for the same job and dropped:
+its ``Function.map`` takes 0.37-0.55 s for the lens-free part of the stripe residual's Jacobian
+on 20.9k stripe pixels where numpy's forward mode takes 0.13 s, and it cannot differentiate
+mrcal's lens models (``bench/bench_laser_calibration.py``, ``docs/calibration.md``).
 
 Outliers: residuals beyond ``reject_k`` robust sigmas of their group are dropped, and a view whose
 stripe fits far worse than the others (a stripe on the wrong surface, a bad board pose) is left out
@@ -87,8 +90,9 @@ class LaserCalibration:
     ``laser``: plane at step 0 (and axis for a stepper laser). ``covariance``: ``plane`` (4,4) of
     (nx, ny, nz, d) with the camera's own uncertainty, ``plane_given_camera`` without it, and for a
     stepper laser ``axis_direction`` (3,3), ``axis_point`` (3,3), ``step_scale`` (1,1);
-    ``plane_given_camera_white`` is the same as ``plane_given_camera`` from ``(JᵀJ)⁻¹σ²`` (independent
-    residuals), for comparison. ``covariance_kind``: ``"clustered by view"`` or ``"white"``.
+    ``plane_given_camera_white`` and ``plane_given_camera_clustered`` are the two covariances
+    ``plane_given_camera`` is the larger of (``(JᵀJ)⁻¹σ²``, independent residuals; clustered by view),
+    for comparison. ``covariance_kind``: ``"clustered by view, at least white"`` or ``"white"``.
     ``plane_rms_mm``: RMS distance of the 3D stripe points from the fitted plane(s);
     ``laser_rms_px``/``corner_rms_px``: image residuals of the inliers after refinement;
     ``stripe_noise_px``: the extractor's own centre noise (median over the stripes), or None.
@@ -263,7 +267,7 @@ def clustered_covariance(J: sp.spmatrix, residual: np.ndarray, cluster: np.ndarr
     Jacobian of the shared parameters with its own parameters partialled out (``H_g`` has the rank
     of the shared parameters, so its inverse square root costs a small eigenproblem per cluster).
     A cluster's residuals are shrunk by its own pull on the shared parameters: the plain sandwich
-    (``J_gᵀ r_g``) read the plane's sigma 25 % low on 14 simulated views, the jackknife (CR3,
+    (``J_gᵀ r_g``) read the plane's sigma 25 % low on 14 synthetic views, the jackknife (CR3,
     ``(I − H_g)^-1``) 45 % high; CR2 is unbiased when the errors are independent and equal, and then
     estimates what ``A σ²`` does.
     (:func:`calib.turntable.clustered_covariance` is the plain sandwich, clustered by board point.)
@@ -292,6 +296,24 @@ def clustered_covariance(J: sp.spmatrix, residual: np.ndarray, cluster: np.ndarr
         v = A_SS @ (R.T @ z)
         total += np.outer(v, v)
     return total
+
+
+def larger_in_every_direction(C: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """The covariance that in every direction has the larger variance of ``C`` and ``W`` (n,n), ``W``
+    positive definite: ``L V max(Λ, 1) Vᵀ Lᵀ`` with ``W = L Lᵀ`` and ``L⁻¹ C L⁻ᵀ = V Λ Vᵀ``.
+
+    The clustered covariance from a dozen views is itself noisy — on simulated captures split into
+    subsets of 10-12 views it came out smaller than the white one in some direction often enough that
+    the subsets scattered 1.38 times their sigmas (pooled over 5 captures), against 1.08 for the white
+    one — while the white one misses the errors a view's pixels share (1.97 times too small on
+    synthetic views with such errors, where the clustered one was 1.08). The larger of the two in
+    every direction keeps both within x1.5.
+    """
+    L = np.linalg.cholesky(W)
+    Li = np.linalg.inv(L)
+    lam, V = np.linalg.eigh(Li @ C @ Li.T)
+    B = L @ V
+    return (B * np.maximum(lam, 1.0)) @ B.T
 
 
 class _LaserModel:
@@ -560,8 +582,9 @@ def calibrate_laser(
     :data:`BAD_FIT_PX` px RMS from their lines is refused; residuals far above the stripe's own
     noise, or a solve stopped at its iteration limit, give a warning.
 
-    Covariances come from the Jacobian at the optimum: clustered by view (the sandwich
-    :func:`clustered_covariance`) from :data:`MIN_CLUSTERS` views on, else ``(JᵀJ)⁻¹σ²``.
+    Covariances come from the Jacobian at the optimum: from :data:`MIN_CLUSTERS` views on, the
+    larger in every direction (:func:`larger_in_every_direction`) of the covariance clustered by view
+    (the sandwich :func:`clustered_covariance`) and the white ``(JᵀJ)⁻¹σ²``; with fewer, the white one.
 
     ``axis_in_plane`` (stepper lasers): the axis lies in the laser's plane, as when the line
     generator sits on the motor shaft (FabScan). The axis' tilt and offset out of the plane change
@@ -680,9 +703,10 @@ def calibrate_laser(
                 for j in range(len(active)) if out_frac[j] > 0.3 and j not in {b for b, _ in bad}]
         if not bad or reject_k <= 0 or len(active) - len(bad) < MIN_POSES:
             break
-        worst = max(bad, key=lambda b: view_rms[b[0]])  # one at a time: a bad view inflates the others' residuals
-        rejected_views[active[worst[0]]] = worst[1]
-        del active[worst[0]]
+        # all at once (the median view is not moved by a few bad ones), then solve again without them
+        for j, why in bad:
+            rejected_views[active[j]] = why
+        active = [k for j, k in enumerate(active) if j not in {b for b, _ in bad}]
 
     # --- the result and its covariance ---
     r, J = prob.residuals(x, jacobian=True)
@@ -701,13 +725,12 @@ def calibrate_laser(
     cov_white = A_gg * s2
     in_use = w > 0
     if len(active) >= MIN_CLUSTERS:
-        cov_given = clustered_covariance(Jw[in_use], rw[in_use], prob.view_of_row[in_use], g, A_gg)
-        kind = "clustered by view"
+        cov_clustered = clustered_covariance(Jw[in_use], rw[in_use], prob.view_of_row[in_use], g, A_gg)
+        cov_given = larger_in_every_direction(cov_clustered, cov_white)
+        kind = "clustered by view, at least white"
     else:
-        cov_given = cov_white
+        cov_given = cov_clustered = cov_white
         kind = "white"
-        warnings.append(f"only {len(active)} board poses: the plane's sigma assumes independent stripe pixels and "
-                        f"may be optimistic ({MIN_CLUSTERS} or more poses let it count the errors a view shares)")
     cov = cov_given.copy()
     if camera_uncertainty:
         from calib.camera_calibration import intrinsics_covariance
@@ -724,7 +747,8 @@ def calibrate_laser(
     # given the camera model: what a reconstruction through the same model sees (the camera's own
     # errors then largely cancel: the plane was fitted through the same lens)
     covariance = {"plane": cov_plane, "plane_given_camera": Jp @ cov_given @ Jp.T,
-                  "plane_given_camera_white": Jp @ cov_white @ Jp.T}
+                  "plane_given_camera_white": Jp @ cov_white @ Jp.T,
+                  "plane_given_camera_clustered": Jp @ cov_clustered @ Jp.T}
     axis = None
     axis_sigma = None
     sc = float(scf.v[0])
@@ -812,8 +836,10 @@ def calibrate_laser(
     hits = [len(st.pixels) for k in active for st in views[k].stripes]
     if min(hits) < 30:
         warnings.append(f"the laser hits some boards in only {min(hits)} rows: aim it across the board's middle")
-    if len(active) < 6:
-        warnings.append(f"only {len(active)} board poses with a stripe: 8 or more at varied tilts are recommended")
+    if len(active) < MIN_CLUSTERS:
+        warnings.append(f"only {len(active)} board poses with a stripe: {MIN_CLUSTERS} or more at varied tilts are "
+                        "recommended (with fewer, the plane's sigma takes the stripe pixels as independent and may be "
+                        "optimistic)")
     nsig = float(np.degrees(math.sqrt(max(np.linalg.eigvalsh(cov_plane[:3, :3]).max(), 0))))
     return LaserCalibration(
         laser=laser,

@@ -308,8 +308,8 @@ def laser_observations(
         stripes.setdefault(lid, {}).setdefault(lf.pose_key, []).append(Stripe(int(lf.laser_step), found.pixels, found.noise_px))
     if not stripes:
         named = ", ".join(sorted(set(colours.values())))
-        raise FabScanError(f"{cap.path}: no {named} laser stripe found on the board in any laser frame — is the laser on "
-                           "and aimed at the board, and is its colour right (--laser-colour)?")
+        raise FabScanError(f"{cap.path}: no laser stripe found on the board in any laser frame (looked for {named}) — "
+                           "is the laser on and aimed at the board, and is its colour right (--laser-colour)?")
     views = {
         lid: [LaserView(poses[key][0].pixels, poses[key][0].ids, st, poses[key][0].turntable_step, poses[key][0].file,
                         key[1] if key[0] == "pose" else None)

@@ -287,9 +287,9 @@ def with_view_errors(views, rng, sigma_px):
 def test_sigma_counts_errors_a_view_shares():
     """Stripe errors shared by a view's pixels (0.3 px per view on top of 0.1 px per pixel): over 24
     seeds the plane scatters as the covariance clustered by view says (within 30 %), while the white
-    one, which takes the pixels as independent, is several times too small."""
+    one, which takes the pixels as independent, is about twice too small."""
     truth = fixed_laser()
-    errs, clustered, white, kinds = [], [], [], set()
+    errs, clustered, white, reported, kinds = [], [], [], [], set()
     for seed in range(24):
         model, obs = observations(900 + seed, truth, tt_steps=np.arange(-622, 623, 104))
         obs = with_view_errors(obs, np.random.default_rng(seed), 0.3)
@@ -298,12 +298,17 @@ def test_sigma_counts_errors_a_view_shares():
         point = turntable().point
         g = np.concatenate([point, [-1.0]])  # the plane's offset where the object stands
         errs.append(g @ (aligned(cal.laser.plane, truth.plane) - truth.plane))
-        clustered.append(g @ cal.covariance["plane_given_camera"] @ g)
+        clustered.append(g @ cal.covariance["plane_given_camera_clustered"] @ g)
+        reported.append(g @ cal.covariance["plane_given_camera"] @ g)
         white.append(g @ cal.covariance["plane_given_camera_white"] @ g)
-    assert kinds == {"clustered by view"}
+    assert kinds == {"clustered by view, at least white"}
     rms = math.sqrt(np.mean(np.square(errs)))
+    print(f"offset scatter over the clustered sigma {rms / math.sqrt(np.mean(clustered)):.2f}, "
+          f"over the white one {rms / math.sqrt(np.mean(white)):.2f}")
     assert 0.7 < rms / math.sqrt(np.mean(clustered)) < 1.3, rms / math.sqrt(np.mean(clustered))
     assert rms / math.sqrt(np.mean(white)) > 1.8, rms / math.sqrt(np.mean(white))
+    # what the rig gets: the larger of the two in every direction
+    assert 0.7 < rms / math.sqrt(np.mean(reported)) < 1.3, rms / math.sqrt(np.mean(reported))
 
 
 def test_a_bad_view_is_left_out_and_junk_pixels_rejected():

@@ -79,7 +79,7 @@ def test_green_laser_without_laser_off_frames(captures, tmp_path):
     print(f"green, laser-on only: normal {normal_err:.4f} deg, offset {offset_err:.4f} mm")
     assert normal_err < 0.05 and offset_err < 0.05
     # read in the red channel (the old behaviour) the green stripe is not there
-    with pytest.raises(FabScanError, match="no red laser stripe found"):
+    with pytest.raises(FabScanError, match=r"no laser stripe found on the board .*\(looked for red\)"):
         calibrate_laser_capture(cap, cap / "truth" / "camera.cameramodel", tmp_path / "r2.json", laser_colour="red")
 
 
@@ -230,7 +230,7 @@ def test_bad_input(captures, tmp_path, capsys):
     rc, lines = run_cli(["laser", str(src), "--camera", cam, "-o", str(out), "--board-margin-mm", "-3"], capsys)
     assert rc == 2 and len(lines) == 1 and "board margin must be 0 mm or more" in lines[0]
     rc, lines = run_cli(["laser", str(src), "--camera", cam, "-o", str(out), "--laser-colour", "blue"], capsys)
-    assert rc == 2 and len(lines) == 1 and "no blue laser stripe found" in lines[0]
+    assert rc == 2 and len(lines) == 1 and "(looked for blue)" in lines[0]
     purple = rewrite(src, tmp_path / "purple", lambda doc: doc["lasers"][0].update(colour="purple"))
     rc, lines = run_cli(["laser", str(purple), "--camera", cam, "-o", str(out)], capsys)
     assert rc == 2 and len(lines) == 1 and "colour 'purple' is not one of" in lines[0]
@@ -265,7 +265,7 @@ def test_sigma_matches_the_scatter_of_view_subsets(tmp_path):
         for i in range(4):
             sub = views[i::4] if split == "interleaved" else views[i * len(views) // 4 : (i + 1) * len(views) // 4]
             c = calibrate_laser(model, board.object_points(), sub, stepper=True, camera_uncertainty=False)
-            assert c.covariance_kind == "clustered by view"
+            assert c.covariance_kind == "clustered by view, at least white"
             v, cc = plane_quantities(c.laser.plane, c.covariance["plane_given_camera"], ref, point)
             vals.append(v)
             covs.append(cc)
