@@ -249,6 +249,17 @@ def laser_signal(image: np.ndarray, colour: str | None = None, *, contrast: bool
     return cv2.subtract(np.ascontiguousarray(own), cv2.addWeighted(o1, 0.5, o2, 0.5, 0.0))
 
 
+EDGE_FLANK_RMS = 3.0
+EDGE_FLANK_PEAK = 0.1
+EDGE_CLIMB_PEAK = 0.3
+"""Without a laser-off frame a candidate whose flanks scatter about their line by more than EDGE_FLANK_RMS
+noise sigmas and EDGE_FLANK_PEAK of its peak stands on a step of the scene (an object's rim against the
+dark behind it: the flanks of a step of h scatter by ~h/2) and is dropped: a line across the step is no
+background, and the centre would follow the step (by ~h/A of the stripe's width). A step right under the
+stripe leaves two flat flanks at different levels, which a line joins: the background's climb across the
+stripe over EDGE_CLIMB_PEAK of the peak (and EDGE_FLANK_RMS sigmas) drops the candidate too."""
+
+
 def background_window_px(half_window: int) -> int:
     """Width (px, odd) of the flat first estimate of a laser-on-only frame's background: the fit's
     window, 2*half_window + 1 (a stripe narrower than that is removed, broader structure kept)."""
@@ -298,8 +309,9 @@ def prepare_pair(
     :func:`background_window_px`) for finding candidates; under each candidate the sub-pixel fit then
     sees the background interpolated across the stripe from its flanks
     (:func:`reconstruct.stripe_background.flank_background`, which takes nothing of the stripe and follows
-    a slope exactly). Candidates of one row are ranked by sharpness, not brightness (broad hills of the
-    scene pass a flat opening's threshold too). The noise sigma is measured on the frame alone, from
+    a slope exactly); a candidate whose flanks no line joins (a step of the scene under it) is dropped.
+    Candidates of one row are ranked by sharpness, not brightness (broad hills of the scene pass a flat
+    opening's threshold too). The noise sigma is measured on the frame alone, from
     neighbouring pixels of ``laser - background`` along rows.
     """
     laser = _check_frame("laser", laser)
@@ -334,17 +346,21 @@ def prepare_pair(
     neg = np.clip(d[:, :-1] - d[:, 1:], 0, 255).astype(np.uint8)  # symmetric: the negative half is noise
     sigma = max(_noise_sigma_of(neg) / np.sqrt(2.0), _MIN_NOISE_SIGMA)
 
-    def refine(rows: np.ndarray, cols: np.ndarray, centres: np.ndarray, stripe_sigma: float) -> np.ndarray:
+    def refine(rows: np.ndarray, cols: np.ndarray, centres: np.ndarray, stripe_sigma: float, peaks: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
         from reconstruct.stripe_background import flank_background
 
         out = flat.astype(np.float64)
         hw = max(2, int(half_window))
-        under = flank_background(contrast, rows, cols, centres, 3.0 * stripe_sigma + 1.0, hw)
+        under, rms, climb = flank_background(contrast, rows, cols, centres, 3.0 * stripe_sigma + 1.0, hw)
         cc = cols[:, None] + np.arange(-hw, hw + 1)[None, :]
         ok = np.isfinite(under)
         rr = np.broadcast_to(rows[:, None], cc.shape)
         out[rr[ok], cc[ok]] = under[ok]
-        return np.clip(np.rint(predicted + out), 0, 255).astype(np.uint8)
+        # flanks that no line joins (a step of the scene under the stripe): its centre cannot be told
+        on_edge = ~(rms <= np.maximum(EDGE_FLANK_RMS * sigma, EDGE_FLANK_PEAK * peaks))
+        on_edge |= ~(climb <= np.maximum(EDGE_FLANK_RMS * sigma, EDGE_CLIMB_PEAK * peaks))
+        return np.clip(np.rint(predicted + out), 0, 255).astype(np.uint8), on_edge
 
     return _Pair(own, bg, None, sigma, BACKGROUND_ESTIMATED, refine)
 
@@ -687,10 +703,12 @@ def _ranked_candidates(
         top = sharpness >= best[rr]
         stripe_width = _median(wid[top]) if top.any() else 2.0
         centre = np.where(np.isfinite(first.cols), first.cols, cc)
-        bc = refine(rr, cc, centre, stripe_width)
+        bc, on_edge = refine(rr, cc, centre, stripe_width, amp)
     fit = _fit(lc, bc, rr, cc, half_window, iterations, sigma)
     conf = _confidence(fit, thr, sigma)
     good = fit.ok & (fit.peak > 0.5 * thr)
+    if refine is not None:
+        good &= ~on_edge
     fields = [fit.cols, fit.peak, fit.width, fit.centre_sigma, conf, fit.saturated]
     if not good.all():
         rr = rr[good]
@@ -1002,6 +1020,10 @@ class StripePoints:
 COLUMN_SMOOTH_PX = 5
 """The column pass sees the frames averaged over this many columns along the row (along a shallow stripe)."""
 
+GREY_ALONE_PEAK = 2.0
+"""On a grey laser-on-only frame the column pass keeps a point only when its fitted peak is this many
+detection thresholds (see :func:`extract_stripe`)."""
+
 SHALLOW_SLOPE = 1.0
 """A stripe point is measured along the row where the stripe's slope in the image is at most this (px of
 column per row: steeper than 45 degrees), along the column where it is shallower."""
@@ -1072,6 +1094,16 @@ def extract_stripe(
             keep_c &= shallow[seg_c]
             if keep_c.any():
                 keep_c &= col.width <= 2.5 * _median(col.width[keep_c])
+                # a profile narrower than half the stripe's (the row pass's median width: the optics' and
+                # the sheet's) is a speck of noise the box smoothed, not the sheet; and the fitted peak
+                # must reach the detection threshold itself (a dim stripe's noise-lifted pixels pass it)
+                if len(row):
+                    keep_c &= col.width >= 0.5 * _median(row.width)
+                # without a laser-off frame and without other channels to tell the laser's light from the
+                # scene's, a dim shallow stripe cannot be told from the shading it lies on (a cap's rim under
+                # the room's light): only a stripe well above the noise is kept there
+                grey_alone = background is None and (laser.ndim == 2 or laser.shape[2] == 1)
+                keep_c &= col.peak >= col.threshold * (GREY_ALONE_PEAK if grey_alone else 1.0)
             if keep_c.any() and keep_r.any():
                 from scipy.spatial import cKDTree
 

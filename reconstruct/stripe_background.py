@@ -22,20 +22,25 @@ import numpy as np
 
 
 def flank_background(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, centres: np.ndarray, half_gap: float,
-                     half_window: int, flank_px: int = 8, degree: int = 1) -> np.ndarray:
+                     half_window: int, flank_px: int = 6, degree: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The background under each stripe candidate, interpolated across the stripe from its two flanks.
 
     image: (H,W) float signal, DN; rows, cols: (N,) int, each candidate's row and the integer column its
     fit window is centred on; centres: (N,) float, the stripe's centre (px, a first fit); half_gap:
     samples within this many px of the centre are the stripe (3 stripe sigmas + 1 px) and left out;
-    the flanks are the samples beyond that up to ``half_window + flank_px`` px from ``cols``. A
+    the flanks are the ``flank_px`` samples beyond that on each side (what lies farther from the stripe,
+    such as a step of the scene, does not matter to it). A
     polynomial of ``degree`` (a line or a parabola: slopes and smooth curvature) is fitted to the flanks
     of each row by least squares and evaluated over the fit window ``cols +- half_window``. Nothing of
     the stripe is taken away with the background (unlike an opening), and a background that is a
     polynomial of that degree is followed exactly. A row whose flanks hold fewer than ``degree + 3``
     samples on either side gets NaN.
     Returns (N, 2 half_window + 1) float64: the background at columns ``cols - half_window ..
-    cols + half_window`` (NaN outside the image).
+    cols + half_window`` (NaN outside the image); (N,) float64 the RMS of the flanks about their
+    polynomial (DN): large where the background is no such polynomial across the stripe (a step of the
+    scene's shading beside it); and (N,) float64 how much the polynomial climbs across the stripe's gap
+    (DN): a step of the scene right under the stripe, which no flank can tell from a slope, reads as a
+    steep climb.
     """
     img = np.asarray(image, dtype=np.float64)
     h, w = img.shape
@@ -49,8 +54,8 @@ def flank_background(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, cent
     vals = img[r[:, None], np.clip(col, 0, w - 1)]
     u = (col - c[:, None]).astype(np.float64)  # px from the window's centre
     dist = col - mu[:, None]
-    left = inside & (dist < -half_gap)
-    right = inside & (dist > half_gap)
+    left = inside & (dist < -half_gap) & (dist >= -half_gap - flank_px)
+    right = inside & (dist > half_gap) & (dist <= half_gap + flank_px)
     use = left | right
     X = np.stack([u**j for j in range(degree + 1)], axis=-1) / np.maximum(reach, 1) ** np.arange(degree + 1)
     Wt = use.astype(np.float64)
@@ -64,4 +69,12 @@ def flank_background(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, cent
     ok = (left.sum(axis=1) >= degree + 3) & (right.sum(axis=1) >= degree + 3)
     out[~ok] = np.nan
     out[~inside[:, inner]] = np.nan
-    return out
+    fitted = np.einsum("nki,ni->nk", X, coef)
+    n_use = np.maximum(use.sum(axis=1) - (degree + 1), 1)
+    rms = np.sqrt(np.einsum("nk,nk->n", Wt, (vals - fitted) ** 2) / n_use)
+    # how far the background climbs across the stripe's gap (a step under it reads as a steep line)
+    at = np.column_stack([mu - c - half_gap, mu - c + half_gap])
+    ends = np.stack([np.polynomial.polynomial.polyval(at[:, j] / max(reach, 1), coef.T, tensor=False)
+                     for j in (0, 1)], axis=1)
+    climb = np.abs(ends[:, 1] - ends[:, 0])
+    return out, rms, climb

@@ -505,9 +505,10 @@ def test_laser_on_only_takes_no_chessboard_gap_for_the_stripe() -> None:
     assert np.median(np.abs(alone.cols - x0[alone.rows])) < 1.3 * np.median(np.abs(paired.cols - x0[paired.rows]))
     extra = laser_candidates(laser, None, colour="green", k=3).valid.sum(axis=1) - 1
     assert extra.mean() < 0.05  # nothing else in the rows looks like a stripe
-    # on the grey green channel alone (no other channels to tell white from green) the gaps do compete
+    # on the grey green channel alone (no other channels to tell white from green) the gaps compete, and
+    # lose: rows whose flanks show a step beside or under the stripe are dropped, not measured
     grey = extract_laser_line(np.ascontiguousarray(laser[:, :, 1]), None, dim_ratio=0)
-    assert (np.abs(grey.cols - x0[grey.rows]) > 1.0).sum() > (np.abs(alone.cols - x0[alone.rows]) > 1.0).sum()
+    assert len(grey) >= 250 and (np.abs(grey.cols - x0[grey.rows]) > 1.0).sum() <= 2
 
 
 def test_flank_background_follows_a_slope_and_leaves_the_stripe() -> None:
@@ -517,9 +518,10 @@ def test_flank_background_follows_a_slope_and_leaves_the_stripe() -> None:
     slope = 40.0 + 0.8 * cols
     stripe = 90.0 * np.exp(-0.5 * ((cols - 101.3) / 1.6) ** 2)
     img = np.tile(slope + stripe, (3, 1))
-    under = flank_background(img, np.array([0, 1, 2]), np.array([101, 101, 101]), np.array([101.3] * 3), 5.8, 12)
+    under, rms, climb = flank_background(img, np.array([0, 1, 2]), np.array([101, 101, 101]), np.array([101.3] * 3), 5.8, 12)
+    assert np.all(rms < 0.05)  # a line through the flanks
     assert np.allclose(under, slope[89:114][None, :], atol=0.01)  # the slope (the Gaussian tail beyond 3.6 sigma: 0.1 DN)
-    edge = flank_background(img, np.array([0]), np.array([3]), np.array([3.0]), 5.8, 12)
+    edge, _, _ = flank_background(img, np.array([0]), np.array([3]), np.array([3.0]), 5.8, 12)
     assert np.isnan(edge).all()  # no flank on the left: no estimate
 
 

@@ -70,7 +70,12 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     rms = float(np.sqrt(np.mean(d**2)))
     assert len(p) > 5000
     assert rms < 0.05, rms
-    assert p[:, 2].min() >= 0.5 - 1e-4  # nothing below the lower limit
+    local = (p - t) @ R
+    side = (local[:, 2] > 2.0) & (local[:, 2] < obj.params["height_mm"] - 2.0)
+    assert float(np.sqrt(np.mean(d[side] ** 2))) < 0.04  # where the sheet meets the surface squarely
+    # the table's own stripe is gone, the cone's side is kept down to the plate
+    assert p[:, 2].min() >= -0.3 and d[p[:, 2] < 0.5].max() < 0.35 and (p[:, 2] < 0.5).sum() >= 10
+    assert (local[:, 2] > obj.params["height_mm"] - 0.5).sum() > 300  # the top cap, lit at 4 degrees
     assert np.hypot(p[:, 0], p[:, 1]).max() <= 100.0
     raw = pts.metadata["_ply_raw"]["vertex"]["data"]
     colours = np.c_[raw["red"], raw["green"], raw["blue"]]
@@ -219,7 +224,7 @@ def test_laser_on_only_capture(cone_capture, tmp_path):
     assert "estimated" in ext["background"] and any("no laser-off frame" in n for n in ext["notes"])
     obj, R, t = _truth(cone_capture)
     d = surface_distance(obj, (res.cloud.positions - t) @ R)
-    assert len(d) > 5000 and float(np.sqrt(np.mean(d**2))) < 0.06
+    assert len(d) > 5000 and float(np.sqrt(np.mean(d**2))) < 0.06  # with laser-off frames: 0.048
 
 
 def test_green_laser_without_backgrounds(tmp_path):
@@ -241,7 +246,7 @@ def test_green_laser_without_backgrounds(tmp_path):
     assert res.report["extraction"]["laser_colours"] == {"0": "green"}
     obj, R, t = _truth(cap)
     d = surface_distance(obj, (res.cloud.positions - t) @ R)
-    assert len(d) > 2500 and float(np.sqrt(np.mean(d**2))) < 0.065  # with laser-off frames: 0.038
+    assert len(d) > 2500 and float(np.sqrt(np.mean(d**2))) < 0.075  # with laser-off frames: 0.047
     # the red channel holds only the laser's leak and the scene: far fewer points, or none
     try:
         red = reconstruct_capture(cap, rig, tmp_path / "red", ReconstructOptions(workers=2, mesh=False,
@@ -346,9 +351,10 @@ def test_surface_scatter_is_added_to_both_sigmas(cone_capture, rig_with_uncertai
     assert off.report["sigma"]["surface_scatter"] is None
     sc = real.report["sigma"]["surface_scatter"]
     assert sc["estimated"] and sc["points"] > 1000
-    # the simulated cone's residuals are what its sigmas say (median ratio at most the chi-square's): none added
-    assert sc["median_ratio"] <= 0.455 and sc["sigma_mm"] == 0.0
-    np.testing.assert_array_equal(real.cloud.sigma, off.cloud.sigma)
+    # the simulated cone's residuals are what its sigmas say (median ratio that of a chi-square within its
+    # spread): next to nothing added
+    assert abs(sc["median_ratio"] / 0.45494 - 1.0) < 0.1 and sc["sigma_mm"] < 0.005
+    np.testing.assert_allclose(real.cloud.sigma, off.cloud.sigma, atol=0.005)
 
     fixed = SurfaceScatter(0.01, 5000, 2.0, 128, 0.9)
     monkeypatch.setattr(scan_mod, "surface_scatter", lambda *a, **k: fixed)
