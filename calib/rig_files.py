@@ -183,13 +183,16 @@ def on_one_shade(model: mrcal.cameramodel, rt_cam_board: np.ndarray, board: Boar
     board, so it works on laser-on-only captures (where the board frame may be the laser frame).
     """
     half = np.clip(np.ceil(2.5 * np.nan_to_num(np.asarray(width, float), nan=2.0)), 2, 15).astype(int)
-    hmax = int(half.max()) if len(half) else 2
-    offs = np.arange(-hmax, hmax + 1)
-    q = np.stack([np.asarray(cols, float)[:, None] + offs, np.broadcast_to(np.asarray(rows, float)[:, None], (len(rows), len(offs)))], axis=-1)
+    if not len(half):
+        return np.zeros(0, bool)
+    n = 2 * half + 1
+    start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    point = np.repeat(np.arange(len(half)), n)
+    offs = np.arange(n.sum()) - start[point] - half[point]  # -h..h for each point
+    q = np.column_stack([np.asarray(cols, float)[point] + offs, np.asarray(rows, float)[point]])
     labels = board_shade(board, board_coordinates(model, rt_cam_board, q), margin_mm)
-    centre = labels[:, hmax]
-    in_window = np.abs(offs)[None, :] <= half[:, None]
-    same = np.all((labels == centre[:, None]) | ~in_window, axis=1)
+    centre = labels[start + half]
+    same = np.minimum.reduceat((labels == centre[point]).astype(np.int8), start).astype(bool)
     return same & (centre != SHADE_OFF_BOARD) & (centre != SHADE_PATTERN)
 
 
