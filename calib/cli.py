@@ -111,7 +111,8 @@ def _run_laser(args: argparse.Namespace) -> int:
         _print_laser(lid, c.laser, c.normal_sigma_deg, c.distance_sigma_mm,
                      c.axis_sigma_deg if c.laser.axis is not None else None, f", step scale {c.step_scale:.4f}")
         lr = run.report["lasers"][str(lid)]
-        bg = ", ".join(f"{n} against a {k}" if k == "laser-off frame" else f"{n} {k}" for k, n in lr["backgrounds"].items())
+        bg = ", ".join(f"{n} against a {k}" if k == "laser-off frame" else f"{n} {k}"
+                       for k, n in lr["backgrounds"].items())
         print(f"  {c.laser.colour} laser; {lr['views_used']} board poses used, {lr['views_rejected']} left out; "
               f"stripes: {bg}; sigma {c.covariance_kind}")
         print(f"  residuals: stripe {c.laser_rms_px:.3f} px across the line, corners {c.corner_rms_px:.3f} px, "

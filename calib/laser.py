@@ -366,7 +366,8 @@ class _LaserModel:
         plane0, a, c, sc = self.unpack(x)
         S = len(steps)
         if not self.stepper:
-            return Fwd(np.broadcast_to(plane0.v, (S, 4)), None if plane0.d is None else np.broadcast_to(plane0.d, (S,) + plane0.d.shape))
+            d = None if plane0.d is None else np.broadcast_to(plane0.d, (S,) + plane0.d.shape)
+            return Fwd(np.broadcast_to(plane0.v, (S, 4)), d)
         n, d = plane0[0:3], plane0[3]
         th = sc * (2 * math.pi * np.asarray(steps, float)[:, None] / self.spr)  # (S,1)
         cth, sth = fm.cos(th), fm.sin(th)

@@ -308,7 +308,8 @@ def laser_observations(
             continue
         counts = backgrounds.setdefault(lid, {})
         counts[found.background] = counts.get(found.background, 0) + 1
-        stripes.setdefault(lid, {}).setdefault(lf.pose_key, []).append(Stripe(int(lf.laser_step), found.pixels, found.noise_px))
+        stripe = Stripe(int(lf.laser_step), found.pixels, found.noise_px)
+        stripes.setdefault(lid, {}).setdefault(lf.pose_key, []).append(stripe)
     if not stripes:
         named = ", ".join(sorted(set(colours.values())))
         raise FabScanError(f"{cap.path}: no laser stripe found on the board in any laser frame (looked for {named}) — "
