@@ -310,6 +310,11 @@ def laser_observations(
         counts[found.background] = counts.get(found.background, 0) + 1
         stripe = Stripe(int(lf.laser_step), found.pixels, found.noise_px)
         stripes.setdefault(lid, {}).setdefault(lf.pose_key, []).append(stripe)
+    if without_board and len(without_board) == sum(lf.laser is not None for lf, _ in pairs):
+        lf = next(f for f, _ in pairs if f.file == without_board[0])
+        where = f"pose {lf.pose}" if lf.pose is not None else f"turntable step {lf.turntable_step}"
+        raise FabScanError(f"{cap.path}: no laser frame shares its board pose with a detected board (e.g. {lf.file} at "
+                           f"{where}); a laser frame's board is the board frame with the same pose or turntable step")
     if not stripes:
         named = ", ".join(sorted(set(colours.values())))
         raise FabScanError(f"{cap.path}: no laser stripe found on the board in any laser frame (looked for {named}) — "

@@ -234,6 +234,9 @@ def test_bad_input(captures, tmp_path, capsys):
     purple = rewrite(src, tmp_path / "purple", lambda doc: doc["lasers"][0].update(colour="purple"))
     rc, lines = run_cli(["laser", str(purple), "--camera", cam, "-o", str(out)], capsys)
     assert rc == 2 and len(lines) == 1 and "colour 'purple' is not one of" in lines[0]
+    posed = rewrite(src, tmp_path / "posed", lambda doc: [f.update(pose=7) for f in doc["frames"] if f["role"] == "laser"])
+    rc, lines = run_cli(["laser", str(posed), "--camera", cam, "-o", str(out)], capsys)
+    assert rc == 2 and len(lines) == 1 and "no laser frame shares its board pose with a detected board" in lines[0]
     assert not out.exists()
 
 
