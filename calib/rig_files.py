@@ -8,12 +8,11 @@ results, their covariances and a report (JSON and PNG).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import math
 
 import cv2
 import mrcal
@@ -163,12 +162,12 @@ def board_shade(board: BoardSpec, uv: np.ndarray, margin_mm: float = 0.0) -> np.
             half = 0.5 * float(board.marker_mm)
             label = np.where(squares & (du < half) & (dv < half), SHADE_PATTERN, label)
     else:
-        pts = board.object_points()[:, :2]
+        from scipy.spatial import cKDTree
+
         spacing = s * (math.sqrt(2) if board.type == "acircles" else 1.0)
-        flat = np.nan_to_num(uv.reshape(-1, 2), nan=1e9)
-        d2 = np.min(np.sum((flat[:, None, :] - pts[None]) ** 2, axis=2), axis=1).reshape(u.shape)
+        dist, _ = cKDTree(board.object_points()[:, :2]).query(np.nan_to_num(uv.reshape(-1, 2), nan=1e9))
         label = np.where(squares, 0, label)
-        label = np.where(squares & (d2 < (0.3 * spacing) ** 2), SHADE_PATTERN, label)
+        label = np.where(squares & (dist.reshape(u.shape) < 0.3 * spacing), SHADE_PATTERN, label)
     return label
 
 

@@ -276,3 +276,20 @@ def test_sigma_matches_the_scatter_of_view_subsets(tmp_path):
     ratio = math.sqrt(np.mean(chi2))
     print(f"scatter of the subsets' planes over their predicted sigmas: {ratio:.2f}")
     assert 1 / 1.5 < ratio < 1.5
+
+
+def test_board_shade_labels():
+    """Which printed patch a board-frame point lies on: squares, margin, off the board, pattern."""
+    from calib.boards import parse_board
+    from calib.rig_files import SHADE_MARGIN, SHADE_OFF_BOARD, SHADE_PATTERN, board_shade
+
+    chess = parse_board("chessboard:9x6:15mm")
+    uv = np.array([[1.0, 1.0], [14.0, 14.0], [16.0, 1.0], [-14.0, -14.0], [-16.0, 0.0], [-16.0, 0.0], [np.nan, 1.0]])
+    lab = board_shade(chess, uv, margin_mm=0.0)
+    assert lab[0] == lab[1] != lab[2]  # one square, then its neighbour across the edge at u = 15
+    assert lab[3] >= 0 and lab[4] == SHADE_OFF_BOARD and lab[6] == SHADE_OFF_BOARD  # the outer squares end at -15
+    assert board_shade(chess, uv[4:5], margin_mm=5.0)[0] == SHADE_MARGIN
+    charuco = parse_board("charuco:7x5:30mm:22mm:DICT_4X4_50")
+    assert list(board_shade(charuco, np.array([[15.0, 15.0], [2.0, 2.0]]))) == [SHADE_PATTERN, board_shade(charuco, np.array([[28.0, 28.0]]))[0]]
+    circles = parse_board("circles:4x5:20mm")
+    assert list(board_shade(circles, np.array([[1.0, 1.0], [10.0, 10.0]]))) == [SHADE_PATTERN, 0]
