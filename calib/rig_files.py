@@ -363,9 +363,15 @@ def calibrate_laser_capture(
         meta = lasers_meta.get(lid, {"steps_per_revolution": 3200})
         n_steps = len({s.laser_step for v in views for s in v.stripes})
         stepper = n_steps > 1  # a laser seen at one step only is solved as a fixed plane
-        cals[lid] = calibrate_laser(model, obj, views, stepper=stepper,
-                                    steps_per_revolution=int(meta.get("steps_per_revolution", 3200)),
-                                    fit_step_scale=fit_step_scale and stepper, laser_id=lid, colour=obs.colours[lid])
+        try:
+            cals[lid] = calibrate_laser(model, obj, views, stepper=stepper,
+                                        steps_per_revolution=int(meta.get("steps_per_revolution", 3200)),
+                                        fit_step_scale=fit_step_scale and stepper, laser_id=lid, colour=obs.colours[lid])
+        except FabScanError as e:
+            if not str(e).startswith("only "):
+                raise
+            raise FabScanError(f"{cap.path}: laser {lid}: {e} (looked for a {obs.colours[lid]} stripe: is that the "
+                               "laser's colour? --laser-colour)") from None
         estimated = sum(n for kind, n in obs.backgrounds.get(lid, {}).items() if kind != "laser-off frame")
         if estimated:
             cals[lid].warnings.append(f"{estimated} of {sum(obs.backgrounds[lid].values())} stripes had no laser-off "

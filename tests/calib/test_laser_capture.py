@@ -230,7 +230,8 @@ def test_bad_input(captures, tmp_path, capsys):
     rc, lines = run_cli(["laser", str(src), "--camera", cam, "-o", str(out), "--board-margin-mm", "-3"], capsys)
     assert rc == 2 and len(lines) == 1 and "board margin must be 0 mm or more" in lines[0]
     rc, lines = run_cli(["laser", str(src), "--camera", cam, "-o", str(out), "--laser-colour", "blue"], capsys)
-    assert rc == 2 and len(lines) == 1 and "(looked for blue)" in lines[0]
+    # no stripe at all, or the red laser's leak into blue on too few poses: either way the line names the colour
+    assert rc == 2 and len(lines) == 1 and ("(looked for blue)" in lines[0] or "looked for a blue stripe" in lines[0])
     purple = rewrite(src, tmp_path / "purple", lambda doc: doc["lasers"][0].update(colour="purple"))
     rc, lines = run_cli(["laser", str(purple), "--camera", cam, "-o", str(out)], capsys)
     assert rc == 2 and len(lines) == 1 and "colour 'purple' is not one of" in lines[0]
