@@ -87,9 +87,9 @@ class Capture:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def image(self, frame: Frame, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
-        """Decode one frame's image (uint8, grey (H,W) or BGR (H,W,3))."""
+        """Decode one frame's image (uint8, grey (H,W) or BGR (H,W,3)); see :func:`read_image`."""
         p = self.path / frame.file
-        img = cv2.imread(str(p), flags)
+        img = read_image(p, flags)
         if img is None:
             raise FormatError(f"{p}: missing or not a readable image")
         h, w = img.shape[:2]
@@ -130,6 +130,31 @@ class Capture:
 
     def frames_with_role(self, role: str) -> list[Frame]:
         return [f for f in self.frames if f.role == role]
+
+
+def read_image(path: Path | str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray | None:
+    """A frame's pixels as OpenCV's ``imread(path, flags)`` gives them (BGR channel order), or None when
+    the file is missing or unreadable.
+
+    A PNG read unchanged is decoded by imagecodecs (zlib-ng and libpng's filters, without OpenCV's copies:
+    half the time of ``cv2.imread`` on 1280x960 frames, grey or colour; bench/bench_reconstruct.py), its
+    RGB(A) turned to BGR(A); anything else, and a PNG imagecodecs refuses, by OpenCV.
+    """
+    p = Path(path)
+    if flags == cv2.IMREAD_UNCHANGED and p.suffix.lower() == ".png":
+        try:
+            import imagecodecs
+
+            img = imagecodecs.png_decode(p.read_bytes())
+        except Exception:  # not a PNG imagecodecs reads (or no such file): OpenCV decides
+            img = None
+        if img is not None:
+            if img.ndim == 3 and img.shape[2] in (3, 4):
+                img = np.ascontiguousarray(img[:, :, [2, 1, 0, 3][: img.shape[2]]])
+            elif img.ndim == 3 and img.shape[2] == 1:
+                img = img[:, :, 0]
+            return img
+    return cv2.imread(str(p), flags)
 
 
 def _frame_from_dict(d: dict[str, Any], path: Path, i: int) -> Frame:
