@@ -87,6 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
                            help="positions of a movable laser while scanning, e.g. -100,0,100 (default 0); "
                                 "swept forward and back at alternate turntable positions")
             s.add_argument("--no-texture", action="store_true", help="take no texture frames")
+            s.add_argument("--rig", type=Path, default=None,
+                           help="reconstruct while scanning with this rig (points ready when the last frame is); "
+                                "into --reconstruct")
+            s.add_argument("--reconstruct", type=Path, default=None, metavar="DIR",
+                           help="where the live reconstruction writes (default: OUTPUT-reconstruction)")
             s.add_argument("--laser-frames", choices=("laser", "red", "green", "blue", "colour"), default=None,
                            help="keep laser and background frames as this channel only (default: the laser's "
                                 "colour, the one reconstruct reads, a third of the bytes) or in colour")
@@ -152,6 +157,7 @@ class Progress:
         self.t0 = time.monotonic()
         self.first: int | None = None
         self.shown = False
+        self.points = None  # a callable: points so far of a live reconstruction
 
     def frame(self, turntable_step: int, steps_per_revolution: int) -> None:
         self.angle = 360.0 * turntable_step / steps_per_revolution
@@ -168,6 +174,8 @@ class Progress:
         if taken > 0 and elapsed > 0:
             left = (total - done) * elapsed / taken
             text += f"  {taken / elapsed:.1f} fr/s  left {int(left) // 60}:{int(left) % 60:02d}"
+        if self.points is not None:
+            text += f"  {self.points():,} points"
         return text
 
     def __call__(self, done: int, total: int) -> None:
@@ -233,6 +241,17 @@ def main(argv: list[str] | None = None) -> int:
     options = _sequence_options(args)
     progress = Progress(args.kind)
     device = "sim"
+    live = None
+    if args.kind == "scan" and (args.rig is not None or args.reconstruct is not None):
+        if args.rig is None:
+            print("acquire: error: --reconstruct needs the rig to reconstruct with: give --rig rig.json", file=sys.stderr)
+            return 2
+        from reconstruct.live import LiveFeeder
+        from reconstruct.scan import ReconstructOptions
+
+        out_dir = args.reconstruct or Path(f"{str(args.output).rstrip('/')}-reconstruction")
+        live = LiveFeeder(args.output, args.rig, out_dir, ReconstructOptions(progress=False))
+        progress.points = lambda: live.points
     # a capture already there and not ours to continue is not this run's to offer resuming
     args.writes = args.resume or args.overwrite or not (Path(args.output) / "capture.json").exists()
     try:
@@ -242,24 +261,47 @@ def main(argv: list[str] | None = None) -> int:
 
             summary = simulate_capture(
                 args.kind, args.output, scene=args.scene, preset=args.preset, seed=args.seed,
-                resume=args.resume, overwrite=args.overwrite, progress=progress, **options,
+                resume=args.resume, overwrite=args.overwrite, progress=progress, on_image=live, **options,
             )
         else:
-            summary = _hardware(args, device, options, progress)
+            summary = _hardware(args, device, options, progress, live)
     except FabScanError as e:
         progress.end()
-        print(f"acquire: error: {e}{_kept(args)}", file=sys.stderr)
+        print(f"acquire: error: {e}{_kept(args)}{_partial(live)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         progress.end()
-        print(f"acquire: interrupted{_kept(args) or '; nothing was written'}", file=sys.stderr)
+        print(f"acquire: interrupted{_kept(args) or '; nothing was written'}{_partial(live)}", file=sys.stderr)
         return 130
     progress.end()
     resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
     truth = f"; ground truth in {summary.path / 'truth'}" if device == "sim" else ""
     print(f"{summary.kind}: {summary.frames_taken} frames taken{resumed}, {summary.frames_total} in "
           f"{summary.path} ({summary.seconds:.1f} s){truth}")
+    if live is not None and live.reconstruction is not None:
+        from calib.errors import run_user_command
+        from reconstruct.cli import summary as reconstruct_summary
+
+        def finish() -> int:
+            t = time.perf_counter()
+            res = live.reconstruction.finish()
+            print(f"live reconstruction: finished {time.perf_counter() - t:.1f} s after the last frame")
+            print(reconstruct_summary(res))
+            return 0 if res.mesh_ok else 1
+
+        return run_user_command("acquire scan", finish)
     return 0
+
+
+def _partial(live) -> str:
+    """'; the points so far are in DIR (partial)' after a failed live scan, once they are written."""
+    if live is None or live.reconstruction is None:
+        return ""
+    try:
+        res = live.reconstruction.finish_partial()
+    except FabScanError:
+        return ""
+    return "" if res is None else f"; the {len(res.cloud):,} points so far are in {res.points_path.parent} (partial)"
 
 
 def _kept(args: argparse.Namespace) -> str:
@@ -277,7 +319,7 @@ def _kept(args: argparse.Namespace) -> str:
     return f"; the {n} frames so far are kept: continue with acquire {args.kind} -o {args.output} --resume"
 
 
-def _hardware(args: argparse.Namespace, device: str, options: dict, progress: Progress):
+def _hardware(args: argparse.Namespace, device: str, options: dict, progress: Progress, on_image=None):
     from acquire.hardware import hardware_capture
     from acquire.sequences import preset_options
     from calib.boards import parse_board
@@ -296,7 +338,8 @@ def _hardware(args: argparse.Namespace, device: str, options: dict, progress: Pr
     if args.size is not None:
         scanner_options["size"] = args.size
     return hardware_capture(args.kind, args.output, port, args.camera, opts, board=board, resume=args.resume,
-                            overwrite=args.overwrite, progress=progress, on_frame=on_frame, **scanner_options)
+                            overwrite=args.overwrite, progress=progress, on_frame=on_frame, on_image=on_image,
+                            **scanner_options)
 
 
 if __name__ == "__main__":

@@ -188,6 +188,7 @@ def hardware_capture(
     progress: Callable[[int, int], None] | None = None,
     on_frame: Callable[[Frame, Shot], None] | None = None,
     stop_after: int | None = None,
+    on_image: Callable[[Frame, Any], None] | None = None,
     **scanner_options: Any,
 ) -> CaptureSummary:
     """Make a capture of ``kind`` with the FabScan on ``port`` and ``camera`` (see :func:`open_scanner`).
@@ -218,6 +219,6 @@ def hardware_capture(
             w, h = scanner.image_size
             raise FabScanError(f"{out}: the capture is {size[0]}x{size[1]} px but the camera delivers {w}x{h}")
         return run_capture(kind, scanner, out, options, board=board, resume=resume, overwrite=overwrite,
-                           on_frame=on_frame, progress=progress, stop_after=stop_after)
+                           on_frame=on_frame, progress=progress, stop_after=stop_after, on_image=on_image)
     finally:
         scanner.close()

@@ -264,6 +264,7 @@ def run_capture(
     resume: bool = False,
     overwrite: bool = False,
     on_frame: Callable[[Frame, Shot], None] | None = None,
+    on_image: Callable[[Frame, np.ndarray], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
     stop_after: int | None = None,
 ) -> CaptureSummary:
@@ -272,7 +273,8 @@ def run_capture(
     ``board`` is required for calibration kinds (its spec goes to ``capture.json``).
     ``resume`` continues an interrupted capture with the options it was started with (the
     scanner must still be where the capture left it). ``on_frame(frame, shot)`` is called after
-    each recorded frame, ``progress(done, total)`` too. ``stop_after`` ends the run after that
+    each recorded frame, ``on_image(frame, image)`` too with the image as stored (a live reconstruction,
+    :mod:`reconstruct.live`), and ``progress(done, total)``. ``stop_after`` ends the run after that
     many new frames (to test interruptions). Lasers and light are switched off at the end.
     """
     out = Path(out)
@@ -382,6 +384,8 @@ def run_capture(
             taken += 1
             if on_frame is not None:
                 on_frame(frame, shot)
+            if on_image is not None:
+                on_image(frame, image)
             if progress is not None:
                 progress(len(done) + taken, len(plan))
     finally:

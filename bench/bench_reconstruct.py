@@ -1,6 +1,10 @@
 """Reconstruction: speed and peak memory of a 400-step scan, and accuracy against the simulated truth.
 
-Run: uv run python bench/bench_reconstruct.py [--skip-accuracy] [--workers N] [--two-lasers]
+Run: uv run python bench/bench_reconstruct.py [--skip-accuracy] [--workers N] [--two-lasers] [--colour]
+
+First, colour frames as a webcam gives them (800 BGR PNGs, the simulator's colour mode with its noise): ours
+against the Horus method (threshold, blur, centroid; one thread, as Horus runs) on the same frames in the
+same run, with the ratio and both clouds' RMS from the true cone (``--colour``: only that).
 
 Captures are simulated once and cached under $FABSCAN_BENCH_CACHE (default /tmp/fabscan-bench), never in
 the repository: the cone at the full preset, 400 steps, no texture (800 PNG frames, 1280x960; minutes to
@@ -30,6 +34,8 @@ sys.path.insert(0, str(REPO))
 CACHE = Path(os.environ.get("FABSCAN_BENCH_CACHE", "/tmp/fabscan-bench"))
 CAPTURES = {
     "cone-full-400": dict(scene=REPO / "datasets" / "scenes" / "cone.toml", scan_positions=400, texture=False),
+    "cone-full-400-colour": dict(scene=REPO / "datasets" / "scenes" / "cone.toml", scan_positions=400, texture=False,
+                                 laser_frames="colour"),
     "bunny-full-200": dict(scene=REPO / "datasets" / "scenes" / "bunny.toml", scan_positions=200, texture=False),
     "bunny-two-lasers-200": dict(scene=REPO / "datasets" / "scenes" / "bunny-two-lasers.toml", scan_positions=200,
                                  texture=False),
@@ -64,6 +70,35 @@ def child(cap: str, rig: str, out: str, parallel: str, workers: int, mesh: bool)
     print(json.dumps({"wall": wall, "seconds": res.report["seconds"], "counts": res.report["counts"],
                       "mesh": res.report["mesh"], "maxrss_mb": (self_kb + kids_kb) / 1024.0,
                       "points": str(res.points_path), "mesh_path": str(res.mesh_path)}))
+
+
+def horus_child(cap: str, rig: str) -> None:
+    """The Horus method on the same frames, one thread as Horus runs it: cv2.imread of every laser and
+    background frame, its threshold-blur-centroid segmentation (bench/horus_baseline.py), and the same
+    ray-plane triangulation as ours (no sigma); prints its wall time and points (turntable frame) as JSON."""
+    import cv2
+
+    from acquire.capture import read_capture
+    from calib.rig import read_rig
+    from horus_baseline import horus_laser_line
+    from reconstruct.triangulate import Triangulator
+
+    cv2.setNumThreads(1)
+    capture = read_capture(cap)
+    tri = Triangulator(read_rig(rig), with_sigma=False)
+    t = time.perf_counter()
+    pts = []
+    for lf, bf in capture.laser_pairs():
+        laser = cv2.imread(str(capture.path / lf.file), cv2.IMREAD_UNCHANGED)
+        background = cv2.imread(str(capture.path / bf.file), cv2.IMREAD_UNCHANGED)
+        rows, cols = horus_laser_line(laser, background)
+        pts.append(tri.triangulate(np.c_[cols, rows.astype(float)], lf.laser, lf.laser_step, lf.turntable_step).positions)
+    wall = time.perf_counter() - t
+    p = np.concatenate(pts)
+    p = p[p[:, 2] >= 0.5]  # Horus's lower limit
+    out = Path(rig).parent.parent / "horus-points.npy"
+    np.save(out, p)
+    print(json.dumps({"wall": wall, "points": str(out), "count": len(p)}))
 
 
 def run_child(cap: Path, rig: Path, out: Path, parallel: str, workers: int, mesh: bool = True) -> dict:
@@ -120,6 +155,35 @@ def accuracy(cap: Path, r: dict) -> dict:
     return out
 
 
+def colour_vs_horus(console, workers: int) -> None:
+    """Points from 800 colour frames as a webcam gives them (the simulator's BGR frames with its noise),
+    ours (``workers`` threads, no mesh) against the Horus method (one thread) in the same run, and both
+    against the true cone."""
+    from acquire.sim.objects import load_object, surface_distance
+
+    cap = capture("cone-full-400-colour")
+    rig = cap / "truth" / "rig.json"
+    ours = run_child(cap, rig, CACHE / "out" / "colour", "thread", workers, mesh=False)
+    p = subprocess.run([sys.executable, __file__, "--horus-child", str(cap), str(rig)], capture_output=True, text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"horus child failed: {p.stderr.strip()[-2000:]}")
+    horus = json.loads(p.stdout.strip().splitlines()[-1])
+    doc = json.loads((cap / "truth" / "object.json").read_text())
+    obj = load_object(doc["object"]["source"])
+    R, t = np.array(doc["R_table_object"]), np.array(doc["t_table_object"])
+    import trimesh
+
+    ours_p = np.asarray(trimesh.load(ours["points"]).vertices, dtype=float)
+    rms = {name: float(np.sqrt(np.mean(surface_distance(obj, (q - t) @ R) ** 2)))
+           for name, q in (("ours", ours_p), ("horus", np.load(horus["points"])))}
+    ws = ours["seconds"]["triangulate_wall"]
+    console.print(f"800 colour frames 1280x960 (BGR PNG, {sum(f.stat().st_size for f in (cap / 'frames').glob('*.png')) / 1e9:.2f} GB): "
+                  f"ours {ws:.1f} s for the points ({workers} threads; {ours['wall']:.1f} s the whole run without "
+                  f"mesh), {ours['counts']['kept']:,} points, {rms['ours']:.4f} mm RMS from the true cone; the Horus "
+                  f"method {horus['wall']:.1f} s (one thread), {horus['count']:,} points, {rms['horus']:.4f} mm RMS: "
+                  f"ours {horus['wall'] / ws:.2f}x as fast")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--child", nargs=6, metavar=("CAP", "RIG", "OUT", "PARALLEL", "WORKERS", "MESH"))
@@ -127,16 +191,25 @@ def main() -> None:
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--two-lasers", action="store_true",
                     help="also the bunny with a second laser (datasets/scenes/bunny-two-lasers.toml; minutes to simulate)")
+    ap.add_argument("--horus-child", nargs=2, metavar=("CAP", "RIG"), help=argparse.SUPPRESS)
+    ap.add_argument("--colour", action="store_true",
+                    help="only the colour webcam-like frames: ours against the Horus method on the same 800 BGR PNGs")
     args = ap.parse_args()
     if args.child:
         c = args.child
         child(c[0], c[1], c[2], c[3], int(c[4]), c[5] == "1")
+        return
+    if args.horus_child:
+        horus_child(*args.horus_child)
         return
     from rich.console import Console
     from rich.table import Table
 
     console = Console(width=150)
     console.print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} (shared)")
+    colour_vs_horus(console, args.workers)
+    if args.colour:
+        return
     cone = capture("cone-full-400")
     rig = cone / "truth" / "rig.json"
     runs = {}

@@ -10,8 +10,10 @@ frames, extract the stripe, triangulate and colour it, and return only the point
 unit, so memory stays at a few frames per worker whatever the length of the scan.
 
 All points are in the turntable frame at step 0, mm (origin where the axis meets the table, z up).
-Output files go into a temporary folder inside ``out_dir`` and are renamed into place at the end, the
-report last; on any failure the temporary folder is removed, so nothing half-written is left behind.
+Output files are written into a temporary folder inside ``out_dir`` and renamed into place: the points as
+soon as they are ready (an earlier run's report and mesh removed first), then the mesh, the report last; the
+report names this run's files, and a folder without one holds an unfinished run. On any failure the
+temporary folder is removed, so nothing half-written is left behind.
 """
 
 from __future__ import annotations
@@ -250,6 +252,7 @@ class _Unit:
     turntable_step: int
     pairs: tuple[tuple[Frame, Frame | None], ...]
     texture: Frame | None
+    images: dict[str, np.ndarray] | None = field(default=None, compare=False)  # by file: frames in memory (live)
 
 
 @dataclass
@@ -328,11 +331,15 @@ class _Worker:
         backgrounds: dict[str, np.ndarray] = {}
         pos, pix, frm, las, covs, noi, dim, seg = [], [], [], [], [], [], [], []
         pixels_in = dropped = estimated = 0
+        def image(f: Frame) -> np.ndarray:
+            held = None if unit.images is None else unit.images.get(f.file)
+            return held if held is not None else self.capture.image(f)
+
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
             if bf is not None and bf.file not in backgrounds:
-                backgrounds[bf.file] = self.capture.image(bf)
-            laser_img = self.capture.image(lf)
+                backgrounds[bf.file] = image(bf)
+            laser_img = image(lf)
             t1 = time.perf_counter()
             colour = self.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
             line = extract_stripe(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
@@ -367,7 +374,7 @@ class _Worker:
         colors = None
         if unit.texture is not None and len(positions):
             t0 = time.perf_counter()
-            tex = self.capture.image(unit.texture)
+            tex = image(unit.texture)
             if unit.texture.turntable_step == unit.turntable_step:
                 uv = pixel  # the same table position: the same pixel sees the same point
             else:
@@ -470,26 +477,36 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     """:func:`triangulate_capture` without the worst-direction sigma (the points keep their covariance;
     `reconstruct` takes the sigma along the normal from it once the normals are known)."""
     units = _units(scan, options.colour)
-    n_frames = len(scan.pairs)
     chunks: list[_UnitResult] = []
-    counts = {"laser_frames": n_frames, "turntable_steps": len(units), "stripe_pixels": 0,
-              "dropped_degenerate": 0, "triangulated": 0, "estimated_background": 0}
-    seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
+    points = 0
     t0 = time.perf_counter()
     own = progress is None
     progress = progress or _Progress(options.progress)
     with progress if own else _nullcontext():
-        task = progress.task("triangulate", n_frames, "0 points")
+        task = progress.task("triangulate", len(scan.pairs), "0 points")
         for res in _map_units(scan, units, options):
             chunks.append(res)
-            counts["stripe_pixels"] += res.stripe_pixels
-            counts["dropped_degenerate"] += res.dropped_degenerate
-            counts["estimated_background"] += res.estimated_background
-            counts["triangulated"] += len(res.positions)
-            for k in seconds:
-                seconds[k] += res.seconds.get(k, 0.0)
-            progress.update(task, advance=res.frames, info=f"{counts['triangulated']:,} points")
-    wall = time.perf_counter() - t0
+            points += len(res.positions)
+            progress.update(task, advance=res.frames, info=f"{points:,} points")
+    return collect_units(scan, chunks, len(units), time.perf_counter() - t0)
+
+
+def collect_units(scan: ScanInput, chunks: list[_UnitResult], n_units: int, wall: float
+                  ) -> tuple[PointCloud, dict[str, Any]]:
+    """The raw cloud and the stage's counts from the work units' results (in turntable-step order), as
+    :func:`triangulate_capture` makes them; ``wall`` the stage's seconds. Raises FabScanError when no
+    laser line was found."""
+    n_frames = sum(c.frames for c in chunks)
+    counts = {"laser_frames": n_frames, "turntable_steps": n_units, "stripe_pixels": 0,
+              "dropped_degenerate": 0, "triangulated": 0, "estimated_background": 0}
+    seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
+    for res in chunks:
+        counts["stripe_pixels"] += res.stripe_pixels
+        counts["dropped_degenerate"] += res.dropped_degenerate
+        counts["estimated_background"] += res.estimated_background
+        counts["triangulated"] += len(res.positions)
+        for k in seconds:
+            seconds[k] += res.seconds.get(k, 0.0)
     if counts["triangulated"] == 0:
         raise FabScanError(f"{scan.capture.path}: no laser line found in any of its {n_frames} laser frames "
                            f"({_colour_hint(scan)}laser off, or nothing on the table?)")
@@ -734,7 +751,8 @@ def _mesh_depths(cloud: PointCloud, options: ReconstructOptions) -> list[int]:
 
 
 def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: Path | str,
-                        options: ReconstructOptions | None = None) -> ReconstructResult:
+                        options: ReconstructOptions | None = None,
+                        triangulated: tuple[PointCloud, dict[str, Any]] | None = None) -> ReconstructResult:
     """Reconstruct a scan capture with a rig into ``out_dir``: points, mesh and ``reconstruct-report.json``.
 
     Files (mm, turntable frame; see :data:`POINT_FORMATS`, :data:`MESH_FORMATS`): ``points.ply`` (or
@@ -742,6 +760,8 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     in the report) and the report. The mesh is written only when its check passes; otherwise the points
     and the report are written, the report says why, and ``result.mesh_ok`` is False.
     Raises FabScanError (one line) on bad input or an empty result, leaving no partial files.
+    ``triangulated``: the raw cloud and its stage's stats when they were made already (a live scan,
+    :mod:`reconstruct.live`); the capture is then not decoded again.
     """
     options = options or ReconstructOptions()
     options.check()
@@ -758,7 +778,7 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
         raise FabScanError(f"cannot create the output folder {out_dir}: {e.strerror or e}") from None
     tmp = Path(tempfile.mkdtemp(prefix=".reconstruct-", suffix=".part", dir=out_dir))
     try:
-        result = _run(scan, out_dir, tmp, options, seconds, t_start)
+        result = _run(scan, out_dir, tmp, options, seconds, t_start, triangulated)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         if created:
@@ -784,12 +804,12 @@ def _without_dimmed(cloud: PointCloud) -> PointCloud:
 
 
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
-         t_start: float) -> ReconstructResult:
+         t_start: float, triangulated: tuple[PointCloud, dict[str, Any]] | None = None) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
     from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan, orient_normals_to_viewpoints
 
     with _Progress(options.progress) as progress:
-        raw, stats = _triangulate_all(scan, options, progress)
+        raw, stats = triangulated if triangulated is not None else _triangulate_all(scan, options, progress)
         seconds.update(stats["seconds"])
         counts = dict(stats["counts"])
         t = time.perf_counter()
@@ -845,7 +865,15 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         fmt_name, ascii_pts = POINT_FORMATS[options.point_format]
         t = time.perf_counter()
         write_point_cloud(tmp / fmt_name, cloud, ascii=ascii_pts)
+        # the points are published before the mesh is made (a live scan's are ready at once): the earlier
+        # run's report and mesh go first, so that the report, written last, always names this run's files
+        (out_dir / "reconstruct-report.json").unlink(missing_ok=True)
+        for name, _ in MESH_FORMATS.values():
+            (out_dir / name).unlink(missing_ok=True)
+        points_path = out_dir / fmt_name
+        os.replace(tmp / fmt_name, points_path)
         seconds["write_points"] = time.perf_counter() - t
+        seconds["points_ready"] = time.perf_counter() - t_start
 
         mesh = None
         mesh_info: dict[str, Any] = {"requested": options.mesh}
@@ -920,14 +948,10 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "seconds": seconds,
     }
     write_json_atomic(tmp / "reconstruct-report.json", report)
-    points_path = out_dir / fmt_name
-    os.replace(tmp / fmt_name, points_path)
     mesh_path = None
     if mesh_name is not None:
         mesh_path = out_dir / mesh_name
         os.replace(tmp / mesh_name, mesh_path)
-    elif options.mesh:  # a mesh of an earlier run must not pass for this run's
-        (out_dir / MESH_FORMATS[options.mesh_format][0]).unlink(missing_ok=True)
     report_path = out_dir / "reconstruct-report.json"
     os.replace(tmp / "reconstruct-report.json", report_path)
     return ReconstructResult(points_path, mesh_path, report_path, cloud, mesh, report, meshed)

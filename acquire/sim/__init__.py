@@ -32,12 +32,14 @@ def simulate_capture(
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
     stop_after: int | None = None,
+    on_image: Callable[[Frame, Any], None] | None = None,
     **options: Any,
 ) -> CaptureSummary:
     """Make a capture of ``kind`` with the simulated scanner, and its ``truth/``.
 
     ``scene`` is a scene file (default :data:`DEFAULT_SCENE`); ``preset`` ``full`` or
-    ``small`` sets the image size and the sequence's defaults; ``options`` override
+    ``small`` sets the image size and the sequence's defaults; ``on_image(frame, image)`` gets every frame
+    recorded with its image as stored (a live reconstruction); ``options`` override
     :class:`acquire.sequences.SequenceOptions` fields (None values are ignored). On
     ``resume`` the capture's own preset, seed and scene are used.
     """
@@ -67,7 +69,7 @@ def simulate_capture(
     board = device.marker_spec if kind == "turntable-calibration" and device.marker_spec is not None else device.board_spec
     summary = run_capture(
         kind, device, out, opts, board=board, resume=resume, overwrite=overwrite,
-        on_frame=on_frame, progress=progress, stop_after=stop_after,
+        on_frame=on_frame, progress=progress, stop_after=stop_after, on_image=on_image,
     )
     if not started:
         write_static_truth(out, device.scene)
