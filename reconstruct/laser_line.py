@@ -463,10 +463,10 @@ def _noise_sigma_of(neg: np.ndarray) -> float:
     sigma = np.sqrt(2.0 * cv2.norm(neg, cv2.NORM_L2SQR) / neg.size)
     clip = 5.0 * sigma
     if sigma > 0 and cv2.minMaxLoc(neg)[1] > clip:
-        # Changes of the scene: values beyond 5 sigma count as 5 sigma (second pass).
-        v = neg.reshape(-1).astype(np.float64)
-        np.minimum(v, clip, out=v)
-        sigma = np.sqrt(2.0 * float(v @ v) / neg.size)
+        # Changes of the scene: values beyond 5 sigma count as 5 sigma (second pass; in OpenCV, not a BLAS
+        # dot product, whose threads cost milliseconds on a busy machine).
+        v = cv2.min(neg.astype(np.float32), float(clip))
+        sigma = np.sqrt(2.0 * cv2.norm(v, cv2.NORM_L2SQR) / neg.size)
     return max(float(sigma), _MIN_NOISE_SIGMA)
 
 
@@ -1077,8 +1077,14 @@ def extract_stripe(
         # along the stripe (the rows of a shallow stripe) a 5 px box lifts a dim stripe's signal to noise
         # by 2.2x without moving its centre across (the box is symmetric about the centre column)
         k = (COLUMN_SMOOTH_PX, 1)
-        lt = cv2.transpose(cv2.blur(_check_frame("laser", laser), k))
-        bt = None if background is None else cv2.transpose(cv2.blur(_check_frame("background", background), k))
+        lc, bc, kw_c = _check_frame("laser", laser), background, {}
+        if background is not None and lc.ndim == 3 and lc.shape[2] > 1:
+            # a colour pair: only the laser's signal goes on (a third of the pixels to smooth and turn)
+            pair = prepare_pair(lc, background, kwargs.get("colour"), kwargs.get("channel"))
+            lc, bc = laser_channel_pair(pair.laser, pair.background, pair.channel)
+            kw_c = {"colour": None, "channel": None}
+        lt = cv2.transpose(cv2.blur(np.ascontiguousarray(lc), k))
+        bt = None if bc is None else cv2.transpose(cv2.blur(np.ascontiguousarray(bc), k))
         # the column pass looks where the row pass found no steep stripe (a steep stripe crossing a column is
         # a plateau along it: many candidates, no centre), which also keeps its cost to the shallow parts
         h, w = laser.shape[:2]
@@ -1091,7 +1097,7 @@ def extract_stripe(
             free[rr[inside], cc[inside]] = False
         mt = np.ascontiguousarray(free.T)
         # the box makes runs of its own width out of single specks of noise: the run a piece needs grows by it
-        kw = dict(kwargs)
+        kw = {**kwargs, **kw_c}
         kw["min_run"] = int(kwargs.get("min_run", 5)) + COLUMN_SMOOTH_PX - 1
         col = extract_laser_line(lt, bt, mask=mt, **kw)
         if len(col):

@@ -67,7 +67,12 @@ class LiveReconstruction:
         colours, _ = laser_colours(capture, rig, self.options.laser_colour)
         self._frame_index: dict[str, int] = {}
         self._worker = _Worker(capture, rig, self._frame_index, self.options, colours)
+        # what the workers and finish need, imported now and not after the last frame (trimesh alone: ~1.5 s)
+        import trimesh.exchange.ply  # noqa: F401  the points' writer
+        import reconstruct.export  # noqa: F401
+        import reconstruct.mesh  # noqa: F401
         import reconstruct.stripe_fit  # noqa: F401  the compiled fit, loaded before the threads need it
+        import reconstruct.table  # noqa: F401
 
         workers = self.options.workers or os.cpu_count() or 1
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="live-reconstruct")
