@@ -16,7 +16,7 @@ PROG = "reconstruct"
 
 
 def _parser() -> argparse.ArgumentParser:
-    from reconstruct.scan import MESH_FORMATS, POINT_FORMATS
+    from reconstruct.formats import MESH_FORMATS, POINT_FORMATS
 
     p = argparse.ArgumentParser(
         prog=PROG,

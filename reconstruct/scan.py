@@ -56,9 +56,7 @@ __all__ = [
 ]
 
 REPORT_FORMAT = "fabscan.reconstruct-report/1"
-POINT_FORMATS = {"ply": ("points.ply", False), "ply-ascii": ("points.ply", True),
-                 "pcd": ("points.pcd", False), "pts": ("points.pts", False)}
-MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False)}
+from reconstruct.formats import MESH_FORMATS, POINT_FORMATS  # noqa: E402  (re-exported)
 DEFAULT_ROI_RADIUS_MM = 100.0  # the FabScan turntable's radius
 
 
