@@ -94,6 +94,21 @@ class LiveReconstruction:
         """Points triangulated so far (before any filter)."""
         return self._points
 
+    def points_so_far(self, max_points: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The points triangulated so far, unfiltered: positions (N,3) mm in the turntable frame and their
+        colours (N,3) uint8 RGB or None, in capture order; at most ``max_points`` (evenly thinned), for a
+        display that grows with the scan."""
+        done = [f.result() for f in list(self._futures) if f.done() and f.exception() is None]
+        done = [r for r in done if len(r.positions)]
+        if not done:
+            return np.empty((0, 3)), None
+        pos = np.concatenate([r.positions for r in done])
+        col = np.concatenate([r.colors for r in done]) if all(r.colors is not None for r in done) else None
+        if max_points is not None and len(pos) > max_points:
+            pick = np.linspace(0, len(pos) - 1, int(max_points)).astype(np.intp)
+            pos, col = pos[pick], None if col is None else col[pick]
+        return pos, col
+
     def add_existing(self) -> int:
         """Feed the frames the capture already holds (a resumed scan), read from disk by the workers; how many."""
         frames = read_capture(self.capture_dir).frames

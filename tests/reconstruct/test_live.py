@@ -37,6 +37,8 @@ def test_live_gives_the_offline_points(rig, tmp_path):
     feed = LiveFeeder(tmp_path / "cap", rig, tmp_path / "live", ReconstructOptions(**OPTS))
     simulate_capture("scan", tmp_path / "cap", preset="small", seed=4, scan_positions=20, on_image=feed)
     assert feed.points > 1000  # triangulated while the capture ran
+    so_far, colours = feed.reconstruction.points_so_far(max_points=500)
+    assert len(so_far) == 500 and colours.shape == (500, 3)
     live = feed.reconstruction.finish()
     offline = reconstruct_capture(tmp_path / "cap", rig, tmp_path / "offline", ReconstructOptions(**OPTS))
     _same_points(live, offline)
