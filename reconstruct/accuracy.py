@@ -342,9 +342,10 @@ def _initial_revolved(p: np.ndarray, slices: int = 10) -> tuple[float, float, fl
 
 
 def _side_top(s: np.ndarray, min_per_bin: int = 20) -> float:
-    """Where the side's points end (mm along the axis): the top of the highest axial bin holding at least
-    half the median count per bin. A rim blurred upward by the scanner (stripe on the edge) and lone
-    stray points do not raise it, as the highest point would."""
+    """Where the side's points end (mm along the axis): above the highest axial bin still holding 90 % of
+    the median count per bin, by as much as the points above it make at that density. A rim blurred upward
+    by the scanner (stripe on the edge) and lone stray points do not raise it, as the highest point would;
+    a rim whose last row is lost does not lower it by a bin."""
     lo, hi = float(np.min(s)), float(np.max(s))
     if hi - lo <= 0 or len(s) < 2 * min_per_bin:
         return hi
@@ -352,7 +353,23 @@ def _side_top(s: np.ndarray, min_per_bin: int = 20) -> float:
     edges = np.arange(lo, hi + w, w)
     counts, _ = np.histogram(s, bins=edges)
     full = np.nonzero(counts >= 0.5 * np.median(counts[counts > 0]))[0]
-    return float(min(edges[full[-1] + 1], hi)) if full.size else hi
+    if not full.size:
+        return hi
+    k = int(full[-1])
+    # the density just below the top (the 3 mm under the last full bin, its last two bins left out; the
+    # density along the axis changes with the radius, so not the whole side's)
+    n = max(3, int(round(3.0 / w)))
+    below = counts[max(0, k - 1 - n):max(0, k - 1)]
+    plateau = float(np.median(below)) if below.size else float(counts[k])
+    if plateau <= 0:
+        return float(min(edges[k + 1], hi))
+    # the end of a density that is uniform there lies as far above the last bin still at the plateau as the
+    # points above that bin would fill at it: the step's edge to a fraction of a bin; a rim blurred by the
+    # optics (which moves points, not their number) leaves it where it is; strays 2 mm above do not count
+    at = np.nonzero(counts[: k + 1] >= 0.9 * plateau)[0]
+    base = float(edges[int(at[-1]) + 1]) if at.size else float(edges[k + 1])
+    above = np.count_nonzero((s >= base) & (s <= base + 2.0))
+    return float(min(base + w * above / plateau, hi))
 
 
 def _revolved_solid(theta: np.ndarray, kind: str) -> Solid:
