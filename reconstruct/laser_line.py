@@ -1046,6 +1046,52 @@ def _piece_slopes(pos: np.ndarray, along: np.ndarray, piece: np.ndarray) -> np.n
     return np.abs(np.nan_to_num(both, nan=0.0))
 
 
+ANCHOR_PEAK = 0.25
+"""A piece of the column pass that no chain of pieces joins to the row pass's stripe is kept only when its
+peak is at least this fraction of the row pass's (median): light of the sheet reflected off the object onto
+itself, dim and apart, is no surface the sheet lit (see :func:`_anchored`). On the simulated bunny the column
+pass's 301 points were 0.43 mm RMS off the surface, such reflections; joined ones only: 209, 0.22 mm."""
+
+
+def _anchored(ru: np.ndarray, rv: np.ndarray, rpeak: np.ndarray, cu: np.ndarray, cv: np.ndarray,
+              cpeak: np.ndarray, cseg: np.ndarray, keep: np.ndarray, reach: float) -> np.ndarray:
+    """(N,) bool for the column pass's points: False for those of a piece (among ``keep``) that is neither
+    joined to the row pass's points (an end within ``reach`` px), nor to a joined piece, transitively, nor
+    at least :data:`ANCHOR_PEAK` of the row pass's median peak. The sheet is one surface: every piece of it
+    that the camera sees meets the rest at a corner (a cap meets the side at its rim) unless a shadow or an
+    occlusion cuts it — and such a piece is as bright as the rest."""
+    from scipy.spatial import cKDTree
+
+    out = keep.copy()
+    ids = np.unique(cseg[keep])
+    if ids.size == 0:
+        return out
+    ends = {}
+    for s in ids:
+        idx = np.flatnonzero(keep & (cseg == s))
+        ends[s] = np.array([[cu[idx[0]], cv[idx[0]]], [cu[idx[-1]], cv[idx[-1]]]])
+    row_tree = cKDTree(np.column_stack([ru, rv]))
+    joined = {s for s in ids if np.isfinite(row_tree.query(ends[s], distance_upper_bound=reach)[0]).any()}
+    grew = True
+    while grew:  # pieces joined to joined pieces
+        grew = False
+        if not joined:
+            break
+        pts = np.concatenate([np.column_stack([cu[keep & (cseg == s)], cv[keep & (cseg == s)]]) for s in joined])
+        tree = cKDTree(pts)
+        for s in ids:
+            if s not in joined and np.isfinite(tree.query(ends[s], distance_upper_bound=reach)[0]).any():
+                joined.add(s)
+                grew = True
+    bright = ANCHOR_PEAK * _median(rpeak)
+    for s in ids:
+        if s not in joined:
+            m = keep & (cseg == s)
+            if _median(cpeak[m]) < bright:
+                out[m] = False
+    return out
+
+
 def extract_stripe(
     laser: np.ndarray,
     background: np.ndarray | None,
@@ -1136,6 +1182,9 @@ def extract_stripe(
                 # left over where a stripe crosses a print's edge are no surface
                 left = np.bincount(seg_c[keep_c], minlength=int(seg_c.max()) + 1)
                 keep_c &= left[seg_c] >= kw["min_run"]
+            if keep_c.any() and keep_r.any():
+                keep_c &= _anchored(row.cols[keep_r], row.rows[keep_r].astype(np.float64), row.peak[keep_r],
+                                    col.rows, col.cols, col.peak, seg_c, keep_c, 4.0 * reach)
             if keep_c.any():
                 first = int(seg_r.max()) + 1 if seg_r.size else 0
                 parts.append((col.rows[keep_c].astype(np.float64), col.cols[keep_c], np.ones(int(keep_c.sum()), bool),
@@ -1255,10 +1304,12 @@ def _finish(
 RUN_GAP = 2
 """Rows without a candidate that a run of the stripe may skip (see :func:`_finish`)."""
 
-KINK_SLOPE = 0.6
+KINK_SLOPE = 1.2
 """A run of the stripe is cut where its slope (px of column per row, over 3 rows on each side) changes by
 more than this: where the sheet passes from one surface to another (a cone's side onto its top cap: 0.1 to
-2 px/row; an object onto the table). Noise moves a 3-row slope by ~0.1 px/row on a 0.2 px stripe."""
+2 px/row; an object onto the table). Noise moves a 3-row slope by ~0.1 px/row on a 0.2 px stripe. At 0.6 the
+bunny's curved stripe was cut into pieces too short for the dimming rule to see a shadow's penumbra by (its
+points 0.048 -> 0.062 mm RMS); at 1.2 it is as before and the cone's cap keeps its coverage."""
 
 KINK_ROWS = 3
 
