@@ -1,0 +1,1114 @@
+"""Meshing a turntable scan on its own range grid: measured vertices stay measured points.
+
+Frame and units: the turntable frame at step 0, mm (origin where the rotation axis meets the table
+surface, z up the axis; the object stands on the plane ``table_z_mm``).
+
+A turntable line-laser scan is structured. Each laser frame gives *profiles*: the stripe's points in
+order (segment 0 by image row; a further segment, e.g. a top cap seen at a grazing angle and extracted
+along columns, in its stored order). Frames of one laser at one laser position and consecutive turntable
+steps are neighbouring columns of one *range grid* (per laser and laser step: turntable step x position
+along the profile); a scan of a whole turn wraps, the last step neighbouring the first. Range scanners
+have meshed that grid directly since Turk & Levoy's zippering; an implicit surface (Poisson) is kept for
+where the scan saw nothing (``--mesher poisson`` for the whole surface).
+
+:func:`mesh_range_grid` does, in order:
+
+1. **columns**: each point's grid (laser, laser step) and column (its frame's turntable step modulo a turn);
+2. **overlap**: points of other columns or grids that lie on the same surface (within a few sigma along
+   the normal and a grid spacing across, facing the same way) are merged, weighted by 1/sigma², into the
+   one the better measurement owns (smallest sigma); the others are dropped, so overlapping lasers, laser
+   steps or steps more than a turn apart give one layer, not a stack (``overlap`` counts);
+3. **profiles split into runs** where neighbouring samples must not be joined: more than
+   ``MAX_MISSING`` samples missing (a laser shadow, a dark patch), a chord within ``DEPTH_EDGE_DEG`` of
+   the camera's ray (a depth edge: the two samples are far apart in depth but adjacent in the image),
+   or normals facing opposite ways;
+4. **zippering** neighbouring columns: the runs of two columns that overlap (points within
+   ``ACROSS_GAPS`` stripe gaps of each other, a gap = step angle x distance from the axis, or the grid's
+   row spacing where larger) are joined by a greedy ladder (the shorter diagonal first); a triangle is
+   kept only when its edges are within those limits, it faces the way its points' normals do
+   (``NORMAL_COS``) and the camera does not see it edge-on (``GRAZING_COS``): so no triangle bridges a
+   depth step;
+5. **clean-up**: faces on edges shared by more than two faces and around pinched vertices are removed,
+   and only the largest connected piece is kept (the dropped area is reported);
+6. **holes closed inside their rims**: every boundary loop gets a patch triangulated in the loop's own
+   plane (a constrained Delaunay triangulation of its projection, gpytoolbox/CDT, with interior vertices
+   at about the rim's spacing); the interior is that plane where the rim is planar (within 2 sigma),
+   else the harmonic (membrane, minimal-area-like) interpolation of the rim, and never below the table;
+   the bottom is one such hole: it is closed at the object's measured lowest rim, on the table plane
+   only where that rim lies on it, never by extruding the side down to the table;
+7. ``smooth``: optionally, each measured vertex moves along its normal towards its neighbours' plane by at
+   most its own sigma (off by default);
+8. the result is checked (:func:`reconstruct.mesh.check_mesh`) and returned with its measured and filled
+   areas; per-vertex colours are the points' colours (patches interpolate their rim's).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from calib.errors import FabScanError
+from reconstruct.mesh import MeshCheck, check_mesh
+from reconstruct.pointcloud import PointCloud
+
+__all__ = [
+    "RangeMesh",
+    "GridColumns",
+    "grid_columns",
+    "mesh_range_grid",
+    "close_holes",
+    "boundary_loops",
+]
+
+MIN_POINTS = 100
+MAX_MISSING = 3
+"""Samples (image rows, or columns for a column-wise segment) that may be missing between two joined
+neighbours of a profile; more is a gap (a laser shadow, a dark or unlit patch)."""
+DEPTH_EDGE_DEG = 10.0
+"""A profile's chord within this angle of the camera's ray is a depth edge: the surface would be seen at
+more than 80 degrees from its normal, where the two samples are rather on two surfaces, one behind the other."""
+ACROSS_GAPS = 4.0
+"""Neighbouring columns' points are joined when within this many local grid spacings (the stripe gap,
+step angle x distance from the axis, or the row spacing if larger) plus 3 sigma."""
+ALONG_SPACINGS = 4.0
+"""A profile's neighbours are split when farther apart than this many of the grid's median row spacings
+(per sample step), whatever their direction."""
+NORMAL_COS = 0.3
+"""A triangle is kept only when its normal is within ~72 degrees of each of its points' normals (a sharp
+90-degree edge meets its triangles at ~45 degrees; a triangle bridging a depth step is near 90)."""
+GRAZING_COS = 0.1
+"""A triangle the camera would see within ~6 degrees of edge-on is dropped (a bridge over a depth step)."""
+SLIVER_RATIO = 0.2
+"""A triangle whose smallest height is below this share of its longest edge is a sliver: its normal says
+nothing, so the normal and edge-on tests leave it alone (its edges are still limited)."""
+OVERLAP_SIGMAS = 3.0
+"""Points of other columns within this many sigma along the normal (and the grid spacing across) are the
+same surface, measured twice."""
+PLANAR_SIGMAS = 2.0
+"""A hole's rim is planar when its points' RMS distance from their plane is within this many sigma."""
+
+
+# ---------------------------------------------------------------- the grid
+
+
+@dataclass(frozen=True)
+class GridColumns:
+    """Where each point sits in the scan's range grids.
+
+    grid:     (N,) int, the point's range grid (one per laser and laser step), 0..n_grids-1.
+    column:   (N,) int, its column in that grid (0..columns[grid]-1, by turntable step within a turn).
+    columns:  (G,) int, columns per grid; wraps: (G,) bool, the last column neighbours the first (a whole
+              turn); step_rad: (G,) float, the grid's typical step angle, rad; keys: (G,2) int, the grid's
+              (laser, laser step).
+    """
+
+    grid: np.ndarray
+    column: np.ndarray
+    columns: np.ndarray
+    wraps: np.ndarray
+    step_rad: np.ndarray
+    keys: np.ndarray
+
+
+def grid_columns(point_frame: np.ndarray, point_laser: np.ndarray, frame_turntable_step: np.ndarray,
+                 steps_per_revolution: int, frame_laser_step: np.ndarray | None = None) -> GridColumns:
+    """Each point's range grid (laser, laser step) and column (turntable step within a turn).
+
+    point_frame, point_laser: (N,) int, the capture frame and laser of each point; frame_turntable_step:
+    (F,) int microsteps of every capture frame; frame_laser_step: (F,) int, or None for a fixed laser.
+    A grid wraps when its steps cover the whole turn (the gap from the last step round to the first is at
+    most 1.5 typical steps). Steps a whole turn apart fall into one column.
+    """
+    fr = np.asarray(point_frame, dtype=np.int64)
+    las = np.asarray(point_laser, dtype=np.int64)
+    fts = np.asarray(frame_turntable_step, dtype=np.int64)
+    fls = np.zeros_like(fts) if frame_laser_step is None else np.asarray(frame_laser_step, dtype=np.int64)
+    spr = int(steps_per_revolution)
+    if spr <= 0:
+        raise FabScanError(f"steps per revolution must be positive, got {spr}")
+    keys, grid = np.unique(np.c_[las, fls[fr]], axis=0, return_inverse=True)
+    grid = grid.reshape(-1)
+    step = np.mod(fts[fr], spr)
+    column = np.empty(len(fr), np.int64)
+    n_cols, wraps, step_rad = [], [], []
+    for g in range(len(keys)):
+        m = grid == g
+        uniq, inv = np.unique(step[m], return_inverse=True)
+        column[m] = inv.reshape(-1)
+        n_cols.append(len(uniq))
+        if len(uniq) < 2:
+            wraps.append(False)
+            step_rad.append(2 * math.pi / spr)
+            continue
+        typical = float(np.median(np.diff(uniq)))
+        wraps.append(bool(spr - (uniq[-1] - uniq[0]) <= 1.5 * typical and len(uniq) > 2))
+        step_rad.append(2 * math.pi * typical / spr)
+    return GridColumns(grid, column, np.array(n_cols, np.int64), np.array(wraps, bool),
+                       np.array(step_rad, float), keys.astype(np.int64))
+
+
+# ---------------------------------------------------------------- compiled inner loops
+
+
+@nb.njit(cache=True)
+def _zipper(a: np.ndarray, b: np.ndarray, P: np.ndarray, i0: int, i1: int, j0: int, j1: int,
+            near_a: np.ndarray, near_b: np.ndarray, out: np.ndarray, n: int) -> int:  # pragma: no cover - compiled
+    """Greedy ladder between runs a[i0..i1] and b[j0..j1] (vertex indices into P): from the rung
+    (a[i0], b[j0]) to (a[i1], b[j1]). Each step advances the run whose next point belongs at or behind
+    the other's current point (near_a[i]: the index in b nearest to a[i], near_b[j]: in a nearest to b[j],
+    -1 unknown), else the one giving the shorter new diagonal; so a stray point in one run does not hold
+    the other back. Writes triangles (a_i, a_i+1, b_j) / (a_i, b_j+1, b_j) into out from row n; returns
+    the new row count."""
+    i, j = i0, j0
+    while i < i1 or j < j1:
+        if i == i1:
+            adv_a = False
+        elif j == j1:
+            adv_a = True
+        elif near_b[j + 1] >= 0 and near_b[j + 1] <= i and not (near_a[i + 1] >= 0 and near_a[i + 1] <= j):
+            adv_a = False
+        elif near_a[i + 1] >= 0 and near_a[i + 1] <= j and not (near_b[j + 1] >= 0 and near_b[j + 1] <= i):
+            adv_a = True
+        else:
+            pa = P[a[i + 1]]
+            pb = P[b[j]]
+            da = (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2
+            pa = P[a[i]]
+            pb = P[b[j + 1]]
+            db = (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2
+            adv_a = da <= db
+        if adv_a:
+            out[n, 0] = a[i]
+            out[n, 1] = a[i + 1]
+            out[n, 2] = b[j]
+            i += 1
+        else:
+            out[n, 0] = a[i]
+            out[n, 1] = b[j + 1]
+            out[n, 2] = b[j]
+            j += 1
+        n += 1
+    return n
+
+
+@nb.njit(cache=True)
+def _segments_cross(Q: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Whether a closed 2-D polygon (K,2) crosses itself (non-adjacent edges intersect)."""
+    k = Q.shape[0]
+    for i in range(k):
+        ax, ay = Q[i, 0], Q[i, 1]
+        bx, by = Q[(i + 1) % k, 0], Q[(i + 1) % k, 1]
+        minx, maxx = min(ax, bx), max(ax, bx)
+        miny, maxy = min(ay, by), max(ay, by)
+        for j in range(i + 2, k):
+            if i == 0 and j == k - 1:
+                continue
+            cx, cy = Q[j, 0], Q[j, 1]
+            dx, dy = Q[(j + 1) % k, 0], Q[(j + 1) % k, 1]
+            if max(cx, dx) < minx or min(cx, dx) > maxx or max(cy, dy) < miny or min(cy, dy) > maxy:
+                continue
+            d1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            d2 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+            d3 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+            d4 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+            if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 != 0 and d2 != 0 and d3 != 0 and d4 != 0:
+                return True
+            if d1 == 0 and d2 == 0:  # collinear overlapping edges
+                return True
+    return False
+
+
+# ---------------------------------------------------------------- the result
+
+
+@dataclass(frozen=True)
+class RangeMesh:
+    """A meshed range grid: vertices (V,3) float64 mm and faces (F,3) int64 (turntable frame), wound
+    outward, and what is known about them.
+
+    check:       :class:`reconstruct.mesh.MeshCheck` of the closed mesh.
+    point_index: (V,) int, the cloud point each vertex is (-1 for a vertex a hole patch added).
+    filled:      (F,) bool, the face belongs to a hole patch (not measured).
+    colors:      (V,3) uint8 RGB per vertex, or None (the cloud had no colours).
+    measured_area_mm2, filled_area_mm2: area of the measured and of the patched faces.
+    dropped_area_mm2: measured area left out because it was not connected to the main piece.
+    holes:       one dict per closed hole (rim vertices, area, planar, patch kind, on the table, ...), the
+                 largest first.
+    counts:      how many points and triangles each stage kept or dropped; seconds: per stage.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    check: MeshCheck
+    point_index: np.ndarray
+    filled: np.ndarray
+    colors: np.ndarray | None
+    measured_area_mm2: float
+    filled_area_mm2: float
+    dropped_area_mm2: float
+    holes: list[dict]
+    counts: dict[str, int]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def filled_fraction(self) -> float:
+        """Share of the mesh's area that no measurement covers (the hole patches)."""
+        total = self.measured_area_mm2 + self.filled_area_mm2
+        return self.filled_area_mm2 / total if total > 0 else 0.0
+
+    @property
+    def bottom(self) -> dict | None:
+        """The hole closed as the bottom (the lowest large rim), or None."""
+        for h in self.holes:
+            if h.get("bottom"):
+                return h
+        return None
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _face_normals(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (F,3) and areas (F,) of triangles."""
+    c = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    a = np.linalg.norm(c, axis=1)
+    return c / np.maximum(a, 1e-300)[:, None], 0.5 * a
+
+
+def _area(P: np.ndarray, F: np.ndarray) -> float:
+    return float(_face_normals(P, F)[1].sum()) if len(F) else 0.0
+
+
+def _edges(F: np.ndarray) -> np.ndarray:
+    """Directed edges (3F,2) of faces, face f's edges at rows 3f..3f+2."""
+    return F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+
+
+def _key(e: np.ndarray, n: int) -> np.ndarray:
+    return e[:, 0].astype(np.int64) * n + e[:, 1]
+
+
+def _remove_nonmanifold(F: np.ndarray, n_vertices: int, quality: np.ndarray) -> np.ndarray:
+    """Faces so that every edge has at most two faces, used once in each direction: where more claim an
+    edge, the ones with the lower ``quality`` (F,) go. Returns a bool mask over F."""
+    keep = np.ones(len(F), bool)
+    for _ in range(10):
+        idx = np.flatnonzero(keep)
+        e = _edges(F[idx])
+        fid = np.repeat(idx, 3)
+        # one face per directed edge
+        k = _key(e, n_vertices)
+        order = np.lexsort((-quality[fid], k))
+        ks = k[order]
+        dup = np.r_[False, ks[1:] == ks[:-1]]
+        bad = np.unique(fid[order][dup])
+        # at most two faces per undirected edge
+        u = np.sort(e, axis=1)
+        ku = _key(u, n_vertices)
+        order = np.lexsort((-quality[fid], ku))
+        ks = ku[order]
+        starts = np.r_[0, np.flatnonzero(ks[1:] != ks[:-1]) + 1]
+        rank = np.arange(len(ks)) - np.repeat(starts, np.diff(np.r_[starts, len(ks)]))
+        bad = np.union1d(bad, fid[order][rank >= 2])
+        if len(bad) == 0:
+            break
+        keep[bad] = False
+    return keep
+
+
+def _boundary_halfedges(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Directed edges (B,2) of an edge-manifold F that no other face shares: the rims of holes, face on
+    their left. (Sorted undirected keys: an edge seen once is a rim edge.)"""
+    e = _edges(F)
+    k = _key(np.sort(e, axis=1), n_vertices)
+    order = np.argsort(k, kind="stable")
+    ks = k[order]
+    single = np.ones(len(ks), bool)
+    dup = ks[1:] == ks[:-1]
+    single[1:] &= ~dup
+    single[:-1] &= ~dup
+    return e[order[single]]
+
+
+def _remove_pinches(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Mask over F without the faces around pinched vertices (where two holes or two fans touch: more than
+    one rim leaves the vertex), repeated until none is left."""
+    keep = np.ones(len(F), bool)
+    for _ in range(20):
+        b = _boundary_halfedges(F[keep], n_vertices)
+        out_deg = np.bincount(b[:, 0], minlength=n_vertices)
+        pinched = np.flatnonzero(out_deg > 1)
+        if len(pinched) == 0:
+            break
+        touch = np.isin(F, pinched).any(axis=1) & keep
+        keep &= ~touch
+    return keep
+
+
+def _largest_piece(F: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, float]:
+    """Mask over F of the connected piece (faces sharing edges) with the largest area; and the area of the rest."""
+    if len(F) == 0:
+        return np.zeros(0, bool), 0.0
+    e = np.sort(_edges(F), axis=1)
+    k = _key(e, len(P))
+    fid = np.repeat(np.arange(len(F)), 3)
+    order = np.argsort(k, kind="stable")
+    ks = k[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    a, b = fid[order][same], fid[order][same + 1]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(F), len(F)))
+    _, labels = connected_components(graph, directed=False)
+    area = _face_normals(P, F)[1]
+    per = np.bincount(labels, weights=area)
+    best = int(np.argmax(per))
+    return labels == best, float(per.sum() - per[best])
+
+
+def boundary_loops(faces: np.ndarray, n_vertices: int) -> list[np.ndarray]:
+    """The boundary loops of an edge-manifold mesh without pinched vertices, each (K,) vertex indices in
+    the order the mesh's rim runs (faces on the left). faces (F,3)."""
+    b = _boundary_halfedges(np.asarray(faces, np.int64), n_vertices)
+    if len(b) == 0:
+        return []
+    nxt = np.full(n_vertices, -1, np.int64)
+    nxt[b[:, 0]] = b[:, 1]
+    seen = np.zeros(n_vertices, bool)
+    loops = []
+    for start in b[:, 0]:
+        if seen[start]:
+            continue
+        loop = []
+        v = start
+        while v >= 0 and not seen[v]:
+            seen[v] = True
+            loop.append(v)
+            v = nxt[v]
+        if v == start and len(loop) >= 3:
+            loops.append(np.array(loop, np.int64))
+    return loops
+
+
+# ---------------------------------------------------------------- hole patches
+
+
+def _plane(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid (3,), unit normal (3,) and in-plane basis (2,3) of the best-fitting plane of points X."""
+    c = X.mean(axis=0)
+    _, _, vt = np.linalg.svd(X - c, full_matrices=False)
+    return c, vt[2], vt[:2]
+
+
+def _harmonic(V2: np.ndarray, F2: np.ndarray, fixed: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Values (n,k) at the free vertices of a 2-D triangulation that make them harmonic (cotangent
+    Laplacian of the flat patch), the first ``len(fixed)`` vertices held at ``values``."""
+    import warnings
+
+    from scipy.sparse.linalg import spsolve
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    n = len(V2)
+    k = len(fixed)
+    L = gpytoolbox.cotangent_laplacian(np.c_[V2, np.zeros(n)], F2).tocsr()
+    free = np.arange(k, n)
+    A = L[free][:, free]
+    B = L[free][:, np.arange(k)]
+    rhs = -(B @ values)
+    sol = spsolve(A.tocsc(), rhs)
+    return np.asarray(sol).reshape(len(free), -1)
+
+
+def _patch(X: np.ndarray, sigma: float, spacing: float, table_z: float | None,
+           ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A patch closing the hole whose rim is X (K,3), in the order the mesh's rim runs.
+
+    Returns the new interior vertices (M,3), the patch's faces (T,3) indexing [rim 0..K-1, then the new
+    vertices], and a description. The faces run against the rim (so they join the mesh consistently).
+    """
+    K = len(X)
+    rim = X[::-1]  # the patch walks the rim the other way
+    info: dict = {"rim_vertices": K}
+    if K == 3:
+        info.update(kind="triangle", planar=True)
+        return np.zeros((0, 3)), np.array([[2, 1, 0]], np.int64), info
+    c, n, basis = _plane(rim)
+    dist = (rim - c) @ n
+    rms = float(np.sqrt(np.mean(dist**2)))
+    planar = rms <= PLANAR_SIGMAS * max(sigma, 1e-6)
+    info.update(rim_rms_from_plane_mm=rms, planar=bool(planar))
+    tries = [basis]
+    if abs(n[2]) > 0.5:  # a bottom or a top: the horizontal projection is the natural one too
+        tries.append(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+    for bs in tries:
+        Q = (rim - c) @ bs.T
+        signed = 0.5 * np.sum(Q[:, 0] * np.roll(Q[:, 1], -1) - np.roll(Q[:, 0], -1) * Q[:, 1])
+        if signed < 0:
+            bs = bs[::-1].copy()
+            Q = Q[:, ::-1].copy()
+        if len(np.unique(np.round(Q / 1e-9), axis=0)) < K or _segments_cross(np.ascontiguousarray(Q)):
+            continue
+        try:
+            V2, F2 = _cdt(Q, spacing)
+        except Exception:  # CDT refuses a degenerate polygon: try the next projection or the fan
+            continue
+        M = len(V2) - K
+        if M == 0:
+            inner = np.zeros((0, 3))
+        elif planar:
+            # the rim's own plane: the interior lies in it (reached along this projection's direction)
+            inner = c + V2[K:, :1] * bs[0] + V2[K:, 1:2] * bs[1]
+            d = np.cross(bs[0], bs[1])
+            inner -= (((inner - c) @ n) / (d @ n))[:, None] * d
+        else:
+            inner = _harmonic(V2, F2, np.arange(K), rim)
+        if table_z is not None and len(inner):
+            inner[:, 2] = np.maximum(inner[:, 2], table_z)
+        F = F2.astype(np.int64)
+        F = np.where(F < K, K - 1 - F, F)  # rim indices back to the mesh's rim order
+        info.update(kind="plane" if planar else "membrane", interior_vertices=int(M))
+        return inner, F, info
+    # no simple projection: a fan from the rim's centroid (a minimal cone over the rim)
+    info.update(kind="fan", interior_vertices=1)
+    F = np.c_[np.arange(K), np.full(K, K), np.roll(np.arange(K), -1)]  # (k, centre, k+1): against the rim
+    return X.mean(axis=0, keepdims=True), F.astype(np.int64), info
+
+
+def _cdt(Q: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Constrained Delaunay triangulation (gpytoolbox's CDT) of a simple CCW polygon (K,2), interior
+    vertices at about ``spacing``, the boundary kept as given (first K output vertices)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    K = len(Q)
+    E = np.c_[np.arange(K), np.roll(np.arange(K), -1)]
+    V2, F2 = gpytoolbox.triangulate_polygon(Q, E, a=0.5 * spacing**2, steiner=False)
+    V2 = np.asarray(V2, float)
+    F2 = np.asarray(F2, np.int64)
+    if len(V2) < K or not np.allclose(V2[:K], Q):
+        raise FabScanError("the hole's triangulation moved its rim")
+    return V2, F2
+
+
+def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | float = 0.0,
+                colors: np.ndarray | None = None, table_z_mm: float | None = None,
+                bottom_loop: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                                                         np.ndarray, list[dict]]:
+    """Close every hole of an open, edge-manifold, consistently wound mesh with a patch inside its rim.
+
+    vertices (V,3) mm, faces (F,3); sigma: (V,) or one 1-sigma (mm) of the vertices, which decides
+    whether a rim is planar; colors (V,3) uint8 or None (patch vertices get their rim's colours,
+    interpolated); table_z_mm: no patch vertex goes below this height (None: no limit). bottom_loop: the
+    index (in :func:`boundary_loops` order) of the rim closed as the bottom, flagged in its description.
+    Returns vertices, faces (the patches' appended), colours, a (F',) bool mask of the patch faces, and
+    one description per hole.
+    """
+    V = np.asarray(vertices, float)
+    F = np.asarray(faces, np.int64)
+    s = np.broadcast_to(np.asarray(sigma, float), (len(V),))
+    loops = boundary_loops(F, len(V))
+    newV, newF, newC, holes = [], [], [], []
+    n = len(V)
+    for li, loop in enumerate(loops):
+        X = V[loop]
+        seg = np.linalg.norm(np.diff(np.r_[X, X[:1]], axis=0), axis=1)
+        spacing = float(np.median(seg))
+        inner, pf, info = _patch(X, float(np.median(s[loop])), spacing, table_z_mm)
+        idx = np.r_[loop, np.arange(n, n + len(inner))]
+        newV.append(inner)
+        newF.append(idx[pf])
+        if colors is not None:
+            if len(inner):
+                # each new vertex takes the colour of the rim vertex nearest to it
+                _, j = cKDTree(X).query(inner)
+                newC.append(np.asarray(colors)[loop][j])
+            else:
+                newC.append(np.zeros((0, 3), np.uint8))
+        info["area_mm2"] = _area(np.r_[V, *newV] if newV else V, idx[pf]) if len(pf) else 0.0
+        info["perimeter_mm"] = float(seg.sum())
+        info["z_range_mm"] = [float(X[:, 2].min()), float(X[:, 2].max())]
+        if table_z_mm is not None:
+            info["on_table_share"] = float(np.mean(X[:, 2] - table_z_mm <= 2 * np.maximum(s[loop], 1e-6)))
+        info["bottom"] = li == bottom_loop
+        holes.append(info)
+        n += len(inner)
+    Vo = np.concatenate([V, *newV]) if newV else V
+    Fo = np.concatenate([F, *newF]) if newF else F
+    filled = np.r_[np.zeros(len(F), bool), np.ones(len(Fo) - len(F), bool)]
+    Co = None
+    if colors is not None:
+        Co = np.concatenate([np.asarray(colors, np.uint8), *newC]) if newC else np.asarray(colors, np.uint8)
+    order = np.argsort([-h["area_mm2"] for h in holes], kind="stable")
+    return Vo, Fo, Co, filled, [holes[i] for i in order]
+
+
+# ---------------------------------------------------------------- the whole mesher
+
+
+def _profile_order(cloud: PointCloud, cols: GridColumns, segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Point indices sorted into profiles (grid, column, frame, segment, then along the profile), and the
+    start of each point's profile in that order (bool (N,): the first point of a profile)."""
+    v = cloud.pixel[:, 1]
+    along = np.where(segment == 0, v, np.arange(len(v), dtype=float))
+    order = np.lexsort((along, segment, cloud.frame, cols.column, cols.grid))
+    g, c, f, s = cols.grid[order], cols.column[order], cloud.frame[order], segment[order]
+    first = np.r_[True, (g[1:] != g[:-1]) | (c[1:] != c[:-1]) | (f[1:] != f[:-1]) | (s[1:] != s[:-1])]
+    return order, first
+
+
+def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_per_revolution: int, *,
+                    frame_laser_step: np.ndarray | None = None, camera_centres: np.ndarray | None = None,
+                    table_z_mm: float | None = 0.0, expected_genus: int = 0, merge_overlap: bool = True,
+                    smooth: bool = False) -> RangeMesh:
+    """A closed, manifold, outward-wound mesh of a turntable scan, meshed on its own range grid.
+
+    cloud: the scan's points in the turntable frame, mm, with ``frame``, ``laser``, ``pixel`` and
+    ``normals`` (turned towards the camera that saw each point), optional ``sigma`` (1-sigma along the
+    normal, mm), ``colors`` and ``segment`` (N,) int (0: the main per-row stripe; k >= 1 further
+    segments of a frame, their points stored in order along the segment; absent: all 0).
+    frame_turntable_step (F,) int: the turntable step of every capture frame (``cloud.frame`` indexes it);
+    frame_laser_step (F,) int or None; camera_centres (F,3) mm: the camera's centre in the turntable frame
+    at each frame (:func:`reconstruct.mesh.camera_viewpoints`), for the depth-edge and edge-on tests (None:
+    they are skipped); table_z_mm: the table plane's height (patches never go below it; None: no table).
+    Steps are described in the module docstring. Returns a :class:`RangeMesh`; its ``check`` says
+    whether the mesh is fit to write. Raises FabScanError when the cloud lacks the grid's attributes or
+    is too small.
+    """
+    t_all = time.perf_counter()
+    seconds: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    if len(cloud) < MIN_POINTS:
+        raise FabScanError(f"only {len(cloud)} points — too few to mesh (need {MIN_POINTS})")
+    for name in ("frame", "laser", "pixel", "normals"):
+        if getattr(cloud, name) is None:
+            raise FabScanError(f"the range-grid mesher needs each point's {name} (use --mesher poisson for a "
+                               "bare point cloud)")
+    P0 = cloud.positions
+    Nrm = cloud.normals
+    N = len(P0)
+    sigma = cloud.sigma if cloud.sigma is not None else np.full(N, 0.02)
+    segment = getattr(cloud, "segment", None)
+    segment = np.zeros(N, np.int64) if segment is None else np.asarray(segment, np.int64)
+    fts = np.asarray(frame_turntable_step, np.int64)
+    if cloud.frame.max() >= len(fts):
+        raise FabScanError(f"a point's frame {int(cloud.frame.max())} is not among the {len(fts)} frames given")
+    cam = None if camera_centres is None else np.asarray(camera_centres, float)
+
+    t = time.perf_counter()
+    cols = grid_columns(cloud.frame, cloud.laser, fts, steps_per_revolution, frame_laser_step)
+    order, first = _profile_order(cloud, cols, segment)
+    rho = np.hypot(P0[:, 0], P0[:, 1])
+    # the grid's spacing along the profiles (per sample step), for the limits
+    Ps = P0[order]
+    same = ~first[1:]
+    d_along = np.linalg.norm(Ps[1:] - Ps[:-1], axis=1)
+    uv = cloud.pixel[order]
+    samp = np.where(segment[order][1:] == 0, np.abs(uv[1:, 1] - uv[:-1, 1]),
+                    np.max(np.abs(uv[1:] - uv[:-1]), axis=1))
+    samp = np.maximum(np.round(samp), 1.0)
+    per_sample = d_along[same] / samp[same]
+    row_spacing = float(np.median(per_sample)) if per_sample.size else 0.1
+    # each point's spacing along its profile: the median over a few neighbouring samples (a surface seen
+    # at a grazing angle, like a top cap, is sampled more coarsely than the side)
+    local = _local_spacing(np.where(same, d_along / samp, np.nan), first)
+    s_loc = np.empty(N)
+    s_loc[order] = np.maximum(np.nan_to_num(local, nan=row_spacing), 0.25 * row_spacing)
+    gap = cols.step_rad[cols.grid] * rho
+    scale = np.maximum(gap, s_loc)  # (N,) the local grid spacing, mm
+    seconds["grid"] = time.perf_counter() - t
+
+    # ---- overlap: the same surface measured by other columns or grids
+    t = time.perf_counter()
+    P = P0.copy()
+    alive = np.ones(N, bool)
+    alive, P, merged = _merge_repeated_frames(P0, sigma, cloud.frame, segment, cloud.pixel[:, 1], cols)
+    counts["repeated_frame_points_merged"] = int(merged)
+    if merge_overlap:
+        orient = _grid_orientation(P, Nrm, order, first, cols)
+        alive2, P, merged = _merge_overlap(P, Nrm, sigma, cols, cloud.frame, scale, orient)
+        counts["overlap_dropped"] = int((alive & ~alive2).sum())
+        counts["overlap_merged"] = int(merged)
+        alive &= alive2
+    seconds["overlap"] = time.perf_counter() - t
+
+    # ---- profiles into runs
+    t = time.perf_counter()
+    spike = _spikes(P0, order, first, sigma, s_loc)
+    counts["spikes_dropped"] = int((spike & alive).sum())
+    alive &= ~spike
+    brk = first.copy()
+    nxt_ok = np.zeros(N, bool)  # in sorted order: may join point k to k+1
+    a_i, b_i = order[:-1], order[1:]
+    ok = same & (samp <= MAX_MISSING + 1)
+    ok &= d_along <= ALONG_SPACINGS * np.minimum(s_loc[a_i], s_loc[b_i]) * samp
+    ok &= np.einsum("ij,ij->i", Nrm[a_i], Nrm[b_i]) > 0.0
+    if cam is not None:
+        chord = P0[b_i] - P0[a_i]
+        ray = P0[a_i] - cam[cloud.frame[a_i]]
+        cosang = np.abs(np.einsum("ij,ij->i", chord, ray)) / np.maximum(
+            np.linalg.norm(chord, axis=1) * np.linalg.norm(ray, axis=1), 1e-300)
+        ok &= cosang < math.cos(math.radians(DEPTH_EDGE_DEG))
+    nxt_ok[:-1] = ok
+    # drop points merged away: a run continues over them only if the neighbours still qualify
+    alive_s = alive[order]
+    # compact the sorted order to live points, recomputing joins across removed ones conservatively
+    keep_pos = np.flatnonzero(alive_s)
+    join = np.zeros(len(keep_pos), bool)
+    if len(keep_pos) > 1:
+        # joined when every step between two consecutive live points was joinable
+        cum = np.cumsum(np.r_[0, ~nxt_ok[:-1]])
+        join[:-1] = (cum[keep_pos[1:]] - cum[keep_pos[:-1]]) == 0
+        join[:-1] &= (keep_pos[1:] - keep_pos[:-1]) <= MAX_MISSING + 1
+    sorted_live = order[keep_pos]
+    run_start = np.r_[True, ~join[:-1]]
+    run_id = np.cumsum(run_start) - 1
+    run_len = np.bincount(run_id)
+    in_run = run_len[run_id] >= 2
+    sorted_live, run_id = sorted_live[in_run], run_id[in_run]
+    _, run_id = np.unique(run_id, return_inverse=True)
+    run_id = run_id.reshape(-1)
+    run_bounds = np.r_[0, np.flatnonzero(np.diff(run_id)) + 1, len(run_id)]
+    counts["runs"] = len(run_bounds) - 1
+    counts["points_in_runs"] = len(sorted_live)
+    seconds["runs"] = time.perf_counter() - t
+
+    # ---- zipper neighbouring columns
+    t = time.perf_counter()
+    faces, strip = _zip_columns(P, sorted_live, run_id, run_bounds, cols, sigma, scale)
+    counts["candidate_triangles"] = len(faces)
+    seconds["zipper"] = time.perf_counter() - t
+
+    # ---- triangle tests
+    t = time.perf_counter()
+    if len(faces) == 0:
+        raise FabScanError("the range grid gave no triangles (are the frames of neighbouring turntable steps?)")
+    fn, area = _face_normals(P, faces)
+    vn = Nrm[faces]                                    # (F,3,3)
+    cos_v = np.einsum("fj,fkj->fk", fn, vn)
+    # each ladder (one run zipped to one run) is wound the way most of its triangles' points' normals
+    # face: the ladder's own winding is consistent, and a surface a grid sees from the other side (the
+    # inside of a cup, seen across the axis) gets its own runs and ladders
+    flip_strip = np.bincount(strip, weights=np.sign(cos_v.sum(axis=1)) * area) < 0
+    flip = flip_strip[strip]
+    faces[flip] = faces[flip][:, ::-1]
+    fn[flip] *= -1
+    cos_v[flip] *= -1
+    # a sliver's normal is noise (two neighbouring profiles nearly on top of each other, as near the axis
+    # on a top cap): the normal tests judge only triangles whose smallest height is a fair share of
+    # their longest edge and above the points' noise
+    e = _edges(faces)
+    elen = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1).reshape(-1, 3)
+    height = 2.0 * area / np.maximum(elen.max(axis=1), 1e-300)
+    shaped = (height >= SLIVER_RATIO * elen.max(axis=1)) & (height >= OVERLAP_SIGMAS * sigma[faces].max(axis=1))
+    good = (np.all(cos_v >= NORMAL_COS, axis=1) | ~shaped) & (area > 0)
+    counts["dropped_normals"] = int((~good).sum())
+    lim = ACROSS_GAPS * scale + OVERLAP_SIGMAS * sigma
+    elim = np.maximum(lim[e[:, 0]], lim[e[:, 1]]).reshape(-1, 3)
+    rung = (cols.column[e[:, 0]] != cols.column[e[:, 1]]).reshape(-1, 3)  # profile edges passed already
+    long_ = np.any(rung & (elen > elim), axis=1)
+    counts["dropped_long"] = int((good & long_).sum())
+    good &= ~long_
+    if cam is not None:
+        view = cam[cloud.frame[faces]] - P[faces]      # (F,3,3)
+        view /= np.maximum(np.linalg.norm(view, axis=2, keepdims=True), 1e-300)
+        graze = (np.abs(np.einsum("fj,fj->f", fn, view.mean(axis=1))) < GRAZING_COS) & shaped
+        counts["dropped_grazing"] = int((good & graze).sum())
+        good &= ~graze
+    _dbg("candidates", faces=faces.copy(), good=good.copy(), cos_v=cos_v, long_=long_, P=P, alive=alive,
+         sorted_live=sorted_live, run_id=run_id)
+    faces = faces[good]
+    quality = -elen[good].max(axis=1)
+    seconds["triangle_tests"] = time.perf_counter() - t
+
+    # ---- clean-up: manifold edges, no pinches, the largest piece
+    t = time.perf_counter()
+    keep = _remove_nonmanifold(faces, N, quality)
+    counts["dropped_nonmanifold"] = int((~keep).sum())
+    _dbg("nonmanifold", faces=faces.copy(), keep=keep.copy())
+    faces = faces[keep]
+    keep = _remove_pinches(faces, N)
+    counts["dropped_pinched"] = int((~keep).sum())
+    _dbg("pinch", faces=faces.copy(), keep=keep.copy())
+    faces = faces[keep]
+    keep, dropped_area = _largest_piece(faces, P)
+    counts["dropped_pieces_triangles"] = int((~keep).sum())
+    faces = faces[keep]
+    # the largest piece can be pinched where removed pieces touched it
+    keep = _remove_pinches(faces, N)
+    faces = faces[keep]
+    used, faces = np.unique(faces, return_inverse=True)
+    faces = faces.reshape(-1, 3)
+    V = P[used]
+    counts["measured_triangles"] = len(faces)
+    counts["measured_vertices"] = len(used)
+    measured_area = _area(V, faces)
+    seconds["cleanup"] = time.perf_counter() - t
+
+    if smooth:
+        t = time.perf_counter()
+        V = _smooth_along_normal(V, faces, Nrm[used], sigma[used])
+        seconds["smooth"] = time.perf_counter() - t
+
+    # ---- close the holes
+    t = time.perf_counter()
+    faces, n_chord = _open_chords(faces, len(V))
+    counts["dropped_rim_chords"] = n_chord
+    if n_chord:  # opening may cut off a piece
+        keep, more = _largest_piece(faces, V)
+        faces, dropped_area = faces[keep], dropped_area + more
+    loops = boundary_loops(faces, len(V))
+    bottom = _bottom_loop(loops, V)
+    colors = None if cloud.colors is None else cloud.colors[used]
+    Vc, Fc, Cc, filled, holes = close_holes(V, faces, sigma=sigma[used], colors=colors, table_z_mm=table_z_mm,
+                                            bottom_loop=bottom)
+    counts["holes"] = len(holes)
+    seconds["holes"] = time.perf_counter() - t
+
+    # ---- winding outward, check
+    t = time.perf_counter()
+    check = check_mesh(Vc, Fc, expected_genus)
+    if check.watertight and check.volume_mm3 < 0:
+        Fc = Fc[:, ::-1].copy()
+        check = check_mesh(Vc, Fc, expected_genus)
+    seconds["check"] = time.perf_counter() - t
+    point_index = np.r_[used, np.full(len(Vc) - len(used), -1)]
+    seconds["total"] = time.perf_counter() - t_all
+    return RangeMesh(Vc, Fc, check, point_index.astype(np.int64), filled, Cc, measured_area,
+                     _area(Vc, Fc[filled]), dropped_area, holes, counts, seconds)
+
+
+_DEBUG: dict | None = None
+
+
+def _dbg(name: str, **kw) -> None:
+    if _DEBUG is not None:
+        _DEBUG[name] = kw
+
+
+SPIKE_SIGMAS = 6.0
+"""A profile point farther than this many sigma (and 3/4 of the chord) from the chord of its two
+neighbours is a stray sample (a mis-extracted row), not surface."""
+
+
+def _spikes(P: np.ndarray, order: np.ndarray, first: np.ndarray, sigma: np.ndarray, s_loc: np.ndarray) -> np.ndarray:
+    """(N,) bool: profile points that stick out of their profile (see SPIKE_SIGMAS)."""
+    N = len(P)
+    out = np.zeros(N, bool)
+    if N < 3:
+        return out
+    last = np.r_[first[1:], True]
+    inner = np.flatnonzero(~first & ~last)
+    a, k, b = order[inner - 1], order[inner], order[inner + 1]
+    chord = P[b] - P[a]
+    c = np.linalg.norm(chord, axis=1)
+    u = chord / np.maximum(c, 1e-12)[:, None]
+    r = P[k] - P[a]
+    h = np.linalg.norm(r - np.einsum("ij,ij->i", r, u)[:, None] * u, axis=1)
+    out[k] = (h > SPIKE_SIGMAS * sigma[k]) & (h > 0.75 * c) & (h > s_loc[k])
+    return out
+
+
+def _local_spacing(step: np.ndarray, first: np.ndarray, half: int = 4) -> np.ndarray:
+    """(N,) in profile order: the median of the per-sample spacings (step (N-1,), NaN across profiles) over
+    ``half`` steps either side of each point, within its profile."""
+    n = len(first)
+    x = np.full(n + 2 * half, np.nan)
+    x[half:half + n - 1] = step
+    # a point's steps: those to its neighbours within the window; NaN marks a profile boundary
+    win = np.lib.stride_tricks.sliding_window_view(x, 2 * half)[: n]
+    pid = np.cumsum(first)
+    p = np.full(n + 2 * half, -1)
+    p[half:half + n] = pid
+    pw = np.lib.stride_tricks.sliding_window_view(p, 2 * half + 1)[: n]
+    # step k (between points k and k+1) belongs to the window of point i when both ends share its profile
+    same = (pw[:, :-1] == pid[:, None]) & (pw[:, 1:] == pid[:, None])
+    vals = np.where(same, win, np.nan)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(vals, axis=1)
+
+
+def _open_chords(F: np.ndarray, n_vertices: int, rounds: int = 10) -> tuple[np.ndarray, int]:
+    """Faces without those on a *chord* of a hole: an edge joining two rim vertices of one hole that are
+    not neighbours on the rim (a patch's diagonal could repeat it and make the edge non-manifold).
+    Repeated, with the pinches that opening makes, until no hole has a chord. Returns the faces and how
+    many were removed."""
+    removed = 0
+    for _ in range(rounds):
+        loops = boundary_loops(F, n_vertices)
+        if not loops:
+            break
+        lid = np.full(n_vertices, -1, np.int64)
+        pos = np.zeros(n_vertices, np.int64)
+        size = np.zeros(len(loops), np.int64)
+        for k, loop in enumerate(loops):
+            lid[loop] = k
+            pos[loop] = np.arange(len(loop))
+            size[k] = len(loop)
+        e = _edges(F)
+        a, b = e[:, 0], e[:, 1]
+        same = (lid[a] >= 0) & (lid[a] == lid[b])
+        gap = np.abs(pos[a] - pos[b])
+        K = size[np.maximum(lid[a], 0)]
+        chord = same & (gap != 1) & (gap != K - 1)
+        bad = np.unique(np.flatnonzero(chord) // 3)
+        if len(bad) == 0:
+            break
+        keep = np.ones(len(F), bool)
+        keep[bad] = False
+        F = F[keep]
+        k2 = _remove_pinches(F, n_vertices)
+        removed += len(bad) + int((~k2).sum())
+        F = F[k2]
+    return F, removed
+
+
+def _bottom_loop(loops: list[np.ndarray], V: np.ndarray) -> int | None:
+    """Index of the rim that closes the bottom: of the rims around the axis (their horizontal projection
+    encloses the most area), the lowest; None when there is no such rim."""
+    best, best_z = None, math.inf
+    if not loops:
+        return None
+    areas = []
+    for loop in loops:
+        X = V[loop]
+        areas.append(abs(0.5 * np.sum(X[:, 0] * np.roll(X[:, 1], -1) - np.roll(X[:, 0], -1) * X[:, 1])))
+    big = max(areas)
+    for i, loop in enumerate(loops):
+        if areas[i] < 0.25 * big:
+            continue
+        z = float(np.median(V[loop, 2]))
+        if z < best_z:
+            best, best_z = i, z
+    return best
+
+
+def _zip_columns(P: np.ndarray, pts: np.ndarray, run_id: np.ndarray, bounds: np.ndarray, cols: GridColumns,
+                 sigma: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate triangles between the runs of neighbouring columns of every grid, and each one's strip
+    (column pair) id. pts: point indices in run order; run_id: each one's run; bounds: run starts (R+1,)."""
+    r_first = pts[bounds[:-1]]
+    r_grid = cols.grid[r_first]
+    r_col = cols.column[r_first]
+    lim = ACROSS_GAPS * scale + OVERLAP_SIGMAS * sigma
+    out = np.empty((2 * len(pts) + 16, 3), np.int64)
+    n = 0
+    strips = []
+    strip_id = 0
+    # the runs of each (grid, column)
+    key = r_grid * (int(cols.columns.max()) + 1) + r_col
+    runs_of: dict[int, np.ndarray] = {}
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    starts = np.r_[0, np.flatnonzero(ks[1:] != ks[:-1]) + 1, len(ks)]
+    for a, b in zip(starts[:-1], starts[1:]):
+        runs_of[int(ks[a])] = order[a:b]
+    width = int(cols.columns.max()) + 1
+    for g in range(len(cols.columns)):
+        C = int(cols.columns[g])
+        pairs = [(c, c + 1) for c in range(C - 1)] + ([(C - 1, 0)] if cols.wraps[g] else [])
+        for ca, cb in pairs:
+            ra = runs_of.get(g * width + ca)
+            rb = runs_of.get(g * width + cb)
+            if ra is None or rb is None:
+                continue
+            ia = np.concatenate([np.arange(bounds[r], bounds[r + 1]) for r in ra])  # positions in pts
+            ib = np.concatenate([np.arange(bounds[r], bounds[r + 1]) for r in rb])
+            pa, pb = P[pts[ia]], P[pts[ib]]
+            d_ab, j_ab = cKDTree(pb).query(pa)
+            d_ba, j_ba = cKDTree(pa).query(pb)
+            ok_a = d_ab <= lim[pts[ia]]
+            ok_b = d_ba <= lim[pts[ib]]
+            run_a, run_b = run_id[ia], run_id[ib]
+            # which run pairs overlap, and over which stretch of each
+            pa_pair = np.c_[run_a[ok_a], run_b[j_ab[ok_a]]]
+            pb_pair = np.c_[run_a[j_ba[ok_b]], run_b[ok_b]]
+            if len(pa_pair) == 0 or len(pb_pair) == 0:
+                continue
+            pos_a, pos_b = ia[ok_a], ib[ok_b]
+            for (x, y) in {tuple(p) for p in pa_pair.tolist()} & {tuple(p) for p in pb_pair.tolist()}:
+                sa = pos_a[(pa_pair[:, 0] == x) & (pa_pair[:, 1] == y)]
+                sb = pos_b[(pb_pair[:, 0] == x) & (pb_pair[:, 1] == y)]
+                if len(sa) + len(sb) < 3:
+                    continue
+                A = pts[bounds[x]:bounds[x + 1]]
+                B = pts[bounds[y]:bounds[y + 1]]
+                i0, i1 = int(sa.min() - bounds[x]), int(sa.max() - bounds[x])
+                j0, j1 = int(sb.min() - bounds[y]), int(sb.max() - bounds[y])
+                # each point's nearest in the other run (local index; -1 where it lies in another run)
+                la = np.arange(bounds[x], bounds[x + 1]) - ia[0]
+                lb = np.arange(bounds[y], bounds[y + 1]) - ib[0]
+                na = ib[j_ab[_pos(ia, bounds[x], bounds[x + 1])]] - bounds[y]
+                nb_ = ia[j_ba[_pos(ib, bounds[y], bounds[y + 1])]] - bounds[x]
+                na = np.where((na >= 0) & (na < len(B)), na, -1)
+                nb_ = np.where((nb_ >= 0) & (nb_ < len(A)), nb_, -1)
+                del la, lb
+                if np.dot(P[A[-1]] - P[A[0]], P[B[-1]] - P[B[0]]) < 0:  # runs stored the other way round
+                    B = B[::-1].copy()
+                    j0, j1 = len(B) - 1 - j1, len(B) - 1 - j0
+                    na = np.where(na >= 0, len(B) - 1 - na, -1)
+                    nb_ = nb_[::-1].copy()
+                need = (i1 - i0) + (j1 - j0)
+                if n + need >= len(out):
+                    out = np.concatenate([out, np.empty((max(need, len(out)), 3), np.int64)])
+                n0 = n
+                n = _zipper(A, B, P, i0, i1, j0, j1, na, nb_, out, n)
+                strips.append(np.full(n - n0, strip_id, np.int64))
+                strip_id += 1
+    faces = out[:n].copy()
+    strip = np.concatenate(strips) if strips else np.zeros(0, np.int64)
+    return faces, strip
+
+
+def _grid_orientation(P: np.ndarray, Nrm: np.ndarray, order: np.ndarray, first: np.ndarray,
+                      cols: GridColumns) -> np.ndarray:
+    """(N,) +1 where the grid runs the same way round its points' normals as most of its grid, -1 where it
+    runs the other way (a surface the profiles cross twice, like a top cap through the axis: one half of
+    each profile is turned inside out in the grid), 0 where it cannot tell.
+
+    The grid's local frame: along the profile (its neighbours), and across it the direction the turntable
+    moves a point (z x p, horizontal and tangential)."""
+    N = len(P)
+    Ps = P[order]
+    last = np.r_[first[1:], True]
+    nxt = np.where(last, np.arange(N), np.arange(N) + 1)
+    prv = np.where(first, np.arange(N), np.arange(N) - 1)
+    t_along = np.empty((N, 3))
+    t_along[order] = Ps[nxt] - Ps[prv]
+    t_tan = np.c_[-P[:, 1], P[:, 0], np.zeros(N)]
+    c = np.einsum("ij,ij->i", np.cross(t_along, t_tan), Nrm)
+    size = np.linalg.norm(t_along, axis=1) * np.linalg.norm(t_tan, axis=1)
+    s = np.where(np.abs(c) > 0.2 * size, np.sign(c), 0.0)
+    major = np.sign(np.bincount(cols.grid, weights=s, minlength=len(cols.columns)))
+    major[major == 0] = 1.0
+    return (s * major[cols.grid]).astype(np.int64)
+
+
+def _pos(positions: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Where the sorted positions lo..hi-1 (a run's) sit in the sorted array ``positions``."""
+    return np.searchsorted(positions, np.arange(lo, hi))
+
+
+def _merge_overlap(P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray, cols: GridColumns, frame: np.ndarray,
+                   scale: np.ndarray, orient: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """One layer where the scan measured a surface twice, merged by 1/sigma² weights.
+
+    Twice means: by another grid (another laser or laser step), or by the same grid turned the other way
+    round (``orient`` from :func:`_grid_orientation`: a top cap through the axis is crossed by every
+    profile, and each point of it is seen again half a turn later, in the other half of a profile).
+    Two points measure the same surface when within the local grid spacing across and OVERLAP_SIGMAS
+    along the normal, normals within 60 degrees. The better one (its grid turned the right way, then the
+    smaller sigma, then the lower index) keeps its place in the grid, moved along its normal to the
+    weighted mean of the surface the others measured there; the others are dropped. Points of a grid
+    turned the wrong way are dropped wherever a better one covers them.
+    Returns (N,) alive mask, the moved positions (N,3) and how many points were moved."""
+    N = len(P)
+    tree = cKDTree(P)
+    radius = float(np.percentile(scale, 90))
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.ones(N, bool), P.copy(), 0
+    i, j = pairs[:, 0], pairs[:, 1]
+    gi, gj = cols.grid[i], cols.grid[j]
+    other = (gi != gj) | ((orient[i] != orient[j]) & (np.minimum(orient[i], orient[j]) < 0))
+    i, j = i[other], j[other]
+    d = P[j] - P[i]
+    s2 = sigma[i] ** 2 + sigma[j] ** 2
+    along = np.abs(np.einsum("ij,ij->i", d, Nrm[i]))
+    across = np.linalg.norm(d - np.einsum("ij,ij->i", d, Nrm[i])[:, None] * Nrm[i], axis=1)
+    near = np.minimum(scale[i], scale[j])
+    # covered: the other point lies on this one's surface within the grid spacing (the noise of a
+    # grazing stripe can exceed the sigma); merged: also within the sigmas along the normal
+    cover = (across <= near) & (along <= np.maximum(OVERLAP_SIGMAS * np.sqrt(s2), 0.5 * near))
+    cover &= np.einsum("ij,ij->i", Nrm[i], Nrm[j]) > 0.5
+    merge = cover & (along <= OVERLAP_SIGMAS * np.sqrt(s2))
+    i, j, merge = i[cover], j[cover], merge[cover]
+    if len(i) == 0:
+        return np.ones(N, bool), P.copy(), 0
+    better_i = (orient[i] > orient[j]) | ((orient[i] == orient[j]) & (
+        (sigma[i] < sigma[j]) | ((sigma[i] == sigma[j]) & (i < j))))
+    owner = np.where(better_i, i, j)
+    loser = np.where(better_i, j, i)
+    alive = np.ones(N, bool)
+    alive[loser] = False
+    ok = alive[owner] & merge  # an owner that lost elsewhere moves nothing
+    owner, loser = owner[ok], loser[ok]
+    w_l = 1.0 / np.maximum(sigma[loser], 1e-6) ** 2
+    off = np.einsum("ij,ij->i", P[loser] - P[owner], Nrm[owner])
+    sw = np.bincount(owner, weights=w_l, minlength=N)
+    swo = np.bincount(owner, weights=w_l * off, minlength=N)
+    cnt = np.bincount(owner, minlength=N)
+    moved = np.flatnonzero(cnt > 0)
+    mean_off = swo[moved] / sw[moved]
+    # neighbours on one surface, not repeats of one point: their mean counts as one measurement of
+    # their typical sigma
+    w_other = sw[moved] / cnt[moved]
+    w_own = 1.0 / np.maximum(sigma[moved], 1e-6) ** 2
+    Pm = P.copy()
+    Pm[moved] += (mean_off * w_other / (w_own + w_other))[:, None] * Nrm[moved]
+    return alive, Pm, len(moved)
+
+
+def _merge_repeated_frames(P: np.ndarray, sigma: np.ndarray, frame: np.ndarray, segment: np.ndarray,
+                           row: np.ndarray, cols: GridColumns) -> tuple[np.ndarray, np.ndarray, int]:
+    """Frames that fall into one column (steps a whole turn apart, or repeated): the frame with the most
+    points stays; the others' segment-0 points are merged, by 1/sigma² weights, into its point on the same
+    image row (the same ray: the same surface point), and dropped. Returns the alive mask, the positions
+    and how many points were merged."""
+    N = len(P)
+    key = cols.grid * (int(cols.columns.max()) + 1) + cols.column
+    per_col = {}
+    for k, f in set(zip(key.tolist(), frame.tolist())):
+        per_col.setdefault(k, []).append(f)
+    alive = np.ones(N, bool)
+    Pm = P.copy()
+    merged = 0
+    counts = np.bincount(frame)
+    for k, frames in per_col.items():
+        if len(frames) < 2:
+            continue
+        frames.sort(key=lambda f: (-counts[f], f))
+        keep = np.flatnonzero((frame == frames[0]) & (segment == 0))
+        rows = {int(r): int(i) for r, i in zip(np.round(row[keep]).astype(int), keep)}
+        acc_w = {i: 1.0 / max(sigma[i], 1e-6) ** 2 for i in keep}
+        acc_p = {i: P[i] * acc_w[i] for i in keep}
+        for f in frames[1:]:
+            for i in np.flatnonzero(frame == f):
+                alive[i] = False
+                target = rows.get(int(round(row[i]))) if segment[i] == 0 else None
+                if target is not None:
+                    w = 1.0 / max(sigma[i], 1e-6) ** 2
+                    acc_w[target] += w
+                    acc_p[target] = acc_p[target] + w * P[i]
+                    merged += 1
+        for i in keep:
+            Pm[i] = acc_p[i] / acc_w[i]
+    return alive, Pm, merged
+
+
+def _smooth_along_normal(V: np.ndarray, F: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Each vertex moved along its normal towards the mean of its mesh neighbours, by at most its sigma."""
+    e = np.sort(_edges(F), axis=1)
+    e = np.unique(e, axis=0)
+    n = len(V)
+    A = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    deg = np.asarray(A.sum(axis=1)).reshape(-1)
+    mean = (A @ V) / np.maximum(deg, 1)[:, None]
+    off = np.einsum("ij,ij->i", mean - V, Nrm)
+    off = np.clip(off, -sigma, sigma)
+    off[deg == 0] = 0.0
+    return V + off[:, None] * Nrm
