@@ -30,7 +30,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="point cloud format (default: binary PLY with normals, colours and sigma)")
     p.add_argument("--mesh", action=argparse.BooleanOptionalAction, default=True, help="mesh the points (default on)")
     p.add_argument("--mesh-format", choices=tuple(MESH_FORMATS), default="stl", help="mesh format (default binary STL)")
-    p.add_argument("--mesh-depth", type=int, default=None, help="Poisson octree depth (default: from the point spacing)")
+    p.add_argument("--mesher", choices=("range", "poisson"), default="range",
+                   help="range: the scan's own range grid, measured vertices kept, holes closed inside their rims "
+                        "(default); poisson: screened Poisson clipped to the scanned height (docs/meshing.md)")
+    p.add_argument("--mesh-depth", type=int, default=None,
+                   help="Poisson octree depth (--mesher poisson; default: from the point spacing)")
     p.add_argument("--positive-octant", action="store_true", help="move the mesh to x, y, z >= 1 mm (STL rule)")
     p.add_argument("--lower-limit", type=float, default=0.5, metavar="MM",
                    help="drop points lower than this above the table (default 0.5 mm)")
@@ -71,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
 
     options = ReconstructOptions(
         point_format=args.format, mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
+        mesher=args.mesher,
         positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
         roi_height_mm=args.roi_height, outlier_std_ratio=None if args.no_outliers else args.outlier_std,
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
@@ -111,7 +116,17 @@ def summary(result) -> str:
     if m.get("requested"):
         where = f"{result.mesh_path}" if result.mesh_path else "not written"
         lines.append(f"mesh: {where} — {m['summary']}")
-        if m.get("bottom_closed_on_table"):
+        if m.get("fallback"):
+            lines.append(f"mesh: {m['fallback']}")
+        if m.get("measured_area_mm2") is not None:
+            lines.append(f"mesh: {m['measured_area_mm2']:.0f} mm² measured, {m['filled_area_mm2']:.0f} mm² filled "
+                         f"({100 * m['filled_share']:.1f} %, {m['holes']['count']} holes closed)")
+            b = m.get("bottom")
+            if b is not None:
+                lo, hi = b["rim_z_range_mm"]
+                lines.append(f"mesh: bottom closed at the measured rim, {lo:.2f}-{hi:.2f} mm above the table"
+                             + (" (on the table plane)" if m.get("bottom_closed_on_table") else ""))
+        elif m.get("bottom_closed_on_table"):
             lines.append("mesh: bottom closed on the table plane (z = 0)")
     lines.append(f"report: {result.report_path} — {s['total']:.1f} s (triangulate {s['triangulate_wall']:.1f} s"
                  + (f", mesh {s['mesh']:.1f} s" if "mesh" in s else "") + ")")

@@ -263,17 +263,21 @@ class MeshWrite:
     fmt: str
     check: MeshCheck
     offset_mm: np.ndarray
+    colours: bool = False  # per-vertex colours were written (PLY, OBJ)
 
 
 def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt: str | None = None,
                ascii: bool = False, positive_octant: bool = False, margin_mm: float = 1.0,
-               require_closed: bool = True, expected_genus: int = 0) -> MeshWrite:
+               require_closed: bool = True, expected_genus: int = 0,
+               vertex_colors: np.ndarray | None = None) -> MeshWrite:
     """Check a mesh and write it as STL (binary, or ASCII with `ascii`), OBJ or PLY, via trimesh.
 
     vertices (V,3) mm in the turntable frame, faces (F,3) int, wound outward. The format comes from `fmt`
     or the suffix. With `positive_octant` the mesh is moved so that its lowest corner sits at
     (`margin_mm`, `margin_mm`, `margin_mm`), as the STL specification asks (all coordinates positive).
-    Unless `require_closed` is False, a mesh that fails :func:`check_mesh` is not written: FabScanError.
+    vertex_colors: (V,3) uint8 RGB per vertex, written by PLY (red green blue alpha per vertex) and OBJ
+    (``v x y z r g b``, 0..1); STL has no colours. Unless `require_closed` is False, a mesh that fails
+    :func:`check_mesh` is not written: FabScanError.
     """
     import trimesh
 
@@ -289,10 +293,18 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt
         offset = margin_mm - v.min(axis=0)
         v = v + offset
     mesh = trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False)
+    colours = vertex_colors is not None and fmt in ("ply", "obj")
+    if colours:
+        c = np.asarray(vertex_colors)
+        if c.shape != (len(v), 3):
+            raise FabScanError(f"vertex colours must be ({len(v)}, 3), got {c.shape}")
+        mesh.visual.vertex_colors = np.c_[c.astype(np.uint8), np.full(len(v), 255, np.uint8)]
     file_type = {"stl": "stl_ascii" if ascii else "stl", "obj": "obj", "ply": "ply"}[fmt]
     kwargs = {"encoding": "ascii" if ascii else "binary"} if fmt == "ply" else {}
+    if fmt == "obj":
+        kwargs = {"include_color": colours, "include_normals": False, "include_texture": False}
     data = mesh.export(file_type=file_type, **kwargs)
     if isinstance(data, str):
         data = data.encode("utf-8")
     atomic_write_bytes(path, data)
-    return MeshWrite(path, fmt, check, offset)
+    return MeshWrite(path, fmt, check, offset, colours)

@@ -21,7 +21,7 @@ where the scan saw nothing (``--mesher poisson`` for the whole surface).
 3. **profiles split into runs** where neighbouring samples must not be joined: more than
    ``MAX_MISSING`` samples missing (a laser shadow, a dark patch), a chord within ``DEPTH_EDGE_DEG`` of
    the camera's ray (a depth edge: the two samples are far apart in depth but adjacent in the image),
-   or normals facing opposite ways;
+   or normals facing opposite ways (``FOLD_COS``);
 4. **zippering** neighbouring columns: the runs of two columns that overlap (points within
    ``ACROSS_GAPS`` stripe gaps of each other, a gap = step angle x distance from the axis, or the grid's
    row spacing where larger) are joined by a greedy ladder (the shorter diagonal first); a triangle is
@@ -80,14 +80,18 @@ step angle x distance from the axis, or the row spacing if larger) plus 3 sigma.
 ALONG_SPACINGS = 4.0
 """A profile's neighbours are split when farther apart than this many of the grid's median row spacings
 (per sample step), whatever their direction."""
+FOLD_COS = -0.3
+"""A profile is split between neighbours whose normals are more than ~107 degrees apart (a fold: the
+profile runs onto the back of a thin sheet); a sharp 90-degree edge stays joined."""
 NORMAL_COS = 0.3
 """A triangle is kept only when its normal is within ~72 degrees of each of its points' normals (a sharp
 90-degree edge meets its triangles at ~45 degrees; a triangle bridging a depth step is near 90)."""
 GRAZING_COS = 0.1
 """A triangle the camera would see within ~6 degrees of edge-on is dropped (a bridge over a depth step)."""
 SLIVER_RATIO = 0.2
-"""A triangle whose smallest height is below this share of its longest edge is a sliver: its normal says
-nothing, so the normal and edge-on tests leave it alone (its edges are still limited)."""
+"""A triangle no longer than two grid spacings whose smallest height is below this share of its longest
+edge is a sliver between neighbouring samples: its normal says nothing, so the normal and edge-on tests
+leave it alone (its edges are still limited)."""
 OVERLAP_SIGMAS = 3.0
 """Points of other columns within this many sigma along the normal (and the grid spacing across) are the
 same surface, measured twice."""
@@ -652,7 +656,7 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     a_i, b_i = order[:-1], order[1:]
     ok = same & (samp <= MAX_MISSING + 1)
     ok &= d_along <= ALONG_SPACINGS * np.minimum(s_loc[a_i], s_loc[b_i]) * samp
-    ok &= np.einsum("ij,ij->i", Nrm[a_i], Nrm[b_i]) > 0.0
+    ok &= np.einsum("ij,ij->i", Nrm[a_i], Nrm[b_i]) > FOLD_COS  # a sharp edge is fine, a fold is not
     if cam is not None:
         chord = P0[b_i] - P0[a_i]
         ray = P0[a_i] - cam[cloud.frame[a_i]]
@@ -710,7 +714,8 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     e = _edges(faces)
     elen = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1).reshape(-1, 3)
     height = 2.0 * area / np.maximum(elen.max(axis=1), 1e-300)
-    shaped = (height >= SLIVER_RATIO * elen.max(axis=1)) & (height >= OVERLAP_SIGMAS * sigma[faces].max(axis=1))
+    small = elen.max(axis=1) <= 2.0 * scale[faces].max(axis=1)  # a sliver between neighbouring samples
+    shaped = ((height >= SLIVER_RATIO * elen.max(axis=1)) & (height >= OVERLAP_SIGMAS * sigma[faces].max(axis=1))) | ~small
     good = (np.all(cos_v >= NORMAL_COS, axis=1) | ~shaped) & (area > 0)
     counts["dropped_normals"] = int((~good).sum())
     lim = ACROSS_GAPS * scale + OVERLAP_SIGMAS * sigma

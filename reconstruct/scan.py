@@ -56,7 +56,9 @@ __all__ = [
 REPORT_FORMAT = "fabscan.reconstruct-report/1"
 POINT_FORMATS = {"ply": ("points.ply", False), "ply-ascii": ("points.ply", True),
                  "pcd": ("points.pcd", False), "pts": ("points.pts", False)}
-MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False)}
+MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False),
+                "ply": ("mesh.ply", False)}
+MESHERS = ("range", "poisson")
 DEFAULT_ROI_RADIUS_MM = 100.0  # the FabScan turntable's radius
 
 
@@ -65,7 +67,10 @@ class ReconstructOptions:
     """What :func:`reconstruct_capture` does; the defaults are the ``reconstruct`` command's.
 
     point_format: ``ply`` (binary), ``ply-ascii``, ``pcd`` or ``pts``; mesh / mesh_format: ``stl``,
-    ``stl-ascii`` or ``obj``; positive_octant: move the mesh to x, y, z >= 1 mm (STL's rule).
+    ``stl-ascii``, ``obj`` (with vertex colours) or ``ply`` (binary, with vertex colours); positive_octant:
+    move the mesh to x, y, z >= 1 mm (STL's rule). mesher: ``range`` (the scan's own range grid,
+    :func:`reconstruct.range_mesh.mesh_range_grid`; screened Poisson if its mesh fails the check) or
+    ``poisson`` (screened Poisson, :func:`reconstruct.mesh.mesh_turntable_scan`, at ``mesh_depth``).
     lower_limit_mm: points below this height above the table are dropped (the table itself);
     roi_radius_mm / roi_height_mm: the region-of-interest cylinder about the axis (radius: the rig's
     turntable radius if it states one, else 100 mm; height: unlimited); outlier_k / outlier_std_ratio:
@@ -97,6 +102,7 @@ class ReconstructOptions:
     surface_scatter: bool = True
     min_cos: float = DEFAULT_MIN_COS
     mesh_depth: int | None = None
+    mesher: str = "range"
     extract: dict[str, Any] = field(
         default_factory=lambda: {
             "dim_ratio": RECONSTRUCT_DIM_RATIO, "dim_extend": RECONSTRUCT_DIM_EXTEND, "flag_dimmed": True
@@ -110,6 +116,8 @@ class ReconstructOptions:
             raise FabScanError(f"point format '{self.point_format}' is not one of {', '.join(POINT_FORMATS)}")
         if self.mesh_format not in MESH_FORMATS:
             raise FabScanError(f"mesh format '{self.mesh_format}' is not one of {', '.join(MESH_FORMATS)}")
+        if self.mesher not in MESHERS:
+            raise FabScanError(f"mesher '{self.mesher}' is not one of {', '.join(MESHERS)}")
         if self.parallel not in ("thread", "process"):
             raise FabScanError(f"parallel must be 'thread' or 'process', not '{self.parallel}'")
         if self.workers is not None and self.workers < 1:
@@ -572,6 +580,82 @@ def _mesh_depths(cloud: PointCloud, options: ReconstructOptions) -> list[int]:
     return [d for d in (depth, depth - 1, depth - 2) if d >= 5] or [5]
 
 
+def _poisson(cloud: PointCloud, options: ReconstructOptions) -> tuple[Any, list[dict[str, Any]]]:
+    """Screened Poisson at the chosen depths in turn until a mesh passes its check; the last mesh and
+    the attempts."""
+    from reconstruct.mesh import mesh_turntable_scan
+
+    attempts = []
+    mesh = None
+    for depth in _mesh_depths(cloud, options):
+        mesh = mesh_turntable_scan(cloud, depth=depth)  # normals already face their cameras
+        attempts.append({"mesher": "poisson", "depth": mesh.depth, "ok": mesh.check.ok,
+                         "problems": mesh.check.problems()})
+        if mesh.check.ok:
+            break
+    return mesh, attempts
+
+
+def _mesh(scan: ScanInput, cloud: PointCloud, options: ReconstructOptions) -> tuple[Any, dict[str, Any]]:
+    """The mesh of the meshed cloud by ``options.mesher`` (the range grid falls back to Poisson when its
+    mesh fails the check), and its part of the report."""
+    from reconstruct.mesh import camera_viewpoints
+    from reconstruct.range_mesh import mesh_range_grid
+
+    attempts: list[dict[str, Any]] = []
+    info: dict[str, Any] = {"mesher": options.mesher}
+    mesh = None
+    if options.mesher == "range":
+        frames = scan.capture.frames
+        steps = np.array([f.turntable_step for f in frames], dtype=np.int64)
+        laser_steps = np.array([f.laser_step or 0 for f in frames], dtype=np.int64)
+        cams = camera_viewpoints(scan.rig.turntable, steps)
+        try:
+            mesh = mesh_range_grid(cloud, steps, scan.rig.turntable.steps_per_revolution,
+                                   frame_laser_step=laser_steps, camera_centres=cams, table_z_mm=0.0)
+            attempts.append({"mesher": "range", "ok": mesh.check.ok, "problems": mesh.check.problems()})
+        except FabScanError as e:
+            attempts.append({"mesher": "range", "ok": False, "problems": [str(e)]})
+        if mesh is not None and mesh.check.ok:
+            info.update(_range_mesh_info(mesh))
+        else:
+            mesh = None
+    if mesh is None:
+        mesh, more = _poisson(cloud, options)
+        attempts += more
+        info.update({"depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm, "z_top_mm": mesh.z_top_mm,
+                     "bottom_closed_on_table": mesh.z_bottom_mm == 0.0, "seconds_by_step": mesh.seconds,
+                     "measured_area_mm2": None, "filled_area_mm2": None})
+        if options.mesher == "range":
+            info["fallback"] = "the range-grid mesh failed its check: screened Poisson instead"
+    check = mesh.check
+    info.update({"used": attempts[-1]["mesher"], "attempts": attempts, "check": asdict(check), "ok": check.ok,
+                 "problems": check.problems(), "summary": check.summary()})
+    return mesh, info
+
+
+def _range_mesh_info(mesh: Any) -> dict[str, Any]:
+    """The report's account of a range-grid mesh: measured and filled area, the bottom, the holes."""
+    bottom = mesh.bottom
+    holes = mesh.holes
+    total = mesh.measured_area_mm2 + mesh.filled_area_mm2
+    return {
+        "depth": None,
+        "measured_area_mm2": mesh.measured_area_mm2, "filled_area_mm2": mesh.filled_area_mm2,
+        "filled_share": mesh.filled_area_mm2 / total if total else 0.0,
+        "dropped_area_mm2": mesh.dropped_area_mm2,
+        "z_bottom_mm": None if bottom is None else bottom["z_range_mm"][0],
+        "z_top_mm": float(mesh.vertices[:, 2].max()),
+        "bottom": None if bottom is None else {
+            "kind": bottom["kind"], "rim_z_range_mm": bottom["z_range_mm"], "area_mm2": bottom["area_mm2"],
+            "on_table_share": bottom.get("on_table_share"), "planar": bottom["planar"]},
+        "bottom_closed_on_table": bool(bottom is not None and bottom.get("on_table_share", 0.0) >= 1.0),
+        "holes": {"count": len(holes), "largest_mm2": [h["area_mm2"] for h in holes[:5]],
+                  "kinds": {k: sum(h["kind"] == k for h in holes) for k in {h["kind"] for h in holes}}},
+        "counts": mesh.counts, "seconds_by_step": mesh.seconds,
+    }
+
+
 def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: Path | str,
                         options: ReconstructOptions | None = None) -> ReconstructResult:
     """Reconstruct a scan capture with a rig into ``out_dir``: points, mesh and ``reconstruct-report.json``.
@@ -625,7 +709,7 @@ def _without_dimmed(cloud: PointCloud) -> PointCloud:
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
          t_start: float) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
-    from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan, orient_normals_to_viewpoints
+    from reconstruct.mesh import camera_viewpoints, orient_normals_to_viewpoints
 
     with _Progress(options.progress) as progress:
         raw, stats = _triangulate_all(scan, options, progress)
@@ -684,30 +768,19 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         mesh_name = None
         if options.mesh:
             t = time.perf_counter()
-            task = progress.task("mesh", None, "screened Poisson")
-            attempts = []
-            for depth in _mesh_depths(meshed, options):
-                mesh = mesh_turntable_scan(meshed, depth=depth)  # normals already face their cameras
-                attempts.append({"depth": mesh.depth, "ok": mesh.check.ok, "problems": mesh.check.problems()})
-                if mesh.check.ok:
-                    break
-            mesh_info["attempts"] = attempts
+            task = progress.task("mesh", None, "range grid" if options.mesher == "range" else "screened Poisson")
+            mesh, mesh_info = _mesh(scan, meshed, options)
+            mesh_info.update({"requested": True, "normals_flipped_to_camera": flipped, "written": False})
             seconds["mesh"] = time.perf_counter() - t
             progress.update(task, total=1, completed=1)
-            check = mesh.check
-            mesh_info.update({"check": asdict(check), "ok": check.ok, "problems": check.problems(),
-                              "summary": check.summary(), "depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm,
-                              "z_top_mm": mesh.z_top_mm, "bottom_closed_on_table": mesh.z_bottom_mm == 0.0,
-                              "seconds": mesh.seconds, "normals_flipped_to_camera": flipped,
-                              "written": False})
-            if check.ok:
+            if mesh.check.ok:
                 mesh_name, ascii_mesh = MESH_FORMATS[options.mesh_format]
                 t = time.perf_counter()
                 w = write_mesh(tmp / mesh_name, mesh.vertices, mesh.faces, ascii=ascii_mesh,
-                               positive_octant=options.positive_octant)
+                               positive_octant=options.positive_octant, vertex_colors=getattr(mesh, "colors", None))
                 seconds["write_mesh"] = time.perf_counter() - t
                 mesh_info.update({"written": True, "file": mesh_name, "format": options.mesh_format,
-                                  "offset_mm": w.offset_mm.tolist(),
+                                  "offset_mm": w.offset_mm.tolist(), "colours": w.colours,
                                   "frame": "turntable frame + offset_mm" if options.positive_octant
                                   else "turntable frame"})
 

@@ -103,17 +103,25 @@ def test_sigma_absent_without_uncertainty(cone_capture, tmp_path):
 
 
 def test_watertight_mesh_of_the_right_volume(cone_capture, cone_result):
+    import manifold3d
+
     obj, R, t = _truth(cone_capture)
     m = trimesh.load(cone_result.mesh_path)
     assert m.is_watertight and m.is_winding_consistent and m.volume > 0
-    rb, rt, h = 40.0, 20.0, 80.0
-    true_volume = np.pi * h / 3.0 * (rb * rb + rb * rt + rt * rt)
-    assert abs(m.volume / true_volume - 1.0) < 0.04, m.volume / true_volume
-    assert abs(m.bounds[0, 2]) < 1e-6  # the bottom closed on the table plane
+    rep = cone_result.report["mesh"]
+    assert rep["ok"] and rep["used"] == "range" and rep["measured_area_mm2"] > 2 * rep["filled_area_mm2"]
+    # the range mesher closes the bottom at the lowest measured rim, not on the table plane under it
+    lo, hi = rep["bottom"]["rim_z_range_mm"]
+    assert abs(m.bounds[0, 2] - lo) < 1e-6 and not rep["bottom_closed_on_table"]
+    # so its volume is the cone's above that rim (the tilted cone's true mesh cut at the rim's height)
+    true = trimesh.load(cone_capture / "truth" / "object.ply", process=False)
+    cut = manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.array(true.vertices, order="C"),
+                                                tri_verts=np.array(true.faces, dtype=np.uint64, order="C")))
+    above = cut.trim_by_plane((0.0, 0.0, 1.0), 0.5 * (lo + hi)).volume()
+    assert abs(m.volume / above - 1.0) < 0.01, m.volume / above
     s, _ = trimesh.sample.sample_surface(m, 20000, seed=0)
-    side = s[:, 2] > 3.0  # the bottom cap is the table plane, not the cone's tilted base
-    assert np.mean(surface_distance(obj, (s[side] - t) @ R)) < 0.5  # 6 degrees between stripes
-    assert cone_result.report["mesh"]["ok"] and cone_result.report["mesh"]["bottom_closed_on_table"]
+    side = s[:, 2] > hi + 0.5  # above the bottom patch
+    assert np.mean(surface_distance(obj, (s[side] - t) @ R)) < 0.05  # 6 degrees between stripes
 
 
 def test_dimmed_rows_are_meshed_not_written():
@@ -182,7 +190,7 @@ def test_mesh_formats_round_trip(cone_capture, cone_result, tmp_path, fmt):
     assert m.bounds[0].min() > 0.5  # moved into the positive octant
     rep = json.loads((tmp_path / "reconstruct-report.json").read_text())
     np.testing.assert_allclose(m.bounds[0], 1.0, atol=1e-4)
-    assert np.all(np.asarray(rep["mesh"]["offset_mm"]) > 0)
+    assert np.asarray(rep["mesh"]["offset_mm"])[:2].min() > 0  # x, y: the object spans the axis
 
 
 # ---------------------------------------------------------------- bad input
