@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from calib.errors import FabScanError
 from calib.rig import Rig, read_rig
 
 
@@ -83,10 +84,10 @@ def run_demo(
 
     pending: list[StageResult] = []
 
-    def stage(name: str, fn: Callable[[], tuple[list[Path], dict[str, str]]]) -> None:
+    def stage(name: str, fn: Callable[[], tuple]) -> None:
         t0 = time.perf_counter()
-        outputs, figures = fn()
-        st = StageResult(name, time.perf_counter() - t0, outputs, figures)
+        outputs, figures, *text = fn()  # (outputs, figures) or (outputs, figures, text)
+        st = StageResult(name, time.perf_counter() - t0, outputs, figures, text[0] if text else "")
         stages.append(st)
         if report and name != "accuracy of the points":
             report(st)
@@ -155,20 +156,22 @@ def run_demo(
     what = placed.object.name or placed.object.type if placed is not None else "empty table"
     stage(f"acquire scan (simulated {what})", capture("scan", "scan", **({} if quick else {"scan_positions": 200})))
     recon_dir = out / "reconstruction"
+    recon: dict[str, Any] = {}
 
     def reconstruct():
         from reconstruct.scan import ReconstructOptions, reconstruct_capture
 
         res = reconstruct_capture(cap_dir / "scan", rig_path, recon_dir, ReconstructOptions(progress=False))
+        recon["report"] = res.report
         figs = {"points": f"{len(res.cloud)} (coloured, with per-point sigma)" if res.cloud.sigma is not None
                 else f"{len(res.cloud)}"}
-        if res.mesh is not None:
-            figs["mesh"] = res.mesh.check.summary()
+        figs.update(_mesh_figures(res))
         outs = [res.points_path] + ([res.mesh_path] if res.mesh_path else []) + [res.report_path]
         return outs, figs
 
     stage("reconstruct", reconstruct)
     reports: dict[str, Any] = {}
+    measured: dict[str, Any] = {}  # the AccuracyReport or TruthReport of each input, for the verdict
 
     def accuracy(kind: str):
         def fn():
@@ -177,11 +180,15 @@ def run_demo(
 
             truth = load_truth(cap_dir / "scan" / "truth")
             src = recon_dir / ("points.ply" if kind == "points" else "mesh.stl")
+            if kind == "mesh" and not src.is_file():
+                raise FabScanError(f"{src}: no mesh was written (the reconstruction's mesh failed its check: "
+                                   f"{recon_dir / 'reconstruct-report.json'} says why)")
             if not truth.analytic:  # a mesh object (the bunny): no fit, the truth alone
-                return _truth_only(load_scan(src), truth, out / f"accuracy-{kind}", kind, reports)
+                return _truth_only(load_scan(src), truth, out / f"accuracy-{kind}", kind, reports, measured)
             rep = accuracy_report(load_scan(src), truth.object, truth=truth)
             paths = write_report(rep, out / f"accuracy-{kind}")
             reports[kind] = rep
+            measured[kind] = rep
             figs = {}
             for dc in rep.dimensions:
                 if dc.nominal is not None and dc.name.endswith("_mm"):
@@ -211,17 +218,54 @@ def run_demo(
     if report:
         for st in pending:
             report(st)
+    stage("verdict: points and mesh", lambda: _verdict({"points": measured["points"], "mesh": measured["mesh"]},
+                                                       recon.get("report"), out / "verdict.json"))
     return stages
 
 
-def _truth_only(scan: Any, truth: Any, folder: Path, kind: str, reports: dict[str, Any]
-                ) -> tuple[list[Path], dict[str, str]]:
+def _mesh_figures(res: Any) -> dict[str, str]:
+    """The reconstruct stage's mesh figures: its check, which mesher, measured and filled area."""
+    if res.mesh is None:
+        return {}
+    m = res.report["mesh"]
+    figs = {"mesh": m["summary"] + ("" if res.mesh_path else " (not written)")}
+    if m.get("fallback"):
+        figs["mesher"] = m["fallback"]
+    if m.get("measured_area_mm2") is not None:
+        figs["mesh area"] = (f"{m['measured_area_mm2']:.0f} mm² measured, {m['filled_area_mm2']:.0f} mm² filled "
+                             f"({100 * m['filled_share']:.1f} %: {m['holes']['count']} holes and caps closed)")
+        b = m.get("bottom")
+        if b is not None:
+            lo, hi = b["rim_z_range_mm"]
+            figs["mesh bottom"] = (f"closed at the lowest measured rim, {lo:.2f}-{hi:.2f} mm above the table"
+                                   + (", on the table plane" if m.get("bottom_closed_on_table") else ""))
+    return figs
+
+
+def _verdict(measured: dict[str, Any], recon_report: dict[str, Any] | None, path: Path
+             ) -> tuple[list[Path], dict[str, str], str]:
+    """The final stage: points and mesh side by side (the stage's text) and the verdict, in ``path``."""
+    from reconstruct.accuracy import accuracy_verdict
+    from reconstruct.accuracy_report import format_verdict, write_verdict
+
+    area = None
+    m = (recon_report or {}).get("mesh") or {}
+    if m.get("measured_area_mm2") is not None:
+        area = {"measured_mm2": m["measured_area_mm2"], "filled_mm2": m["filled_area_mm2"]}
+    v = accuracy_verdict(measured, mesh_area=area)
+    write_verdict(v, path)
+    return [path], {"verdict": v.summary()}, format_verdict(v)
+
+
+def _truth_only(scan: Any, truth: Any, folder: Path, kind: str, reports: dict[str, Any],
+                measured: dict[str, Any]) -> tuple[list[Path], dict[str, str]]:
     """The demo's accuracy stage for an object with no fit (a mesh): the error against the truth and the
     sigmas' honesty, into ``folder/truth-report.json``; its figures, and a text for the points."""
     from calib.fileformat import write_json_atomic
     from reconstruct.accuracy import truth_report
 
     rep = truth_report(scan, truth)
+    measured[kind] = rep
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "truth-report.json"
     write_json_atomic(path, rep.to_dict())
@@ -266,7 +310,6 @@ def run_scan(
     to measure the result against (the scan's ``truth/`` is used too when the simulator made it).
     """
     from calib.camera_files import calibrate_camera_files
-    from calib.errors import FabScanError
     from calib.rig_files import calibrate_laser_capture, calibrate_turntable_capture
 
     out = Path(out_dir)
@@ -274,10 +317,10 @@ def run_scan(
     cap_dir = out / "captures"
     stages: list[StageResult] = []
 
-    def stage(name: str, fn: Callable[[], tuple[list[Path], dict[str, str]]]) -> None:
+    def stage(name: str, fn: Callable[[], tuple]) -> None:
         t0 = time.perf_counter()
-        outputs, figures = fn()
-        st = StageResult(name, time.perf_counter() - t0, outputs, figures)
+        outputs, figures, *text = fn()  # (outputs, figures) or (outputs, figures, text)
+        st = StageResult(name, time.perf_counter() - t0, outputs, figures, text[0] if text else "")
         stages.append(st)
         if report:
             report(st)
@@ -331,13 +374,15 @@ def run_scan(
     stage("acquire scan", take("scan", "scan"))
     recon_dir = out / "reconstruction"
 
+    recon: dict[str, Any] = {}
+
     def reconstruct():
         from reconstruct.scan import ReconstructOptions, reconstruct_capture
 
         res = reconstruct_capture(cap_dir / "scan", rig_path, recon_dir, ReconstructOptions(progress=False))
+        recon["report"], recon["mesh_path"] = res.report, res.mesh_path
         figs = {"points": str(len(res.cloud))}
-        if res.mesh is not None:
-            figs["mesh"] = res.mesh.check.summary()
+        figs.update(_mesh_figures(res))
         return [res.points_path] + ([res.mesh_path] if res.mesh_path else []) + [res.report_path], figs
 
     stage("reconstruct", reconstruct)
@@ -348,14 +393,13 @@ def run_scan(
 
             truth_dir = cap_dir / "scan" / "truth"
             truth = load_truth(truth_dir) if truth_dir.is_dir() else None
-            rep = accuracy_report(load_scan(recon_dir / "points.ply"), reference, truth=truth)
-            paths = write_report(rep, out / "accuracy")
-            st_text.append(format_report(rep))
-            return list(paths.values()), {}
+            measured = {"points": accuracy_report(load_scan(recon_dir / "points.ply"), reference, truth=truth)}
+            paths = list(write_report(measured["points"], out / "accuracy").values())
+            if recon.get("mesh_path") is not None:
+                measured["mesh"] = accuracy_report(load_scan(recon["mesh_path"]), reference, truth=truth)
+                paths += list(write_report(measured["mesh"], out / "accuracy-mesh").values())
+            vpaths, figs, text = _verdict(measured, recon.get("report"), out / "verdict.json")
+            return paths + vpaths, figs, format_report(measured["points"]) + "\n\n" + text
 
-        st_text: list[str] = []
         stage("accuracy", accuracy)
-        stages[-1].text = st_text[0]
-        if report:
-            print(stages[-1].text)
     return stages

@@ -66,6 +66,9 @@ __all__ = [
     "deviation_stats",
     "robust_sigma",
     "nominal_volume_mm3",
+    "Verdict",
+    "VerdictRow",
+    "accuracy_verdict",
 ]
 
 FIT_TYPES = ("truncated_cone", "cylinder", "sphere")
@@ -1332,3 +1335,157 @@ def choose_reference(points: np.ndarray, references: list[ReferenceObject | Path
     if not math.isfinite(best[1]):
         raise FabScanError("the points fit none of the references: " + ", ".join(str(r.path or r.name) for r in refs))
     return best[0], scores
+
+
+# ---------------------------------------------------------------- points and mesh side by side
+
+VERDICT_FORMAT = "fabscan.verdict/1"
+
+
+@dataclass(frozen=True)
+class VerdictRow:
+    """One line of the side-by-side table: a dimension (mm or degrees) or a surface figure (mm), with its
+    nominal and tolerance, and for each measured input (``points``, ``mesh``) the value, its error and
+    whether it is within the tolerance (None: not judged)."""
+
+    name: str
+    nominal: float | None
+    tolerance: float | None
+    values: dict[str, float | None]
+    errors: dict[str, float | None]
+    within: dict[str, bool | None]
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Points and mesh measured against one reference, side by side, and one verdict in plain words.
+
+    inputs:  the measured inputs in order (``points``, ``mesh``), and what each is (the file).
+    rows:    the fitted dimensions, then ``surface_p95_mm`` (95th percentile of the distance to the
+             nominal surface at the fitted pose, judged against the tolerance: the form, which a fit of
+             the dimensions alone can miss), then the distances to the simulated truth when known
+             (RMS, mean, Hausdorff; not judged).
+    ok:      per input, True when every judged row is within tolerance, False when one is not, None when
+             nothing is judged (no tolerance stated, or a mesh object measured against the truth only).
+    reasons: per input, the rows out of tolerance in plain words.
+    mesh_area: the mesh's measured and filled (unmeasured) area, mm², when known (from the reconstruction).
+    """
+
+    reference: str
+    tolerance_mm: float | None
+    inputs: dict[str, str]
+    rows: list[VerdictRow]
+    ok: dict[str, bool | None]
+    reasons: dict[str, list[str]]
+    mesh_area: dict[str, float] | None = None
+
+    @property
+    def passed(self) -> bool | None:
+        """False when any input is out of tolerance, True when all judged inputs are within it."""
+        flags = [v for v in self.ok.values() if v is not None]
+        if not flags:
+            return None
+        return all(flags)
+
+    def summary(self) -> str:
+        """The verdict in one line of plain words."""
+        bad = [k for k, v in self.ok.items() if v is False]
+        good = [k for k, v in self.ok.items() if v is True]
+        if self.passed is None:
+            return f"no verdict: {self.reference} states no tolerance (measured against the truth only)" \
+                if self.tolerance_mm is None else "no verdict: nothing to judge"
+
+        def they(names: list[str]) -> str:
+            verb = "is" if len(names) == 1 and names[0] != "points" else "are"
+            return "the " + " and the ".join(names) + " " + verb
+
+        if not bad:
+            return f"PASSED: {they(good)} within the {self.tolerance_mm:g} mm tolerance"
+        why = "; ".join(f"{k}: {', '.join(self.reasons[k])}" for k in bad)
+        also = f" ({they(good)} within it)" if good else ""
+        return f"FAILED: {they(bad)} out of the {self.tolerance_mm:g} mm tolerance{also} — {why}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable({"format": VERDICT_FORMAT, "reference": self.reference, "tolerance_mm": self.tolerance_mm,
+                          "inputs": self.inputs, "passed": self.passed, "ok": self.ok, "reasons": self.reasons,
+                          "summary": self.summary(), "rows": [r.to_dict() for r in self.rows],
+                          "mesh_area": self.mesh_area})
+
+
+def _truth_rows(reports: dict[str, Any]) -> list[VerdictRow]:
+    rows = []
+    for name, get in (("truth_rms_mm", lambda s: s.rms_mm), ("truth_mean_mm", lambda s: s.mean_mm)):
+        vals = {}
+        for k, rep in reports.items():
+            t = getattr(rep, "truth", None)
+            if t is None:
+                vals[k] = None
+                continue
+            vals[k] = get(t.mesh_to_truth if t.mesh_to_truth is not None else t.points)
+        if any(v is not None for v in vals.values()):
+            rows.append(VerdictRow(name, None, None, vals, dict.fromkeys(vals), dict.fromkeys(vals),
+                                   "to the simulated true surface (mesh: its surface samples)"))
+    vals = {}
+    for k, rep in reports.items():
+        t = getattr(rep, "truth", None)
+        vals[k] = None if t is None else (t.hausdorff_mesh_mm if t.hausdorff_mesh_mm is not None
+                                          else t.hausdorff_points_mm)
+    if any(v is not None for v in vals.values()):
+        rows.append(VerdictRow("truth_hausdorff_mm", None, None, vals, dict.fromkeys(vals), dict.fromkeys(vals),
+                               "points: to the truth; mesh: both ways"))
+    return rows
+
+
+def accuracy_verdict(reports: dict[str, Any], *, mesh_area: dict[str, float] | None = None) -> Verdict:
+    """Points and mesh side by side: ``reports`` maps an input's name (``points``, ``mesh``) to its
+    :class:`AccuracyReport` (a fitted reference) or :class:`TruthReport` (a mesh object: the truth only).
+    Every dimension with a nominal and a tolerance is judged for each input, and so is the surface's
+    95th-percentile distance to the nominal at the fitted pose. ``mesh_area``: the mesh's
+    ``measured_mm2`` and ``filled_mm2`` (the reconstruction report has them). Raises FabScanError when
+    the fitted reports are against different references."""
+    if not reports:
+        raise FabScanError("no accuracy report to judge")
+    fitted = {k: r for k, r in reports.items() if isinstance(r, AccuracyReport)}
+    refs = {(r.reference.name, r.reference.type) for r in fitted.values()}
+    if len(refs) > 1:
+        raise FabScanError("the points and the mesh were measured against different references")
+    inputs = {k: str(r.scan.path or r.scan.kind) for k, r in reports.items()}
+    rows: list[VerdictRow] = []
+    reasons: dict[str, list[str]] = {k: [] for k in reports}
+    tol = None
+    ref_name = "the reference"
+    if fitted:
+        first = next(iter(fitted.values()))
+        ref_name = first.reference.name or first.reference.type
+        tol = first.reference.tolerance_mm
+        for i, d in enumerate(first.dimensions):
+            vals, errs, within = {}, {}, {}
+            for k, r in reports.items():
+                dc = r.dimensions[i] if k in fitted else None
+                vals[k] = None if dc is None else dc.fitted
+                errs[k] = None if dc is None else dc.error
+                within[k] = None if dc is None else dc.within_tolerance
+                if within[k] is False:
+                    reasons[k].append(f"{dc.name} {dc.fitted:.3f} is {dc.error:+.3f} off the nominal {dc.nominal:g}")
+            notes = {r.dimensions[i].note for r in fitted.values() if r.dimensions[i].note}
+            rows.append(VerdictRow(d.name, d.nominal, d.tolerance, vals, errs, within, "; ".join(sorted(notes))))
+        vals, within = {}, {}
+        for k, r in reports.items():
+            vals[k] = r.deviation_nominal.p95_mm if k in fitted else None
+            within[k] = None if vals[k] is None or tol is None else bool(vals[k] <= tol)
+            if within[k] is False:
+                reasons[k].append(f"5 % of its surface lies more than {vals[k]:.3f} mm from the nominal shape")
+        rows.append(VerdictRow("surface_p95_mm", 0.0, tol, vals, dict(vals), within,
+                               "95th percentile of |distance| to the nominal at the fitted pose"))
+    else:
+        ref_name = "the true object"
+    rows += _truth_rows(reports)
+    ok: dict[str, bool | None] = {}
+    for k in reports:
+        judged = [r.within[k] for r in rows if r.within.get(k) is not None]
+        ok[k] = None if not judged else all(judged)
+    return Verdict(ref_name, tol, inputs, rows, ok, reasons, mesh_area)

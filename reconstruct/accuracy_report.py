@@ -20,9 +20,10 @@ import numpy as np
 
 from calib.errors import FabScanError
 from calib.fileformat import write_json_atomic
-from reconstruct.accuracy import AccuracyReport, DeviationStats
+from reconstruct.accuracy import AccuracyReport, DeviationStats, Verdict
 
-__all__ = ["write_report", "write_json", "write_html", "report_html", "format_report", "report_figures"]
+__all__ = ["write_report", "write_json", "write_html", "report_html", "format_report", "report_figures",
+           "format_verdict", "write_verdict"]
 
 _MAX_PLOT_POINTS = 30_000
 
@@ -137,6 +138,40 @@ def format_report(report: AccuracyReport) -> str:
     parts += [f"note: {n}" for n in f.notes]
     parts += [f"warning: {w}" for w in report.warnings]
     return "\n".join(parts)
+
+
+def format_verdict(verdict: Verdict) -> str:
+    """Points and mesh side by side (plain text): one row per dimension and surface figure, each input's
+    value, error and whether it is within tolerance; the mesh's measured and filled area; the verdict."""
+    names = list(verdict.inputs)
+    head = ["", "nominal", "tol"]
+    for k in names:
+        head += [k, "error", "within"]
+    rows = []
+    for r in verdict.rows:
+        row = [r.name, _f(r.nominal), _f(r.tolerance, 2)]
+        for k in names:
+            row += [_f(r.values.get(k)), "" if r.name.startswith(("truth_", "surface_")) else _f(r.errors.get(k)),
+                    _flag(r.within.get(k)) if r.within.get(k) is not None else ""]
+        rows.append(row)
+    tol = "no tolerance stated" if verdict.tolerance_mm is None else f"tolerance {verdict.tolerance_mm:g} mm"
+    out = [f"points and mesh against {verdict.reference} ({tol}):", "", _text_table(head, rows)]
+    a = verdict.mesh_area
+    if a:
+        total = a["measured_mm2"] + a["filled_mm2"]
+        out += ["", f"mesh area: {a['measured_mm2']:.0f} mm² measured, {a['filled_mm2']:.0f} mm² filled "
+                    f"({100 * a['filled_mm2'] / total:.1f} % of the mesh never measured: closed holes and caps)"]
+    for k in names:
+        state = {True: "within tolerance", False: "OUT OF TOLERANCE", None: "not judged"}[verdict.ok[k]]
+        out.append(f"{k}: {state}" + (f" — {'; '.join(verdict.reasons[k])}" if verdict.reasons[k] else ""))
+    out.append(verdict.summary())
+    return "\n".join(out)
+
+
+def write_verdict(verdict: Verdict, path: Path | str) -> Path:
+    """``verdict.json`` (``fabscan.verdict/1``), written atomically."""
+    write_json_atomic(path, verdict.to_dict())
+    return Path(path)
 
 
 # ---------------------------------------------------------------- figures

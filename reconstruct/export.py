@@ -269,7 +269,7 @@ class MeshWrite:
 def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt: str | None = None,
                ascii: bool = False, positive_octant: bool = False, margin_mm: float = 1.0,
                require_closed: bool = True, expected_genus: int = 0,
-               vertex_colors: np.ndarray | None = None) -> MeshWrite:
+               vertex_colors: np.ndarray | None = None, check: MeshCheck | None = None) -> MeshWrite:
     """Check a mesh and write it as STL (binary, or ASCII with `ascii`), OBJ or PLY, via trimesh.
 
     vertices (V,3) mm in the turntable frame, faces (F,3) int, wound outward. The format comes from `fmt`
@@ -277,7 +277,9 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt
     (`margin_mm`, `margin_mm`, `margin_mm`), as the STL specification asks (all coordinates positive).
     vertex_colors: (V,3) uint8 RGB per vertex, written by PLY (red green blue alpha per vertex) and OBJ
     (``v x y z r g b``, 0..1); STL has no colours. Unless `require_closed` is False, a mesh that fails
-    :func:`check_mesh` is not written: FabScanError.
+    :func:`check_mesh` is not written: FabScanError. ``check``: the caller's :func:`check_mesh` of these
+    very arrays, to save checking twice (the mesh is checked again when it is moved into the positive
+    octant: float32 may merge vertices there that it kept apart at the origin).
     """
     import trimesh
 
@@ -285,7 +287,8 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt
     fmt = _format_of(path, fmt, MESH_FORMATS)
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    check = check_mesh(v, f, expected_genus)
+    if check is None or positive_octant or check.n_faces != len(f) or check.expected_genus != expected_genus:
+        check = check_mesh(v + (margin_mm - v.min(axis=0) if positive_octant and len(v) else 0.0), f, expected_genus)
     if require_closed and not check.ok:
         raise FabScanError(f"refusing to write {path.name}: " + "; ".join(check.problems()))
     offset = np.zeros(3)

@@ -147,7 +147,7 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
         raise FabScanError("mesh faces refer to vertices that do not exist")
 
     edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(edges[:, 0] * len(v) + edges[:, 1], return_counts=True)  # one int key per edge
     boundary = int((counts == 1).sum())
     nonmanifold = int((counts > 2).sum())
     used = np.unique(f)
@@ -169,7 +169,8 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
         manifold = _manifold(v, f).status() == manifold3d.Error.NoError
     closed = watertight and manifold
     genus = (2 * n_bodies - euler) // 2 if closed else None
-    coincident = int(len(used) - len(np.unique(v[used].astype(np.float32), axis=0)))
+    f32 = np.ascontiguousarray((v[used] + 0.0).astype(np.float32)).view(np.dtype((np.void, 12))).ravel()
+    coincident = int(len(used) - len(np.unique(f32)))  # equal float32 triples, compared as bytes
     return MeshCheck(watertight=watertight, winding_consistent=winding, manifold=manifold,
                      nonmanifold_edges=nonmanifold, boundary_edges=boundary, euler_number=euler,
                      genus=genus, expected_genus=expected_genus, volume_mm3=_signed_volume(v, f),

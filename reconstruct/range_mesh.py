@@ -18,7 +18,9 @@ where the scan saw nothing (``--mesher poisson`` for the whole surface).
    the normal and a grid spacing across, facing the same way) are merged, weighted by 1/sigma², into the
    one the better measurement owns (smallest sigma); the others are dropped, so overlapping lasers, laser
    steps or steps more than a turn apart give one layer, not a stack (``overlap`` counts);
-3. **profiles split into runs** where neighbouring samples must not be joined: more than
+3. **profiles split into runs** where neighbouring samples must not be joined: where the grid turns over
+   (the profile crosses from a surface the turntable sweeps one way to one it sweeps the other way: each
+   side gets its own ladders, wound by its normals), more than
    ``MAX_MISSING`` samples missing (a laser shadow, a dark patch), a chord within ``DEPTH_EDGE_DEG`` of
    the camera's ray (a depth edge: the two samples are far apart in depth but adjacent in the image),
    or normals facing opposite ways (``FOLD_COS``);
@@ -33,7 +35,9 @@ where the scan saw nothing (``--mesher poisson`` for the whole surface).
 6. **holes closed inside their rims**: every boundary loop gets a patch triangulated in the loop's own
    plane (a constrained Delaunay triangulation of its projection, gpytoolbox/CDT, with interior vertices
    at about the rim's spacing); the interior is that plane where the rim is planar (within 2 sigma),
-   else the harmonic (membrane, minimal-area-like) interpolation of the rim, and never below the table;
+   else the harmonic (membrane, minimal-area-like) interpolation of the rim, and never below the table; a
+   rim whose projection crosses itself is laid out on a circle by arc length and the membrane built over
+   that disk (``disk``);
    the bottom is one such hole: it is closed at the object's measured lowest rim, on the table plane
    only where that rim lies on it, never by extruding the side down to the table;
 7. ``smooth``: optionally, each measured vertex moves along its normal towards its neighbours' plane by at
@@ -95,6 +99,8 @@ leave it alone (its edges are still limited)."""
 OVERLAP_SIGMAS = 3.0
 """Points of other columns within this many sigma along the normal (and the grid spacing across) are the
 same surface, measured twice."""
+MAX_PATCH_TRIANGLES = 20_000
+"""A hole's patch has interior vertices at about the rim's spacing, but no more than this many triangles."""
 PLANAR_SIGMAS = 2.0
 """A hole's rim is planar when its points' RMS distance from their plane is within this many sigma."""
 
@@ -461,7 +467,7 @@ def _patch(X: np.ndarray, sigma: float, spacing: float, table_z: float | None,
         if len(np.unique(np.round(Q / 1e-9), axis=0)) < K or _segments_cross(np.ascontiguousarray(Q)):
             continue
         try:
-            V2, F2 = _cdt(Q, spacing)
+            V2, F2 = _cdt(Q, spacing * (2.0 if planar else 1.0))
         except Exception:  # CDT refuses a degenerate polygon: try the next projection or the fan
             continue
         M = len(V2) - K
@@ -480,10 +486,23 @@ def _patch(X: np.ndarray, sigma: float, spacing: float, table_z: float | None,
         F = np.where(F < K, K - 1 - F, F)  # rim indices back to the mesh's rim order
         info.update(kind="plane" if planar else "membrane", interior_vertices=int(M))
         return inner, F, info
-    # no simple projection: a fan from the rim's centroid (a minimal cone over the rim)
-    info.update(kind="fan", interior_vertices=1)
-    F = np.c_[np.arange(K), np.full(K, K), np.roll(np.arange(K), -1)]  # (k, centre, k+1): against the rim
-    return X.mean(axis=0, keepdims=True), F.astype(np.int64), info
+    # no simple projection: the rim laid out on a circle by its arc length (always a simple polygon), a
+    # triangulation of that disk, and the membrane over it in 3-D
+    seg = np.linalg.norm(np.diff(np.r_[rim, rim[:1]], axis=0), axis=1)
+    u = 2 * math.pi * np.r_[0.0, np.cumsum(seg)[:-1]] / max(seg.sum(), 1e-12)
+    Q = (seg.sum() / (2 * math.pi)) * np.c_[np.cos(u), np.sin(u)]
+    try:
+        V2, F2 = _cdt(Q, spacing)
+    except Exception:  # even a circle failed (coincident rim points): a fan from the rim's centroid
+        info.update(kind="fan", interior_vertices=1)
+        F = np.c_[np.arange(K), np.full(K, K), np.roll(np.arange(K), -1)]  # (k, centre, k+1): against the rim
+        return X.mean(axis=0, keepdims=True), F.astype(np.int64), info
+    inner = _harmonic(V2, F2, np.arange(K), rim) if len(V2) > K else np.zeros((0, 3))
+    if table_z is not None and len(inner):
+        inner[:, 2] = np.maximum(inner[:, 2], table_z)
+    F = np.where(F2 < K, K - 1 - F2, F2).astype(np.int64)
+    info.update(kind="disk", interior_vertices=int(len(V2) - K))
+    return inner, F, info
 
 
 def _cdt(Q: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
@@ -497,12 +516,54 @@ def _cdt(Q: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
 
     K = len(Q)
     E = np.c_[np.arange(K), np.roll(np.arange(K), -1)]
-    V2, F2 = gpytoolbox.triangulate_polygon(Q, E, a=0.5 * spacing**2, steiner=False)
+    area = abs(0.5 * np.sum(Q[:, 0] * np.roll(Q[:, 1], -1) - np.roll(Q[:, 0], -1) * Q[:, 1]))
+    a = max(0.5 * spacing**2, area / MAX_PATCH_TRIANGLES)
+    V2, F2 = gpytoolbox.triangulate_polygon(Q, E, a=a, steiner=False)
     V2 = np.asarray(V2, float)
     F2 = np.asarray(F2, np.int64)
     if len(V2) < K or not np.allclose(V2[:K], Q):
         raise FabScanError("the hole's triangulation moved its rim")
     return V2, F2
+
+
+def _split_repeated_diagonals(X: np.ndarray, inner: np.ndarray, pf: np.ndarray, loop: np.ndarray,
+                              existing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A patch's diagonals between two rim vertices that the mesh already joins by an edge (outside the
+    hole: a chord of the rim) are split at their midpoints, so that no edge gets a third face.
+    X (K,3) rim, inner (M,3) patch vertices, pf (T,3) patch faces in local indices (rim first)."""
+    K = len(X)
+    e = _edges(pf)
+    rim = (e < K).all(axis=1)
+    if not rim.any():
+        return inner, pf
+    gap = np.abs(e[:, 0] - e[:, 1])
+    diag = rim & (gap != 1) & (gap != K - 1)
+    if not diag.any():
+        return inner, pf
+    g = loop[e[diag]]
+    k = _key(np.sort(g, axis=1), 1 << 31)
+    at = np.minimum(np.searchsorted(existing, k), max(len(existing) - 1, 0))
+    hit = (existing[at] == k) if len(existing) else np.zeros(len(k), bool)  # existing is sorted
+    if not hit.any():
+        return inner, pf
+    todo = {tuple(sorted(t)) for t in e[diag][hit].tolist()}
+    F = pf.copy()
+    pts = [inner]
+    m = K + len(inner)
+    for a, b in todo:
+        has = ((F == a) | (F == b)).sum(axis=1) == 2
+        rows = np.flatnonzero(has)
+        add = []
+        for r in rows:  # the two faces on the diagonal: each split in two at the midpoint
+            f = F[r]
+            k = next(k for k in range(3) if {f[k], f[(k + 1) % 3]} == {a, b})
+            u, v, w = f[k], f[(k + 1) % 3], f[(k + 2) % 3]
+            F[r] = (u, m, w)
+            add.append((m, v, w))
+        F = np.r_[F, np.array(add, np.int64).reshape(-1, 3)]
+        pts.append(0.5 * (X[a] + X[b])[None])
+        m += 1
+    return np.concatenate(pts).reshape(-1, 3), F
 
 
 def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | float = 0.0,
@@ -524,11 +585,13 @@ def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | 
     loops = boundary_loops(F, len(V))
     newV, newF, newC, holes = [], [], [], []
     n = len(V)
+    existing = np.unique(_key(np.sort(_edges(F), axis=1), 1 << 31)) if len(F) else np.zeros(0, np.int64)
     for li, loop in enumerate(loops):
         X = V[loop]
         seg = np.linalg.norm(np.diff(np.r_[X, X[:1]], axis=0), axis=1)
         spacing = float(np.median(seg))
         inner, pf, info = _patch(X, float(np.median(s[loop])), spacing, table_z_mm)
+        inner, pf = _split_repeated_diagonals(X, inner, pf, loop, existing)
         idx = np.r_[loop, np.arange(n, n + len(inner))]
         newV.append(inner)
         newF.append(idx[pf])
@@ -638,8 +701,8 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     alive = np.ones(N, bool)
     alive, P, merged = _merge_repeated_frames(P0, sigma, cloud.frame, segment, cloud.pixel[:, 1], cols)
     counts["repeated_frame_points_merged"] = int(merged)
+    orient = _grid_orientation(P, Nrm, order, first, cols)
     if merge_overlap:
-        orient = _grid_orientation(P, Nrm, order, first, cols)
         alive2, P, merged = _merge_overlap(P, Nrm, sigma, cols, cloud.frame, scale, orient)
         counts["overlap_dropped"] = int((alive & ~alive2).sum())
         counts["overlap_merged"] = int(merged)
@@ -655,6 +718,7 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     nxt_ok = np.zeros(N, bool)  # in sorted order: may join point k to k+1
     a_i, b_i = order[:-1], order[1:]
     ok = same & (samp <= MAX_MISSING + 1)
+    ok &= orient[a_i] * orient[b_i] >= 0  # where the grid turns over, its two sides get their own ladders
     ok &= d_along <= ALONG_SPACINGS * np.minimum(s_loc[a_i], s_loc[b_i]) * samp
     ok &= np.einsum("ij,ij->i", Nrm[a_i], Nrm[b_i]) > FOLD_COS  # a sharp edge is fine, a fold is not
     if cam is not None:
@@ -767,11 +831,6 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
 
     # ---- close the holes
     t = time.perf_counter()
-    faces, n_chord = _open_chords(faces, len(V))
-    counts["dropped_rim_chords"] = n_chord
-    if n_chord:  # opening may cut off a piece
-        keep, more = _largest_piece(faces, V)
-        faces, dropped_area = faces[keep], dropped_area + more
     loops = boundary_loops(faces, len(V))
     bottom = _bottom_loop(loops, V)
     colors = None if cloud.colors is None else cloud.colors[used]
@@ -845,41 +904,6 @@ def _local_spacing(step: np.ndarray, first: np.ndarray, half: int = 4) -> np.nda
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             return np.nanmedian(vals, axis=1)
-
-
-def _open_chords(F: np.ndarray, n_vertices: int, rounds: int = 10) -> tuple[np.ndarray, int]:
-    """Faces without those on a *chord* of a hole: an edge joining two rim vertices of one hole that are
-    not neighbours on the rim (a patch's diagonal could repeat it and make the edge non-manifold).
-    Repeated, with the pinches that opening makes, until no hole has a chord. Returns the faces and how
-    many were removed."""
-    removed = 0
-    for _ in range(rounds):
-        loops = boundary_loops(F, n_vertices)
-        if not loops:
-            break
-        lid = np.full(n_vertices, -1, np.int64)
-        pos = np.zeros(n_vertices, np.int64)
-        size = np.zeros(len(loops), np.int64)
-        for k, loop in enumerate(loops):
-            lid[loop] = k
-            pos[loop] = np.arange(len(loop))
-            size[k] = len(loop)
-        e = _edges(F)
-        a, b = e[:, 0], e[:, 1]
-        same = (lid[a] >= 0) & (lid[a] == lid[b])
-        gap = np.abs(pos[a] - pos[b])
-        K = size[np.maximum(lid[a], 0)]
-        chord = same & (gap != 1) & (gap != K - 1)
-        bad = np.unique(np.flatnonzero(chord) // 3)
-        if len(bad) == 0:
-            break
-        keep = np.ones(len(F), bool)
-        keep[bad] = False
-        F = F[keep]
-        k2 = _remove_pinches(F, n_vertices)
-        removed += len(bad) + int((~k2).sum())
-        F = F[k2]
-    return F, removed
 
 
 def _bottom_loop(loops: list[np.ndarray], V: np.ndarray) -> int | None:

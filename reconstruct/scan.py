@@ -777,7 +777,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                 mesh_name, ascii_mesh = MESH_FORMATS[options.mesh_format]
                 t = time.perf_counter()
                 w = write_mesh(tmp / mesh_name, mesh.vertices, mesh.faces, ascii=ascii_mesh,
-                               positive_octant=options.positive_octant, vertex_colors=getattr(mesh, "colors", None))
+                               positive_octant=options.positive_octant, vertex_colors=getattr(mesh, "colors", None),
+                               check=mesh.check)
                 seconds["write_mesh"] = time.perf_counter() - t
                 mesh_info.update({"written": True, "file": mesh_name, "format": options.mesh_format,
                                   "offset_mm": w.offset_mm.tolist(), "colours": w.colours,

@@ -32,6 +32,16 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     assert (out / "accuracy-points" / "accuracy.html").stat().st_size > 10_000
     mesh = trimesh.load(out / "reconstruction" / "mesh.stl")
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    # the final table: points and mesh side by side, and a verdict that fails an out-of-tolerance mesh
+    assert "== verdict: points and mesh" in printed and printed.rstrip().splitlines()[-2].startswith(("PASSED", "FAILED"))
+    verdict = json.loads((out / "verdict.json").read_text())
+    macc = json.loads((out / "accuracy-mesh" / "accuracy.json").read_text())
+    mesh_in = macc["within_tolerance"] and macc["deviation_from_nominal"]["p95_mm"] <= 0.2
+    assert verdict["ok"] == {"points": True, "mesh": mesh_in}
+    assert verdict["passed"] is mesh_in and ("FAILED: the mesh" in printed) is (not mesh_in)
+    assert verdict["mesh_area"]["measured_mm2"] > 2 * verdict["mesh_area"]["filled_mm2"]
+    rec = json.loads((out / "reconstruction" / "reconstruct-report.json").read_text())
+    assert rec["mesh"]["used"] == "range" and rec["mesh"]["ok"]
 
 
 def test_quick_demo_of_a_mesh_object_measures_against_the_truth(tmp_path, capsys):

@@ -24,6 +24,9 @@ def test_scan_with_existing_calibration(tmp_path, capsys):
     assert abs(dims["bottom_radius_mm"]["fitted"] - 40.0) < 0.1
     assert acc["truth"]["points_to_truth"]["rms_mm"] < 0.1
     assert (out / "reconstruction" / "mesh.stl").is_file()
+    verdict = json.loads((out / "verdict.json").read_text())  # points and mesh side by side
+    assert set(verdict["ok"]) == {"points", "mesh"} and verdict["ok"]["points"] is True
+    assert (out / "accuracy-mesh" / "accuracy.json").is_file() and "points and mesh against" in printed.out
 
 
 def _one_line(rc, err):

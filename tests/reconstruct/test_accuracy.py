@@ -352,3 +352,67 @@ def test_truth_report_of_a_mesh_object():
     assert rep.to_dict()["format"] == "fabscan.truth-report/1"
     with pytest.raises(FabScanError, match="an accuracy report needs at least"):
         truth_report(ScanInput(p[:3]), truth)
+
+
+def _cone_mesh(height: float, R: np.ndarray, t: np.ndarray, rb: float = 40.0, rt: float = 20.0) -> trimesh.Trimesh:
+    prof = ([(r, height) for r in np.linspace(0, rt, 11)] + [(rt + (rb - rt) * k / 40, height * (1 - k / 40))
+                                                              for k in range(1, 41)]
+            + [(r, 0.0) for r in np.linspace(rb, 0, 21)[1:]])
+    m = trimesh.creation.revolve(np.array(prof), sections=360)
+    if m.volume < 0:
+        m.invert()
+    m.vertices = np.asarray(m.vertices) @ R.T + t
+    return m
+
+
+def test_verdict_fails_a_mesh_out_of_tolerance(tmp_path, capsys):
+    # The points are the cone; the mesh is 0.85 mm too tall (as the Poisson mesh of the demo's tilted cone
+    # was): the verdict must fail it in plain words, and pass the points.
+    from reconstruct.accuracy import accuracy_verdict
+    from reconstruct.accuracy_report import format_verdict
+
+    rng = np.random.default_rng(21)
+    pts, R = revolved_points(rng, n=8000, top_frac=0.15, top_extent=0.9, noise=0.03)
+    t = _pose()[1]
+    points = accuracy_report(pts, OBJECTS / "cone.toml")
+    stl = tmp_path / "mesh.stl"
+    _cone_mesh(80.85, R, t).export(str(stl))
+    mesh = accuracy_report(load_scan(stl, mesh_samples=20_000), OBJECTS / "cone.toml")
+    assert points.within_tolerance and not mesh.within_tolerance
+    v = accuracy_verdict({"points": points, "mesh": mesh}, mesh_area={"measured_mm2": 900.0, "filled_mm2": 100.0})
+    assert v.ok == {"points": True, "mesh": False} and v.passed is False
+    assert any("height_mm" in r and "+0.8" in r for r in v.reasons["mesh"]), v.reasons
+    text = format_verdict(v)
+    assert "FAILED: the mesh is out of the 0.2 mm tolerance (the points are within it)" in text
+    assert "900 mm² measured, 100 mm² filled (10.0 %" in text
+    rows = {r.name: r for r in v.rows}
+    assert rows["height_mm"].within == {"points": True, "mesh": False}
+    assert rows["surface_p95_mm"].within["points"] is True
+    doc = v.to_dict()
+    assert doc["format"] == "fabscan.verdict/1" and doc["passed"] is False and doc["ok"]["mesh"] is False
+    # the same mesh at the right height passes
+    good = tmp_path / "good.stl"
+    _cone_mesh(80.0, R, t).export(str(good))
+    v2 = accuracy_verdict({"points": points, "mesh": accuracy_report(load_scan(good, mesh_samples=20_000),
+                                                                      OBJECTS / "cone.toml")})
+    assert v2.passed is True and v2.summary().startswith("PASSED: the points and the mesh are within")
+    # the command: points and mesh side by side, verdict.json
+    ply = tmp_path / "points.ply"
+    write_ply_points(ply, PointCloud(pts))
+    code = accuracy_main([str(ply), "--mesh", str(stl), "--reference", str(OBJECTS / "cone.toml"), "-o",
+                          str(tmp_path / "rep"), "--no-html"])
+    out = capsys.readouterr().out
+    assert code == 0 and "FAILED: the mesh is out of the 0.2 mm tolerance" in out
+    assert json.loads((tmp_path / "rep" / "verdict.json").read_text())["ok"] == {"points": True, "mesh": False}
+    assert (tmp_path / "rep" / "mesh" / "accuracy.json").is_file()
+
+
+def test_verdict_of_a_mesh_object_is_not_judged():
+    from reconstruct.accuracy import TruthComparison, TruthReport, accuracy_verdict, deviation_stats
+
+    d = deviation_stats(np.array([0.01, -0.02, 0.03]))
+    pts = TruthReport(ScanInput(np.zeros((3, 3))), TruthComparison(d, False), None)
+    mesh = TruthReport(ScanInput(np.zeros((3, 3)), kind="mesh"), TruthComparison(d, False, d, d), None)
+    v = accuracy_verdict({"points": pts, "mesh": mesh})
+    assert v.passed is None and v.ok == {"points": None, "mesh": None}
+    assert "no verdict" in v.summary() and {r.name for r in v.rows} >= {"truth_rms_mm", "truth_hausdorff_mm"}
