@@ -99,6 +99,10 @@ leave it alone (its edges are still limited)."""
 OVERLAP_SIGMAS = 3.0
 """Points of other columns within this many sigma along the normal (and the grid spacing across) are the
 same surface, measured twice."""
+FAIR_SHARE = 0.02
+"""A patch is faired (thin plate continuing the surface round its rim) only where its rim departs from its
+plane by more than this share of its size (RMS over the largest distance from its centre): a rim that
+is nearly flat, like the edge of a cap or a base, is an edge of the object, not a curve to continue."""
 MAX_PATCH_TRIANGLES = 20_000
 """A hole's patch has interior vertices at about the rim's spacing, but no more than this many triangles."""
 PLANAR_SIGMAS = 2.0
@@ -526,6 +530,46 @@ def _cdt(Q: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     return V2, F2
 
 
+def _fair(V: np.ndarray, F: np.ndarray, loop: np.ndarray, inner: np.ndarray, pf: np.ndarray) -> np.ndarray | None:
+    """The patch's interior vertices (M,3) that minimise the thin-plate (biharmonic) energy of the patch
+    together with the ring of mesh faces around its rim, the rim and that ring held: the patch leaves
+    the rim along the surrounding surface instead of flat across it. None when the solve fails or
+    strays (a vertex farther from the rim's centroid than the rim's own extent)."""
+    import warnings
+
+    from scipy.sparse import diags
+    from scipy.sparse.linalg import spsolve
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    K, M = len(loop), len(inner)
+    touch = np.isin(F, loop).any(axis=1)
+    ring_f = F[touch]
+    ring_v = np.setdiff1d(np.unique(ring_f), loop)
+    local = np.full(len(V), -1, np.int64)
+    local[loop] = np.arange(K)
+    local[ring_v] = K + M + np.arange(len(ring_v))
+    X = np.concatenate([V[loop], inner, V[ring_v]])
+    Fc = np.concatenate([pf, local[ring_f]])
+    try:
+        L = gpytoolbox.cotangent_laplacian(X, Fc).tocsr()
+        mass = gpytoolbox.massmatrix(X, Fc, type="voronoi").diagonal()
+        Q = (L.T @ diags(1.0 / np.maximum(mass, 1e-12)) @ L).tocsr()
+        free = np.arange(K, K + M)
+        fixed = np.r_[np.arange(K), np.arange(K + M, len(X))]
+        sol = spsolve(Q[free][:, free].tocsc(), -(Q[free][:, fixed] @ X[fixed]))
+    except Exception:  # a degenerate ring: keep the membrane
+        return None
+    sol = np.asarray(sol).reshape(M, 3)
+    c = V[loop].mean(axis=0)
+    extent = float(np.linalg.norm(V[loop] - c, axis=1).max())
+    if not np.all(np.isfinite(sol)) or np.linalg.norm(sol - c, axis=1).max() > 1.5 * extent:
+        return None
+    return sol
+
+
 def _split_repeated_diagonals(X: np.ndarray, inner: np.ndarray, pf: np.ndarray, loop: np.ndarray,
                               existing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A patch's diagonals between two rim vertices that the mesh already joins by an edge (outside the
@@ -568,14 +612,17 @@ def _split_repeated_diagonals(X: np.ndarray, inner: np.ndarray, pf: np.ndarray, 
 
 def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | float = 0.0,
                 colors: np.ndarray | None = None, table_z_mm: float | None = None,
-                bottom_loop: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
-                                                         np.ndarray, list[dict]]:
+                bottom_loop: int | None = None, fair: bool = True) -> tuple[np.ndarray, np.ndarray,
+                                                                            np.ndarray | None, np.ndarray,
+                                                                            list[dict]]:
     """Close every hole of an open, edge-manifold, consistently wound mesh with a patch inside its rim.
 
     vertices (V,3) mm, faces (F,3); sigma: (V,) or one 1-sigma (mm) of the vertices, which decides
     whether a rim is planar; colors (V,3) uint8 or None (patch vertices get their rim's colours,
     interpolated); table_z_mm: no patch vertex goes below this height (None: no limit). bottom_loop: the
     index (in :func:`boundary_loops` order) of the rim closed as the bottom, flagged in its description.
+    fair: a patch over a curved rim (FAIR_SHARE) is faired (:func:`_fair`: the thin-plate surface that
+    continues the mesh around the rim smoothly) instead of left a membrane.
     Returns vertices, faces (the patches' appended), colours, a (F',) bool mask of the patch faces, and
     one description per hole.
     """
@@ -592,6 +639,15 @@ def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | 
         spacing = float(np.median(seg))
         inner, pf, info = _patch(X, float(np.median(s[loop])), spacing, table_z_mm)
         inner, pf = _split_repeated_diagonals(X, inner, pf, loop, existing)
+        extent = float(np.linalg.norm(X - X.mean(axis=0), axis=1).max())
+        curved = info.get("rim_rms_from_plane_mm", 0.0) > FAIR_SHARE * extent
+        if fair and curved and info["kind"] in ("membrane", "disk") and len(inner):
+            faired = _fair(V, F, loop, inner, pf)
+            if faired is not None:
+                inner = faired
+                if table_z_mm is not None:
+                    inner[:, 2] = np.maximum(inner[:, 2], table_z_mm)
+                info["kind"] += "+fair"
         idx = np.r_[loop, np.arange(n, n + len(inner))]
         newV.append(inner)
         newF.append(idx[pf])
@@ -637,7 +693,7 @@ def _profile_order(cloud: PointCloud, cols: GridColumns, segment: np.ndarray) ->
 def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_per_revolution: int, *,
                     frame_laser_step: np.ndarray | None = None, camera_centres: np.ndarray | None = None,
                     table_z_mm: float | None = 0.0, expected_genus: int = 0, merge_overlap: bool = True,
-                    smooth: bool = False) -> RangeMesh:
+                    zip_pieces: bool = True, smooth: bool = False) -> RangeMesh:
     """A closed, manifold, outward-wound mesh of a turntable scan, meshed on its own range grid.
 
     cloud: the scan's points in the turntable frame, mm, with ``frame``, ``laser``, ``pixel`` and
@@ -810,6 +866,10 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     counts["dropped_pinched"] = int((~keep).sum())
     _dbg("pinch", faces=faces.copy(), keep=keep.copy())
     faces = faces[keep]
+    if zip_pieces:
+        faces, n_zip = _zip_pieces(faces, P, Nrm, sigma, scale)
+        counts["zipped_triangles"] = n_zip
+    _dbg("pieces", faces=faces.copy(), P=P)
     keep, dropped_area = _largest_piece(faces, P)
     counts["dropped_pieces_triangles"] = int((~keep).sum())
     faces = faces[keep]
@@ -904,6 +964,122 @@ def _local_spacing(step: np.ndarray, first: np.ndarray, half: int = 4) -> np.nda
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             return np.nanmedian(vals, axis=1)
+
+
+def _piece_labels(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) the connected piece (by shared edges of F) of every vertex, -1 for unused ones."""
+    lab = np.full(n_vertices, -1, np.int64)
+    if len(F) == 0:
+        return lab
+    e = np.sort(_edges(F), axis=1)
+    k = _key(e, n_vertices)
+    fid = np.repeat(np.arange(len(F)), 3)
+    order = np.argsort(k, kind="stable")
+    ks = k[order]
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    graph = coo_matrix((np.ones(len(same)), (fid[order][same], fid[order][same + 1])), shape=(len(F), len(F)))
+    _, flab = connected_components(graph, directed=False)
+    lab[F.reshape(-1)] = np.repeat(flab, 3)
+    return lab
+
+
+def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray, scale: np.ndarray,
+                rounds: int = 3) -> tuple[np.ndarray, int]:
+    """Join pieces whose rims run side by side (a crack the ladders left, e.g. where one laser's or one
+    grid's part meets another's, or where a depth test split a surface a little too eagerly): stretches of
+    rim of one piece whose vertices each have a rim vertex of another piece within the ladders' rung limit
+    (facing, normals within ~72 degrees) are joined by a ladder, as Turk & Levoy zipper range meshes.
+    The new triangles pass the ladders' tests; the clean-up makes the result edge-manifold again.
+    Returns the faces and how many triangles were added."""
+    lim = ACROSS_GAPS * scale + OVERLAP_SIGMAS * sigma
+    added = 0
+    n = len(P)
+    for _ in range(rounds):
+        lab = _piece_labels(F, n)
+        loops = boundary_loops(F, n)
+        if len(loops) < 2:
+            break
+        bverts = np.concatenate(loops)
+        loop_of = np.concatenate([np.full(len(L), i) for i, L in enumerate(loops)])
+        pos_of = np.concatenate([np.arange(len(L)) for L in loops])
+        tree = cKDTree(P[bverts])
+        new = []
+        done_pairs = set()
+        for li, L in enumerate(loops):
+            d, j = tree.query(P[L], k=8, distance_upper_bound=float(lim[L].max()))
+            match = np.full(len(L), -1)
+            for c in range(d.shape[1]):
+                jj = np.minimum(j[:, c], len(bverts) - 1)
+                ok = np.isfinite(d[:, c]) & (match < 0) & (d[:, c] <= np.minimum(lim[L], lim[bverts[jj]]))
+                ok &= lab[bverts[jj]] != lab[L]
+                ok &= np.einsum("ij,ij->i", Nrm[L], Nrm[bverts[jj]]) > NORMAL_COS
+                match[ok] = jj[ok]
+            if (match >= 0).sum() < 3:
+                continue
+            # stretches of consecutive matched rim vertices, all matched into one other loop
+            other = np.where(match >= 0, loop_of[np.maximum(match, 0)], -1)
+            for lj in np.unique(other[other >= 0]):
+                pair = (min(li, lj), max(li, lj))
+                if pair in done_pairs:
+                    continue
+                sel = other == lj
+                if sel.sum() < 3:
+                    continue
+                # the longest cyclic run of sel
+                idx = np.flatnonzero(sel)
+                if sel.all():
+                    run = idx
+                else:
+                    start = idx[np.flatnonzero(~sel[idx - 1])] if len(idx) else idx
+                    best = max(((s0, _cyclic_run(sel, s0)) for s0 in start), key=lambda x: len(x[1]))
+                    run = best[1]
+                if len(run) < 3:
+                    continue
+                A = L[run]
+                pb = pos_of[match[run]]
+                Lb = loops[lj]
+                # the other rim runs the opposite way: walk it backwards from the first match to the last
+                b0, b1 = int(pb[0]), int(pb[-1])
+                steps = (b0 - b1) % len(Lb)
+                if steps == 0 or steps > 2 * len(run) + 10:
+                    continue
+                B = Lb[(b0 - np.arange(steps + 1)) % len(Lb)]
+                out = np.empty((len(A) + len(B) + 2, 3), np.int64)
+                m = _zipper(A, B, P, 0, len(A) - 1, 0, len(B) - 1, np.full(len(A), -1), np.full(len(B), -1), out, 0)
+                new.append(out[:m, ::-1])  # against both rims
+                done_pairs.add(pair)
+        if not new:
+            break
+        T = np.concatenate(new)
+        fn, area = _face_normals(P, T)
+        e = _edges(T)
+        elen = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1).reshape(-1, 3)
+        good = (area > 0) & np.all(elen <= np.maximum(lim[e[:, 0]], lim[e[:, 1]]).reshape(-1, 3), axis=1)
+        cos_v = np.einsum("fj,fkj->fk", fn, Nrm[T])
+        small = elen.max(axis=1) <= 2.0 * scale[T].max(axis=1)
+        sliver = small & (2.0 * area / np.maximum(elen.max(axis=1), 1e-300) < SLIVER_RATIO * elen.max(axis=1))
+        good &= np.all(cos_v >= NORMAL_COS, axis=1) | sliver
+        T = T[good]
+        if len(T) == 0:
+            break
+        F2 = np.concatenate([F, T])
+        q = np.r_[np.full(len(F), 1.0), np.zeros(len(T))]  # existing faces win conflicts
+        F2 = F2[_remove_nonmanifold(F2, n, q)]
+        F2 = F2[_remove_pinches(F2, n)]
+        added += len(F2) - len(F)
+        F = F2
+    return F, max(added, 0)
+
+
+def _cyclic_run(sel: np.ndarray, start: int) -> np.ndarray:
+    """Indices of the run of True in the cyclic bool array ``sel`` that begins at ``start``."""
+    n = len(sel)
+    out = []
+    k = start
+    while sel[k % n] and len(out) < n:
+        out.append(k % n)
+        k += 1
+    return np.array(out, np.int64)
 
 
 def _bottom_loop(loops: list[np.ndarray], V: np.ndarray) -> int | None:

@@ -170,7 +170,7 @@ def test_a_hole_is_closed_watertight_inside_its_rim():
     m = mesh_range_grid(cloud, steps, SPR, camera_centres=cams)
     assert m.check.ok, m.check.summary()
     side = [h for h in m.holes if not h["bottom"] and h["z_range_mm"][1] < 59.0]
-    assert len(side) == 1 and side[0]["kind"] == "membrane"
+    assert len(side) == 1 and side[0]["kind"].startswith("membrane")
     new = m.vertices[m.point_index < 0]
     az = np.degrees(-np.arctan2(new[:, 1], new[:, 0])) % 360
     inside = new[(new[:, 2] > 2.0) & (new[:, 2] < 59.0)]
