@@ -176,12 +176,14 @@ def test_a_hole_is_closed_watertight_inside_its_rim():
     inside = new[(new[:, 2] > 2.0) & (new[:, 2] < 59.0)]
     a_in = az[(new[:, 2] > 2.0) & (new[:, 2] < 59.0)]
     assert len(inside) > 0
-    # within the rim's azimuths and heights, and between the chord and the surface (a membrane)
+    # within the rim's azimuths and heights, and on the cylinder: the faired patch continues the surface
+    # round the rim (a flat membrane would sag 0.3 mm inside it)
+    assert side[0]["kind"] == "membrane+fair"
     assert a_in.min() >= 49 * 1.8 - 1e-6 and a_in.max() <= 60 * 1.8 + 1e-6
     z_rim = (60.0 - 59.0 * np.array([60, 39]) / 119)
     assert inside[:, 2].min() >= z_rim[0] - 1e-6 and inside[:, 2].max() <= z_rim[1] + 1e-6
     rho = np.hypot(inside[:, 0], inside[:, 1])
-    assert rho.max() <= 30.0 + 1e-6 and rho.min() >= 30.0 * math.cos(math.radians(9.0)) - 1e-6
+    assert np.abs(rho - 30.0).max() < 0.05
 
 
 def test_bottom_of_a_tilted_object_follows_its_rim():
