@@ -11,39 +11,36 @@ along the profile); a scan of a whole turn wraps, the last step neighbouring the
 have meshed that grid directly since Turk & Levoy's zippering; an implicit surface (Poisson) is kept for
 where the scan saw nothing (``--mesher poisson`` for the whole surface).
 
-:func:`mesh_range_grid` does, in order:
+:func:`mesh_range_grid` does, in order (docs/meshing.md has the reasons and the measurements):
 
-1. **columns**: each point's grid (laser, laser step) and column (its frame's turntable step modulo a turn);
-2. **overlap**: points of other columns or grids that lie on the same surface (within a few sigma along
-   the normal and a grid spacing across, facing the same way) are merged, weighted by 1/sigma², into the
-   one the better measurement owns (smallest sigma); the others are dropped, so overlapping lasers, laser
-   steps or steps more than a turn apart give one layer, not a stack (``overlap`` counts);
-3. **profiles split into runs** where neighbouring samples must not be joined: where the grid turns over
-   (the profile crosses from a surface the turntable sweeps one way to one it sweeps the other way: each
-   side gets its own ladders, wound by its normals), more than
-   ``MAX_MISSING`` samples missing (a laser shadow, a dark patch), a chord within ``DEPTH_EDGE_DEG`` of
-   the camera's ray (a depth edge: the two samples are far apart in depth but adjacent in the image),
-   or normals facing opposite ways (``FOLD_COS``);
-4. **zippering** neighbouring columns: the runs of two columns that overlap (points within
-   ``ACROSS_GAPS`` stripe gaps of each other, a gap = step angle x distance from the axis, or the grid's
-   row spacing where larger) are joined by a greedy ladder (the shorter diagonal first); a triangle is
-   kept only when its edges are within those limits, it faces the way its points' normals do
-   (``NORMAL_COS``) and the camera does not see it edge-on (``GRAZING_COS``): so no triangle bridges a
-   depth step;
-5. **clean-up**: faces on edges shared by more than two faces and around pinched vertices are removed,
-   and only the largest connected piece is kept (the dropped area is reported);
-6. **holes closed inside their rims**: every boundary loop gets a patch triangulated in the loop's own
-   plane (a constrained Delaunay triangulation of its projection, gpytoolbox/CDT, with interior vertices
-   at about the rim's spacing); the interior is that plane where the rim is planar (within 2 sigma),
-   else the harmonic (membrane, minimal-area-like) interpolation of the rim, and never below the table; a
-   rim whose projection crosses itself is laid out on a circle by arc length and the membrane built over
-   that disk (``disk``);
-   the bottom is one such hole: it is closed at the object's measured lowest rim, on the table plane
-   only where that rim lies on it, never by extruding the side down to the table;
-7. ``smooth``: optionally, each measured vertex moves along its normal towards its neighbours' plane by at
-   most its own sigma (off by default);
+1. **columns**: each point's grid (laser, laser step) and column (its frame's turntable step in a turn);
+2. **one layer where the scan measured twice**: frames a whole turn apart are merged row by row; points
+   of another grid, or of the same grid turned the other way round (:func:`_grid_orientation`: a top cap
+   through the axis is crossed twice by every profile), that lie on the same surface are merged by
+   1/sigma² weights into the better measurement (the grid turned the right way, then the smaller sigma),
+   which keeps its place; the others are dropped;
+3. **profiles split into runs** where neighbouring samples must not be joined: where the grid turns over,
+   more than ``MAX_MISSING`` samples missing (a laser shadow, a dark patch), a chord within
+   ``DEPTH_EDGE_DEG`` of the camera's ray (a depth edge), more than ``ALONG_SPACINGS`` local spacings
+   apart, a fold (``FOLD_COS``), or a spike (``SPIKE_SIGMAS``);
+4. **ladders** between the overlapping runs of neighbouring columns (points within ``ACROSS_GAPS`` grid
+   spacings: the stripe gap, step angle x distance from the axis, or the row spacing where larger), each
+   step advancing the run that lags (nearest neighbours), else the shorter diagonal; a triangle is kept
+   only when its rungs are within those limits, it faces the way its points' normals do (``NORMAL_COS``)
+   and the camera does not see it edge-on (``GRAZING_COS``): no triangle bridges a depth step;
+5. **clean-up**: faces on edges claimed more than twice (or twice in one direction) and around pinched
+   vertices go; pieces whose rims run side by side are zipped by a ladder between the rims; the largest
+   piece is kept (the area left out is reported);
+6. **holes closed inside their rims** (:func:`close_holes`): a patch triangulated in the rim's own plane
+   (gpytoolbox's CDT of its projection), the plane itself where the rim is planar (within 2 sigma), else
+   the membrane (harmonic) over the rim, faired (thin plate holding the ring of mesh around the rim)
+   where the rim clearly curves; a rim no plane sees simply is laid out on a circle (``disk``); never
+   below the table. The bottom is one such hole: closed at the object's measured lowest rim, on the table
+   plane only where that rim lies on it, never by extruding the side down to the table;
+7. ``smooth``: optionally, each measured vertex moves along its normal towards its neighbours by at most
+   its own sigma (off by default: it shrinks curved surfaces more than it removes noise);
 8. the result is checked (:func:`reconstruct.mesh.check_mesh`) and returned with its measured and filled
-   areas; per-vertex colours are the points' colours (patches interpolate their rim's).
+   areas; per-vertex colours are the points' colours (a patch vertex takes its nearest rim vertex's).
 """
 
 from __future__ import annotations
@@ -850,8 +847,6 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
         graze = (np.abs(np.einsum("fj,fj->f", fn, view.mean(axis=1))) < GRAZING_COS) & shaped
         counts["dropped_grazing"] = int((good & graze).sum())
         good &= ~graze
-    _dbg("candidates", faces=faces.copy(), good=good.copy(), cos_v=cos_v, long_=long_, P=P, alive=alive,
-         sorted_live=sorted_live, run_id=run_id)
     faces = faces[good]
     quality = -elen[good].max(axis=1)
     seconds["triangle_tests"] = time.perf_counter() - t
@@ -860,16 +855,13 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     t = time.perf_counter()
     keep = _remove_nonmanifold(faces, N, quality)
     counts["dropped_nonmanifold"] = int((~keep).sum())
-    _dbg("nonmanifold", faces=faces.copy(), keep=keep.copy())
     faces = faces[keep]
     keep = _remove_pinches(faces, N)
     counts["dropped_pinched"] = int((~keep).sum())
-    _dbg("pinch", faces=faces.copy(), keep=keep.copy())
     faces = faces[keep]
     if zip_pieces:
         faces, n_zip = _zip_pieces(faces, P, Nrm, sigma, scale)
         counts["zipped_triangles"] = n_zip
-    _dbg("pieces", faces=faces.copy(), P=P)
     keep, dropped_area = _largest_piece(faces, P)
     counts["dropped_pieces_triangles"] = int((~keep).sum())
     faces = faces[keep]
@@ -910,14 +902,6 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     seconds["total"] = time.perf_counter() - t_all
     return RangeMesh(Vc, Fc, check, point_index.astype(np.int64), filled, Cc, measured_area,
                      _area(Vc, Fc[filled]), dropped_area, holes, counts, seconds)
-
-
-_DEBUG: dict | None = None
-
-
-def _dbg(name: str, **kw) -> None:
-    if _DEBUG is not None:
-        _DEBUG[name] = kw
 
 
 SPIKE_SIGMAS = 6.0
