@@ -233,3 +233,46 @@ def test_bad_input_is_one_clear_error():
         mesh_range_grid(cloud.select(np.arange(50)), steps, SPR)
     with pytest.raises(FabScanError, match="not among the"):
         mesh_range_grid(cloud, steps[:5], SPR)
+
+
+def test_mesh_files_carry_vertex_colours(tmp_path):
+    from reconstruct.export import write_mesh
+
+    box = trimesh.creation.box(extents=(10, 20, 30))
+    rgb = (np.arange(len(box.vertices) * 3).reshape(-1, 3) * 7 % 256).astype(np.uint8)
+    for name in ("mesh.ply", "mesh.obj", "mesh.stl"):
+        w = write_mesh(tmp_path / name, box.vertices, box.faces, vertex_colors=rgb)
+        assert w.colours is (name != "mesh.stl")
+    back = trimesh.load(tmp_path / "mesh.ply", process=False)
+    np.testing.assert_array_equal(np.asarray(back.visual.vertex_colors)[:, :3], rgb)
+    obj = trimesh.load(tmp_path / "mesh.obj", process=False)
+    np.testing.assert_allclose(np.asarray(obj.visual.vertex_colors)[:, :3], rgb, atol=1)
+    with pytest.raises(FabScanError, match="vertex colours must be"):
+        write_mesh(tmp_path / "bad.ply", box.vertices, box.faces, vertex_colors=rgb[:3])
+
+
+def test_mesher_option_is_checked():
+    from reconstruct.scan import ReconstructOptions
+
+    with pytest.raises(FabScanError, match="mesher 'marching' is not one of range, poisson"):
+        ReconstructOptions(mesher="marching").check()
+
+
+def test_reconstruct_falls_back_to_poisson_when_the_range_mesh_fails(tmp_path, monkeypatch):
+    from acquire.sim import simulate_capture
+    from reconstruct import range_mesh
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+    cap = tmp_path / "cap"
+    simulate_capture("scan", cap, preset="small", seed=1, scan_positions=24)
+
+    def broken(*a, **k):
+        raise FabScanError("the range grid gave no triangles")
+
+    monkeypatch.setattr(range_mesh, "mesh_range_grid", broken)
+    res = reconstruct_capture(cap, cap / "truth" / "rig.json", tmp_path / "out",
+                              ReconstructOptions(workers=2, colour=False))
+    m = res.report["mesh"]
+    assert m["mesher"] == "range" and m["used"] == "poisson" and "Poisson instead" in m["fallback"]
+    assert m["attempts"][0] == {"mesher": "range", "ok": False, "problems": ["the range grid gave no triangles"]}
+    assert m["ok"] and res.mesh_path is not None
