@@ -9,7 +9,8 @@ normals turned to their cameras, the dimmed rows of a laser shadow's penumbra ke
 runs on it in its own fresh process (spawn), so its time and peak memory (peak resident set above the
 resident set once the cloud is loaded) are its own. 2 shared cores.
 
-Figures, all in mm against the true surface (truth/object.ply, turntable frame), 60 000 area samples:
+Time: wall seconds, and the process's CPU seconds (threads summed; on a shared machine the wall time
+includes waiting for a core). Figures, all in mm against the true surface (truth/object.ply, turntable frame), 60 000 area samples:
 - ``RMS``/``mean``/``P95``: mesh samples to the truth (unsigned), the whole surface;
 - ``Haus.``: Hausdorff distance, both ways (60 000 samples of each surface);
 - ``seen``: the share of the mesh's area within 1 mm of a measured point and ``seen mean`` there (what
@@ -97,6 +98,7 @@ def _mesh_child(conn, mesher: str, cloud, steps, laser_steps, spr, cams) -> None
 
     base = _status("VmRSS:")
     t = time.perf_counter()
+    cpu = time.process_time()
     try:
         if mesher == "range":
             m = mesh_range_grid(cloud, steps, spr, frame_laser_step=laser_steps, camera_centres=cams)
@@ -109,6 +111,7 @@ def _mesh_child(conn, mesher: str, cloud, steps, laser_steps, spr, cams) -> None
     except Exception as e:  # a failed mesher is a row of the table, not the end of the bench
         out = (None, None, None, None, f"{type(e).__name__}: {e}")
     dt = time.perf_counter() - t
+    out[3]["cpu_s"] = time.process_time() - cpu if out[3] is not None else float("nan")
     conn.send(out + (dt, (_status("VmHWM:") - base) / 1024.0))
     conn.close()
 
@@ -227,7 +230,8 @@ def bench_scan(name: str, meshers: list[str]) -> None:
             continue
         r = measure(name, cap, v, f, extra["filled_faces"], cloud.positions, truth)
         filled = "—" if extra["filled"] is None else f"{100 * extra['filled'] / (extra['filled'] + extra['measured']):.1f}%"
-        line = (f"  {mesher:<8} {dt:6.2f} s {peak:6.0f} MB  {'OK' if chk.ok else 'NOT OK'} genus {chk.genus}  "
+        line = (f"  {mesher:<8} {dt:6.2f} s (CPU {extra['cpu_s']:.2f} s) {peak:6.0f} MB  "
+                f"{'OK' if chk.ok else 'NOT OK'} genus {chk.genus}  "
                 f"RMS {r['rms']:.4f} mean {r['mean']:.4f} P95 {r['p95']:.3f} "
                 f"Haus. {r['haus']:.3f}  seen {100 * r['seen']:.0f}% mean {r['seen_mean']:.4f}  filled {filled}")
         if not math.isnan(r["measured_mean"]):

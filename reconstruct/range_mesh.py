@@ -144,7 +144,9 @@ def grid_columns(point_frame: np.ndarray, point_laser: np.ndarray, frame_turntab
     spr = int(steps_per_revolution)
     if spr <= 0:
         raise FabScanError(f"steps per revolution must be positive, got {spr}")
-    keys, grid = np.unique(np.c_[las, fls[fr]], axis=0, return_inverse=True)
+    lk = las * (int(np.abs(fls).max(initial=0)) * 2 + 1) + fls[fr]  # one int key per (laser, laser step)
+    uk, first, grid = np.unique(lk, return_index=True, return_inverse=True)
+    keys = np.c_[las[first], fls[fr][first]]
     grid = grid.reshape(-1)
     step = np.mod(fts[fr], spr)
     column = np.empty(len(fr), np.int64)
@@ -314,23 +316,29 @@ def _remove_nonmanifold(F: np.ndarray, n_vertices: int, quality: np.ndarray) -> 
         idx = np.flatnonzero(keep)
         e = _edges(F[idx])
         fid = np.repeat(idx, 3)
-        # one face per directed edge
         k = _key(e, n_vertices)
-        order = np.lexsort((-quality[fid], k))
-        ks = k[order]
-        dup = np.r_[False, ks[1:] == ks[:-1]]
-        bad = np.unique(fid[order][dup])
-        # at most two faces per undirected edge
-        u = np.sort(e, axis=1)
-        ku = _key(u, n_vertices)
-        order = np.lexsort((-quality[fid], ku))
-        ks = ku[order]
-        starts = np.r_[0, np.flatnonzero(ks[1:] != ks[:-1]) + 1]
-        rank = np.arange(len(ks)) - np.repeat(starts, np.diff(np.r_[starts, len(ks)]))
-        bad = np.union1d(bad, fid[order][rank >= 2])
-        if len(bad) == 0:
+        ku = _key(np.sort(e, axis=1), n_vertices)
+        # the edges in conflict, found by plain sorts; only their faces are ranked by quality
+        ks = np.sort(k)
+        dk = ks[1:][ks[1:] == ks[:-1]]
+        kus = np.sort(ku)
+        over = kus[2:][kus[2:] == kus[:-2]]
+        if len(dk) == 0 and len(over) == 0:
             break
-        keep[bad] = False
+        bad = []
+        if len(dk):
+            hit = np.flatnonzero(_member(k, np.unique(dk)))
+            order = hit[np.lexsort((-quality[fid[hit]], k[hit]))]
+            ko = k[order]
+            bad.append(fid[order][np.r_[False, ko[1:] == ko[:-1]]])  # all but the best per directed edge
+        if len(over):
+            hit = np.flatnonzero(_member(ku, np.unique(over)))
+            order = hit[np.lexsort((-quality[fid[hit]], ku[hit]))]
+            ko = ku[order]
+            starts = np.r_[0, np.flatnonzero(ko[1:] != ko[:-1]) + 1]
+            rank = np.arange(len(ko)) - np.repeat(starts, np.diff(np.r_[starts, len(ko)]))
+            bad.append(fid[order][rank >= 2])  # all but the best two per undirected edge
+        keep[np.unique(np.concatenate(bad))] = False
     return keep
 
 
@@ -980,6 +988,9 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
     n = len(P)
     for _ in range(rounds):
         lab = _piece_labels(F, n)
+        sizes = np.bincount(lab[lab >= 0])
+        if (sizes >= MIN_ZIP_VERTICES).sum() < 2:  # one piece (and crumbs): nothing to zip
+            break
         loops = boundary_loops(F, n)
         if len(loops) < 2:
             break
@@ -1046,13 +1057,35 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
         T = T[good]
         if len(T) == 0:
             break
+        # existing faces win: a new triangle may not reuse a directed edge, nor give an edge a third face
+        ek = np.sort(_key(_edges(F), n))
+        uk = np.sort(_key(np.sort(_edges(F), axis=1), n))
+        te = _edges(T)
+        d_hit = _member(_key(te, n), ek).reshape(-1, 3).any(axis=1)
+        tk = _key(np.sort(te, axis=1), n)
+        count = np.searchsorted(uk, tk, side="right") - np.searchsorted(uk, tk, side="left")
+        T = T[~d_hit & ~(count >= 2).reshape(-1, 3).any(axis=1)]
+        T = T[_remove_nonmanifold(T, n, np.zeros(len(T)))]
+        if len(T) == 0:
+            break
         F2 = np.concatenate([F, T])
-        q = np.r_[np.full(len(F), 1.0), np.zeros(len(T))]  # existing faces win conflicts
-        F2 = F2[_remove_nonmanifold(F2, n, q)]
+        F2 = F2[_remove_nonmanifold(F2, n, np.r_[np.ones(len(F)), np.zeros(len(T))])] if len(T) else F2
         F2 = F2[_remove_pinches(F2, n)]
         added += len(F2) - len(F)
         F = F2
     return F, max(added, 0)
+
+
+MIN_ZIP_VERTICES = 30
+"""Pieces with fewer vertices are crumbs: not worth zipping (they are dropped with the other small pieces)."""
+
+
+def _member(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """(K,) bool: which of ``keys`` are in the sorted array ``sorted_keys``."""
+    if len(sorted_keys) == 0:
+        return np.zeros(len(keys), bool)
+    at = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    return sorted_keys[at] == keys
 
 
 def _cyclic_run(sel: np.ndarray, start: int) -> np.ndarray:
