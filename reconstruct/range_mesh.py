@@ -980,7 +980,8 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
     """Join pieces whose rims run side by side (a crack the ladders left, e.g. where one laser's or one
     grid's part meets another's, or where a depth test split a surface a little too eagerly): stretches of
     rim of one piece whose vertices each have a rim vertex of another piece within the ladders' rung limit
-    (facing, normals within ~72 degrees) are joined by a ladder, as Turk & Levoy zipper range meshes.
+    (normals not facing apart: a sharp edge between a side and a cap may be zipped) are joined by a
+    ladder, as Turk & Levoy zipper range meshes.
     The new triangles pass the ladders' tests; the clean-up makes the result edge-manifold again.
     Returns the faces and how many triangles were added."""
     lim = ACROSS_GAPS * scale + OVERLAP_SIGMAS * sigma
@@ -1007,7 +1008,7 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
                 jj = np.minimum(j[:, c], len(bverts) - 1)
                 ok = np.isfinite(d[:, c]) & (match < 0) & (d[:, c] <= np.minimum(lim[L], lim[bverts[jj]]))
                 ok &= lab[bverts[jj]] != lab[L]
-                ok &= np.einsum("ij,ij->i", Nrm[L], Nrm[bverts[jj]]) > NORMAL_COS
+                ok &= np.einsum("ij,ij->i", Nrm[L], Nrm[bverts[jj]]) > FOLD_COS  # a sharp edge may be zipped
                 match[ok] = jj[ok]
             if (match >= 0).sum() < 3:
                 continue
@@ -1050,10 +1051,14 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
         e = _edges(T)
         elen = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1).reshape(-1, 3)
         good = (area > 0) & np.all(elen <= np.maximum(lim[e[:, 0]], lim[e[:, 1]]).reshape(-1, 3), axis=1)
+        # across a crack at a sharp edge (a side meeting a cap) the triangle faces between its points'
+        # normals: it must face their mean, and none of them the other way
         cos_v = np.einsum("fj,fkj->fk", fn, Nrm[T])
+        mean_n = Nrm[T].sum(axis=1)
+        cos_m = np.einsum("fj,fj->f", fn, mean_n) / np.maximum(np.linalg.norm(mean_n, axis=1), 1e-300)
         small = elen.max(axis=1) <= 2.0 * scale[T].max(axis=1)
         sliver = small & (2.0 * area / np.maximum(elen.max(axis=1), 1e-300) < SLIVER_RATIO * elen.max(axis=1))
-        good &= np.all(cos_v >= NORMAL_COS, axis=1) | sliver
+        good &= ((cos_m >= NORMAL_COS) & np.all(cos_v >= FOLD_COS, axis=1)) | sliver
         T = T[good]
         if len(T) == 0:
             break

@@ -276,3 +276,32 @@ def test_reconstruct_falls_back_to_poisson_when_the_range_mesh_fails(tmp_path, m
     assert m["mesher"] == "range" and m["used"] == "poisson" and "Poisson instead" in m["fallback"]
     assert m["attempts"][0] == {"mesher": "range", "ok": False, "problems": ["the range grid gave no triangles"]}
     assert m["ok"] and res.mesh_path is not None
+
+
+def test_profiles_of_several_segments_mesh_a_top_cap():
+    # Each frame gives two profiles: the side by image row (segment 0) and the top cap as a second
+    # segment, extracted along image columns (integer u, sub-pixel v), stored from the rim inwards.
+    # The cap is meshed from its own profiles, not patched.
+    side, steps, cams = grid_scan(cylinder(30.0, 1.0, 60.0, 120), 120)
+    pos, nrm, frame, pix = [], [], [], []
+    for c in range(COLUMNS):
+        phi = -2 * math.pi * c / COLUMNS
+        for k in range(58):  # r from 29 to 0.5 mm, every 0.5 mm
+            r = 29.0 - 0.5 * k
+            pos.append((r * math.cos(phi), r * math.sin(phi), 60.0))
+            nrm.append((0.0, 0.0, 1.0))
+            frame.append(c)
+            pix.append((300.0 + k, 50.0 + 0.3 * k))
+    n_side = len(side)
+    cloud = PointCloud(np.r_[side.positions, pos], normals=np.r_[side.normals, nrm],
+                       sigma=np.full(n_side + len(pos), 0.02), frame=np.r_[side.frame, frame],
+                       laser=np.zeros(n_side + len(pos), np.int64), pixel=np.r_[side.pixel, pix])
+    object.__setattr__(cloud, "segment", np.r_[np.zeros(n_side, np.int64), np.ones(len(pos), np.int64)])
+    cams = cams + [0.0, 0.0, 100.0]  # looking down on the cap at ~25 degrees, as a FabScan camera does
+    m = mesh_range_grid(cloud, steps, SPR, camera_centres=cams)
+    assert m.check.ok, m.check.summary()
+    f = m.faces[~m.filled]
+    on_cap = (np.abs(m.vertices[f][:, :, 2] - 60.0) < 1e-9).all(axis=1)
+    cap_area = float(np.sum(0.5 * np.linalg.norm(np.cross(*(m.vertices[f[on_cap]][:, 1:] - m.vertices[f[on_cap]][:, :1]).transpose(1, 0, 2)), axis=1)))
+    assert cap_area > 0.95 * math.pi * (29.0**2 - 0.5**2)  # the cap's measured ring, as measured
+    assert m.filled_area_mm2 < math.pi * 30.0**2 + 0.1 * math.pi * 30.0**2  # the bottom, and the rim gaps
