@@ -41,8 +41,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--roi-radius", type=float, default=None, metavar="MM",
                    help="region-of-interest cylinder radius about the axis (default 100 mm)")
     p.add_argument("--roi-height", type=float, default=None, metavar="MM", help="ROI height (default unlimited)")
-    p.add_argument("--no-outliers", action="store_true", help="skip statistical outlier removal")
-    p.add_argument("--outlier-std", type=float, default=2.0, help="outlier threshold in std devs (default 2)")
+    p.add_argument("--table-cut", choices=("profile", "height"), default="profile",
+                   help="how the table's stripe goes: 'profile' (default) drops the points below --lower-limit "
+                        "where the stripe runs flat and keeps an object's side down to the plate; 'height' drops "
+                        "everything below it")
+    p.add_argument("--table-from", choices=("auto", "scan", "rig"), default="auto",
+                   help="where the table surface comes from: the rig's, unless it is a guess (auto, default), or "
+                        "the scan's own stripe on the table (scan), or the rig's always (rig)")
+    p.add_argument("--no-outliers", action="store_true", help="skip outlier removal")
+    p.add_argument("--outlier-std", type=float, default=None,
+                   help="PCL's statistical outlier removal at this many std devs instead of the default rule "
+                        "(points that no neighbouring turntable position confirms)")
     p.add_argument("--no-colour", action="store_true", help="do not colour points from texture frames")
     p.add_argument("--no-sigma", action="store_true", help="no per-point standard deviation")
     p.add_argument("--no-surface-scatter", action="store_true",
@@ -50,6 +59,9 @@ def _parser() -> argparse.ArgumentParser:
                         "stripes' surface (docs/reconstruct.md)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="parallel workers (default: CPU count)")
     p.add_argument("--parallel", choices=("thread", "process"), default="thread", help="worker kind (default thread)")
+    p.add_argument("--laser-colour", choices=("red", "green", "blue", "white"), default=None,
+                   help="the lasers' colour, the signal colour frames are extracted on (default: what the "
+                        "capture says, else the rig, else red)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -77,9 +89,11 @@ def main(argv: list[str] | None = None) -> int:
         point_format=args.format, mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
         mesher=args.mesher,
         positive_octant=args.positive_octant, lower_limit_mm=args.lower_limit, roi_radius_mm=args.roi_radius,
-        roi_height_mm=args.roi_height, outlier_std_ratio=None if args.no_outliers else args.outlier_std,
+        roi_height_mm=args.roi_height, table_cut=args.table_cut, table_from=args.table_from,
+        outlier_std_ratio=None if args.no_outliers else (args.outlier_std or 2.0),
+        outlier_rule="statistical" if args.outlier_std is not None else "support",
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
-        workers=args.workers, parallel=args.parallel,
+        workers=args.workers, parallel=args.parallel, laser_colour=args.laser_colour,
         progress=False if args.quiet else None,
     )
 
@@ -107,6 +121,16 @@ def summary(result) -> str:
         f"{c.get('dimmed_mesh_only', 0):,} in a laser shadow's penumbra (meshed only); "
         f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
     ]
+    for note in r.get("extraction", {}).get("notes", []):
+        lines.append(f"note: {note}")
+    tb = r.get("table") or {}
+    if tb.get("scan"):
+        sc = tb["scan"]
+        lines.append(f"table: the scan's stripe on it at {sc['height_mm']:+.3f} ± {sc['sigma_mm']:.3f} mm from the "
+                     f"rig's table surface, tilt {sc['tilt_deg']:.2f}°; "
+                     + (f"used (moved {tb['shift_mm']:+.3f} mm)" if tb["used"] == "scan" else "the rig's kept"))
+    for w in tb.get("warnings", []):
+        lines.append(f"warning: {w}")
     if r["sigma"]:
         sc = r["sigma"].get("surface_scatter")
         extra = f"; surface scatter {sc['sigma_mm']:.3f} mm included" if sc and sc["sigma_mm"] > 0 else ""

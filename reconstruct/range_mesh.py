@@ -4,8 +4,8 @@ Frame and units: the turntable frame at step 0, mm (origin where the rotation ax
 surface, z up the axis; the object stands on the plane ``table_z_mm``).
 
 A turntable line-laser scan is structured. Each laser frame gives *profiles*: the stripe's points in
-order (segment 0 by image row; a further segment, e.g. a top cap seen at a grazing angle and extracted
-along columns, in its stored order). Frames of one laser at one laser position and consecutive turntable
+order (a frame's stripe may come in several pieces, ``PointCloud.segment``: one measured per image row,
+another, e.g. a top cap seen at a grazing angle, per image column; each in its stored order). Frames of one laser at one laser position and consecutive turntable
 steps are neighbouring columns of one *range grid* (per laser and laser step: turntable step x position
 along the profile); a scan of a whole turn wraps, the last step neighbouring the first. Range scanners
 have meshed that grid directly since Turk & Levoy's zippering; an implicit surface (Poisson) is kept for
@@ -684,11 +684,18 @@ def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | 
 # ---------------------------------------------------------------- the whole mesher
 
 
-def _profile_order(cloud: PointCloud, cols: GridColumns, segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _profile_order(cloud: PointCloud, cols: GridColumns, segment: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Point indices sorted into profiles (grid, column, frame, segment, then along the profile), and the
-    start of each point's profile in that order (bool (N,): the first point of a profile)."""
-    v = cloud.pixel[:, 1]
-    along = np.where(segment == 0, v, np.arange(len(v), dtype=float))
+    start of each point's profile in that order (bool (N,): the first point of a profile). With
+    ``segment`` the cloud stores each piece's points consecutively and in order along it (as
+    :attr:`PointCloud.segment` says): that order is kept; without it a frame is one profile, ordered by
+    image row."""
+    if segment is None:
+        segment = np.zeros(len(cloud), np.int64)
+        along = cloud.pixel[:, 1]
+    else:
+        along = np.arange(len(cloud), dtype=float)
     order = np.lexsort((along, segment, cloud.frame, cols.column, cols.grid))
     g, c, f, s = cols.grid[order], cols.column[order], cloud.frame[order], segment[order]
     first = np.r_[True, (g[1:] != g[:-1]) | (c[1:] != c[:-1]) | (f[1:] != f[:-1]) | (s[1:] != s[:-1])]
@@ -703,8 +710,9 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
 
     cloud: the scan's points in the turntable frame, mm, with ``frame``, ``laser``, ``pixel`` and
     ``normals`` (turned towards the camera that saw each point), optional ``sigma`` (1-sigma along the
-    normal, mm), ``colors`` and ``segment`` (N,) int (0: the main per-row stripe; k >= 1 further
-    segments of a frame, their points stored in order along the segment; absent: all 0).
+    normal, mm), ``colors`` and ``segment`` (N,) int (the pieces of a frame's stripe, each piece's points
+    stored consecutively and in order along it, :attr:`PointCloud.segment`; absent: a frame is one
+    profile, ordered by image row).
     frame_turntable_step (F,) int: the turntable step of every capture frame (``cloud.frame`` indexes it);
     frame_laser_step (F,) int or None; camera_centres (F,3) mm: the camera's centre in the turntable frame
     at each frame (:func:`reconstruct.mesh.camera_viewpoints`), for the depth-edge and edge-on tests (None:
@@ -726,8 +734,8 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     Nrm = cloud.normals
     N = len(P0)
     sigma = cloud.sigma if cloud.sigma is not None else np.full(N, 0.02)
-    segment = getattr(cloud, "segment", None)
-    segment = np.zeros(N, np.int64) if segment is None else np.asarray(segment, np.int64)
+    stored = getattr(cloud, "segment", None)
+    segment = np.zeros(N, np.int64) if stored is None else np.asarray(stored, np.int64)
     fts = np.asarray(frame_turntable_step, np.int64)
     if cloud.frame.max() >= len(fts):
         raise FabScanError(f"a point's frame {int(cloud.frame.max())} is not among the {len(fts)} frames given")
@@ -735,16 +743,18 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
 
     t = time.perf_counter()
     cols = grid_columns(cloud.frame, cloud.laser, fts, steps_per_revolution, frame_laser_step)
-    order, first = _profile_order(cloud, cols, segment)
+    order, first = _profile_order(cloud, cols, stored)
     rho = np.hypot(P0[:, 0], P0[:, 1])
     # the grid's spacing along the profiles (per sample step), for the limits
     Ps = P0[order]
     same = ~first[1:]
     d_along = np.linalg.norm(Ps[1:] - Ps[:-1], axis=1)
     uv = cloud.pixel[order]
-    samp = np.where(segment[order][1:] == 0, np.abs(uv[1:, 1] - uv[:-1, 1]),
-                    np.max(np.abs(uv[1:] - uv[:-1]), axis=1))
-    samp = np.maximum(np.round(samp), 1.0)
+    # samples between neighbours, counted along the piece's integer image coordinate (rows for a piece
+    # measured per row, columns for one measured per column)
+    d_uv = np.abs(uv[1:] - uv[:-1])
+    whole = np.abs(d_uv - np.round(d_uv)) < 1e-6
+    samp = np.maximum(np.max(np.where(whole, np.round(d_uv), 0.0), axis=1), 1.0)
     per_sample = d_along[same] / samp[same]
     row_spacing = float(np.median(per_sample)) if per_sample.size else 0.1
     # each point's spacing along its profile: the median over a few neighbouring samples (a surface seen
@@ -1293,8 +1303,8 @@ def _merge_overlap(P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray, cols: Grid
 def _merge_repeated_frames(P: np.ndarray, sigma: np.ndarray, frame: np.ndarray, segment: np.ndarray,
                            row: np.ndarray, cols: GridColumns) -> tuple[np.ndarray, np.ndarray, int]:
     """Frames that fall into one column (steps a whole turn apart, or repeated): the frame with the most
-    points stays; the others' segment-0 points are merged, by 1/sigma² weights, into its point on the same
-    image row (the same ray: the same surface point), and dropped. Returns the alive mask, the positions
+    points stays; the others' points measured per image row are merged, by 1/sigma² weights, into its
+    point of the same piece on the same row (the same ray: the same surface point), and all are dropped. Returns the alive mask, the positions
     and how many points were merged."""
     N = len(P)
     key = cols.grid * (int(cols.columns.max()) + 1) + cols.column
@@ -1309,14 +1319,15 @@ def _merge_repeated_frames(P: np.ndarray, sigma: np.ndarray, frame: np.ndarray, 
         if len(frames) < 2:
             continue
         frames.sort(key=lambda f: (-counts[f], f))
-        keep = np.flatnonzero((frame == frames[0]) & (segment == 0))
-        rows = {int(r): int(i) for r, i in zip(np.round(row[keep]).astype(int), keep)}
+        per_row = np.abs(row - np.round(row)) < 1e-6  # pieces measured per image row
+        keep = np.flatnonzero((frame == frames[0]) & per_row)
+        rows = {(int(sg), int(r)): int(i) for sg, r, i in zip(segment[keep], np.round(row[keep]).astype(int), keep)}
         acc_w = {i: 1.0 / max(sigma[i], 1e-6) ** 2 for i in keep}
         acc_p = {i: P[i] * acc_w[i] for i in keep}
         for f in frames[1:]:
             for i in np.flatnonzero(frame == f):
                 alive[i] = False
-                target = rows.get(int(round(row[i]))) if segment[i] == 0 else None
+                target = rows.get((int(segment[i]), int(round(row[i])))) if per_row[i] else None
                 if target is not None:
                     w = 1.0 / max(sigma[i], 1e-6) ** 2
                     acc_w[target] += w

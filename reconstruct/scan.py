@@ -33,11 +33,11 @@ from acquire.capture import Capture, Frame, read_capture
 from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
 from calib.fileformat import write_json_atomic
-from calib.rig import Rig, read_rig
-from reconstruct.laser_line import RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_laser_line
+from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
+from reconstruct.laser_line import BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_stripe
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
                                     lower_limit_mask, median_spacing, merge_clouds, statistical_outlier_mask,
-                                    surface_scatter)
+                                    surface_scatter, table_points_mask, unsupported_mask)
 from reconstruct.triangulate import DEFAULT_MIN_COS, Triangulator, worst_sigma
 
 __all__ = [
@@ -71,19 +71,27 @@ class ReconstructOptions:
     move the mesh to x, y, z >= 1 mm (STL's rule). mesher: ``range`` (the scan's own range grid,
     :func:`reconstruct.range_mesh.mesh_range_grid`; screened Poisson if its mesh fails the check) or
     ``poisson`` (screened Poisson, :func:`reconstruct.mesh.mesh_turntable_scan`, at ``mesh_depth``).
-    lower_limit_mm: points below this height above the table are dropped (the table itself);
+    lower_limit_mm / table_cut: the table's own stripe goes: with ``profile`` (default) the points below
+    lower_limit_mm where their stripe runs flat (an object's side rising from the plate stays), with
+    ``height`` every point below it (see :func:`filter_cloud`);
     roi_radius_mm / roi_height_mm: the region-of-interest cylinder about the axis (radius: the rig's
-    turntable radius if it states one, else 100 mm; height: unlimited); outlier_k / outlier_std_ratio:
-    statistical outlier removal (None: off). workers: parallel workers (default: CPU count);
+    turntable radius if it states one, else 100 mm; height: unlimited); outlier_rule: ``support`` (points no
+    neighbouring turntable position confirms) or ``statistical`` (outlier_k / outlier_std_ratio, PCL's);
+    outlier_std_ratio None: no outlier removal. workers: parallel workers (default: CPU count);
     parallel: ``thread`` or ``process``. colour: sample the nearest texture frame. sigma: per-point
     standard deviation where the rig has uncertainty. surface_scatter: add to it the scan-wide extra
     scatter its points show about the surface of their neighbouring stripes (:func:`scatter_about_surface`).
     min_cos: rays with ``|n·r|`` below it are dropped.
-    extract: keyword arguments of :func:`reconstruct.laser_line.extract_laser_line` (default: drop rows
+    extract: keyword arguments of :func:`reconstruct.laser_line.extract_stripe` (default: drop rows
     dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`, and
     their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
     points file; ``flag_dimmed`` keeps them for the mesh, which they help close).
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
+    table_from: where the table surface (z = 0) comes from: ``auto`` (the rig's, unless it is a guess:
+    then the scan's own table stripe, :mod:`reconstruct.table`), ``scan`` or ``rig``.
+    laser_colour: the lasers' colour (``red``, ``green``, ``blue`` or ``white``) for every laser, over what
+    the capture says (``lasers[].colour``), else the rig, else red. It picks the signal colour frames are
+    extracted on; grey frames are their own signal.
     """
 
     point_format: str = "ply"
@@ -91,10 +99,12 @@ class ReconstructOptions:
     mesh_format: str = "stl"
     positive_octant: bool = False
     lower_limit_mm: float = 0.5
+    table_cut: str = "profile"
     roi_radius_mm: float | None = None
     roi_height_mm: float | None = None
     outlier_k: int = 16
     outlier_std_ratio: float | None = 2.0
+    outlier_rule: str = "support"
     workers: int | None = None
     parallel: str = "thread"
     colour: bool = True
@@ -109,6 +119,8 @@ class ReconstructOptions:
         }
     )
     progress: bool | None = None
+    laser_colour: str | None = None
+    table_from: str = "auto"
 
     def check(self) -> None:
         """Refuse options that make no sense, in one line."""
@@ -128,6 +140,14 @@ class ReconstructOptions:
             raise FabScanError(f"the ROI height must be positive, got {self.roi_height_mm} mm")
         if not math.isfinite(self.lower_limit_mm):
             raise FabScanError("the lower limit must be a finite height in mm")
+        if self.table_cut not in ("profile", "height"):
+            raise FabScanError(f"table cut must be 'profile' or 'height', not '{self.table_cut}'")
+        if self.outlier_rule not in ("support", "statistical"):
+            raise FabScanError(f"outlier rule must be 'support' or 'statistical', not '{self.outlier_rule}'")
+        if self.laser_colour is not None:
+            laser_colour_name(self.laser_colour, "--laser-colour")
+        if self.table_from not in ("auto", "scan", "rig"):
+            raise FabScanError(f"table-from must be 'auto', 'scan' or 'rig', not '{self.table_from}'")
 
 
 @dataclass
@@ -155,22 +175,49 @@ class ReconstructResult:
 
 @dataclass
 class ScanInput:
-    """A scan capture and the rig to reconstruct it with, checked against each other."""
+    """A scan capture and the rig to reconstruct it with, checked against each other.
+
+    ``pairs``: (laser frame, its background frame or None for a laser-on-only frame); ``colours``: each
+    laser's colour (see :func:`laser_colours`); ``notes``: what the reader decided that a user should know
+    (an estimated background, a colour that capture and rig disagree on)."""
 
     capture: Capture
     rig: Rig
     rig_path: Path
-    pairs: list[tuple[Frame, Frame]]
+    pairs: list[tuple[Frame, Frame | None]]
     textures: list[Frame]
     frame_index: dict[str, int]
+    colours: dict[int, str] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
 
-def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
+def laser_colours(capture: Capture, rig: Rig, override: str | None = None) -> tuple[dict[int, str], list[str]]:
+    """Each of the capture's lasers' colour, and notes: ``override`` for all, else what the capture says
+    (``lasers[].colour``), else the rig's, else red. A capture and rig that name different colours are
+    noted (the capture's wins: it describes these frames)."""
+    ids = sorted({int(m.get("id", 0)) for m in capture.lasers} | {las.id for las in rig.lasers})
+    out, notes = {}, []
+    for lid in ids:
+        stated = next((m.get("colour") for m in capture.lasers if int(m.get("id", 0)) == lid), None)
+        rig_colour = next((las.colour for las in rig.lasers if las.id == lid), None)
+        if override is not None:
+            out[lid] = laser_colour_name(override, "--laser-colour")
+        elif stated is not None:
+            out[lid] = capture.laser_colour(lid)
+            if rig_colour is not None and rig_colour != out[lid]:
+                notes.append(f"laser {lid}: the capture says {out[lid]}, the rig {rig_colour}; extracting on {out[lid]}")
+        else:
+            out[lid] = rig_colour or DEFAULT_LASER_COLOUR
+    return out, notes
+
+
+def open_scan(capture_dir: Path | str, rig_path: Path | str, laser_colour: str | None = None) -> ScanInput:
     """Read and cross-check a scan capture and a rig; every problem is a one-line FabScanError.
 
     Refused: a missing or unreadable capture or rig, a capture that is not a scan (a calibration
-    capture), laser frames without background frames, no laser frames at all, a rig without one of the
-    capture's lasers, a camera model for another image size than the capture's.
+    capture), no laser frames at all, a rig without one of the capture's lasers, a camera model for
+    another image size than the capture's. Laser frames without a background frame are laser-on only:
+    their background is estimated (:func:`reconstruct.laser_line.prepare_pair`), and ``notes`` says so.
     """
     capture = read_capture(capture_dir)
     if capture.kind != "scan":
@@ -179,7 +226,7 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
     if not rig_path.is_file():
         raise FormatError(f"{rig_path}: no such rig file")
     rig = read_rig(rig_path)
-    pairs = list(capture.laser_pairs())
+    pairs = list(capture.laser_pairs(require_background=False))
     if not pairs:
         raise FormatError(f"{capture.path}: has no laser frames — nothing to reconstruct")
     for lid in sorted({f.laser for f, _ in pairs if f.laser is not None}):
@@ -191,8 +238,16 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
         raise FormatError(f"{capture.path}: a laser frame does not say which laser was on")
     model = rig.load_camera()
     check_image_size(model, capture.image_size, f"{capture.path}")
-    index = {f.file: i for i, f in enumerate(capture.frames)}
-    return ScanInput(capture, rig, rig_path, pairs, capture.frames_with_role("texture"), index)
+    index: dict[str, int] = {}
+    for i, f in enumerate(capture.frames):  # a file listed under several roles: its laser record
+        if f.file not in index or f.role == "laser":
+            index[f.file] = i
+    colours, notes = laser_colours(capture, rig, laser_colour)
+    unpaired = sum(bf is None for _, bf in pairs)
+    if unpaired:
+        notes.append(f"{unpaired} of {len(pairs)} laser frames have no laser-off frame: their background is "
+                     f"{BACKGROUND_ESTIMATED} (the laser's channel against the other two on colour frames)")
+    return ScanInput(capture, rig, rig_path, pairs, capture.frames_with_role("texture"), index, colours, notes)
 
 
 # ---------------------------------------------------------------- streaming triangulation
@@ -201,7 +256,7 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str) -> ScanInput:
 @dataclass(frozen=True)
 class _Unit:
     turntable_step: int
-    pairs: tuple[tuple[Frame, Frame], ...]
+    pairs: tuple[tuple[Frame, Frame | None], ...]
     texture: Frame | None
 
 
@@ -220,12 +275,14 @@ class _UnitResult:
     covariance: np.ndarray | None = None
     noise: np.ndarray | None = None
     dimmed: np.ndarray | None = None
+    estimated_background: int = 0  # laser frames extracted against an estimated background
+    segment: np.ndarray | None = None
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
     """One unit per turntable step (in capture order), with the texture frame nearest that step."""
     spr = scan.rig.turntable.steps_per_revolution
-    by_step: dict[int, list[tuple[Frame, Frame]]] = {}
+    by_step: dict[int, list[tuple[Frame, Frame | None]]] = {}
     for lf, bf in scan.pairs:
         by_step.setdefault(lf.turntable_step, []).append((lf, bf))
     tex_steps = np.array([t.turntable_step for t in scan.textures], dtype=np.int64)
@@ -265,31 +322,37 @@ def _sample_rgb(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarr
 class _Worker:
     """Processes work units; one per process (process pool) or shared by threads."""
 
-    def __init__(self, capture: Capture, rig: Rig, frame_index: dict[str, int], options: ReconstructOptions):
+    def __init__(self, capture: Capture, rig: Rig, frame_index: dict[str, int], options: ReconstructOptions,
+                 colours: dict[int, str] | None = None):
         self.capture = capture
         self.triangulator = Triangulator(rig, min_cos=options.min_cos, with_sigma=options.sigma)
         self.frame_index = frame_index
         self.extract = dict(options.extract)
+        self.colours = colours or {}
 
     def __call__(self, unit: _Unit) -> _UnitResult:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
-        pos, pix, frm, las, covs, noi, dim = [], [], [], [], [], [], []
-        pixels_in = dropped = 0
+        pos, pix, frm, las, covs, noi, dim, seg = [], [], [], [], [], [], [], []
+        pixels_in = dropped = estimated = 0
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
-            if bf.file not in backgrounds:
+            if bf is not None and bf.file not in backgrounds:
                 backgrounds[bf.file] = self.capture.image(bf)
             laser_img = self.capture.image(lf)
             t1 = time.perf_counter()
-            line = extract_laser_line(laser_img, backgrounds[bf.file], **self.extract)
+            colour = self.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
+            line = extract_stripe(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
+                                  **self.extract)
+            estimated += bf is None
             del laser_img
             t2 = time.perf_counter()
-            px = np.c_[line.cols, line.rows.astype(np.float64)]
-            # each row's own centre uncertainty is the point's stripe noise (wide, slanted or dim
-            # stripes are noisier than the calibration's average, stripe_sigma_px)
-            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=line.centre_sigma)
+            px = line.pixels
+            # each centre's own uncertainty is the point's stripe noise (wide, slanted or dim stripes are
+            # noisier than the calibration's average, stripe_sigma_px), in the direction it was fitted
+            tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=line.centre_sigma,
+                                 error_directions=line.error_directions if line.along_column.any() else None)
             t3 = time.perf_counter()
             sec["decode"] += t1 - t0
             sec["extract"] += t2 - t1
@@ -301,6 +364,7 @@ class _Worker:
             covs.append(tp.covariance)
             noi.append(tp.noise)
             dim.append(line.dimmed[tp.kept])
+            seg.append(line.segment[tp.kept])
             frm.append(np.full(len(tp), self.frame_index[lf.file], dtype=np.int64))
             las.append(np.full(len(tp), lf.laser, dtype=np.int64))
         backgrounds.clear()
@@ -322,15 +386,17 @@ class _Worker:
         return _UnitResult(unit.turntable_step, len(unit.pairs), pixels_in, dropped, positions, pixel,
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
                            np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise,
-                           np.concatenate(dim) if dim else np.empty(0, bool))
+                           np.concatenate(dim) if dim else np.empty(0, bool), estimated,
+                           np.concatenate(seg) if seg else np.empty(0, np.int64))
 
 
 _PROCESS_WORKER: _Worker | None = None
 
 
-def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], options: ReconstructOptions) -> None:
+def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], options: ReconstructOptions,
+                  colours: dict[int, str]) -> None:
     global _PROCESS_WORKER
-    _PROCESS_WORKER = _Worker(read_capture(capture_dir), read_rig(rig_path), frame_index, options)
+    _PROCESS_WORKER = _Worker(read_capture(capture_dir), read_rig(rig_path), frame_index, options, colours)
 
 
 def _process_unit(unit: _Unit) -> _UnitResult:
@@ -342,7 +408,7 @@ def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions)
     workers = options.workers or os.cpu_count() or 1
     import reconstruct.stripe_fit  # noqa: F401  the compiled fit, built or loaded once, before any fork
     if workers == 1:
-        worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
+        worker = _Worker(scan.capture, scan.rig, scan.frame_index, options, scan.colours)
         yield from map(worker, units)
         return
     if options.parallel == "process":
@@ -350,12 +416,13 @@ def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions)
 
         ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
         with ctx.Pool(workers, initializer=_process_init,
-                      initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options)) as pool:
+                      initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options,
+                                scan.colours)) as pool:
             yield from pool.imap(_process_unit, units, chunksize=1)
         return
     from multiprocessing.pool import ThreadPool
 
-    worker = _Worker(scan.capture, scan.rig, scan.frame_index, options)
+    worker = _Worker(scan.capture, scan.rig, scan.frame_index, options, scan.colours)
     with ThreadPool(workers) as pool:
         yield from pool.imap(worker, units, chunksize=1)
 
@@ -414,7 +481,7 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     n_frames = len(scan.pairs)
     chunks: list[_UnitResult] = []
     counts = {"laser_frames": n_frames, "turntable_steps": len(units), "stripe_pixels": 0,
-              "dropped_degenerate": 0, "triangulated": 0}
+              "dropped_degenerate": 0, "triangulated": 0, "estimated_background": 0}
     seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
     t0 = time.perf_counter()
     own = progress is None
@@ -425,6 +492,7 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
             chunks.append(res)
             counts["stripe_pixels"] += res.stripe_pixels
             counts["dropped_degenerate"] += res.dropped_degenerate
+            counts["estimated_background"] += res.estimated_background
             counts["triangulated"] += len(res.positions)
             for k in seconds:
                 seconds[k] += res.seconds.get(k, 0.0)
@@ -432,18 +500,34 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     wall = time.perf_counter() - t0
     if counts["triangulated"] == 0:
         raise FabScanError(f"{scan.capture.path}: no laser line found in any of its {n_frames} laser frames "
-                           "(laser off, wrong colour channel, or nothing on the table?)")
+                           f"({_colour_hint(scan)}laser off, or nothing on the table?)")
     chunks = [c for c in chunks if len(c.positions)]
     colours = all(c.colors is not None for c in chunks)
     cloud = merge_clouds([PointCloud(c.positions, colors=c.colors if colours else None,
                                      frame=c.frame, laser=c.laser, pixel=c.pixel, covariance=c.covariance,
-                                     noise=c.noise, dimmed=c.dimmed)
+                                     noise=c.noise, dimmed=c.dimmed, segment=c.segment)
                           for c in chunks])
     per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
     stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
                         "texture_frames": len(scan.textures)},
              "seconds": {"triangulate_wall": wall, **{f"{k}_cpu": v for k, v in seconds.items()}}}
     return cloud, stats
+
+
+def _colour_hint(scan: ScanInput) -> str:
+    """'the stripe is red, not green: use --laser-colour red; ' when a colour laser frame says so, else ''."""
+    from reconstruct.laser_line import detect_laser_colour
+
+    lf, bf = scan.pairs[len(scan.pairs) // 2]
+    try:
+        img = scan.capture.image(lf)
+        seen, _ = detect_laser_colour(img, None if bf is None else scan.capture.image(bf))
+    except FabScanError:
+        return ""
+    wanted = scan.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
+    if seen is not None and seen != wanted:
+        return f"the stripe looks {seen}, not {wanted}: try --laser-colour {seen}; "
+    return ""
 
 
 class _nullcontext:
@@ -457,44 +541,109 @@ class _nullcontext:
 # ---------------------------------------------------------------- filtering
 
 
-def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None = None
-                 ) -> tuple[PointCloud, dict[str, Any]]:
-    """Lower limit, ROI cylinder, statistical outliers (in that order), with how many each dropped.
+def filter_cloud(cloud: PointCloud, options: ReconstructOptions, rig: Rig | None = None,
+                 frame_steps: np.ndarray | None = None) -> tuple[PointCloud, dict[str, Any]]:
+    """The table, the ROI cylinder, outliers (in that order), with how many each dropped.
 
-    Uses :mod:`reconstruct.pointcloud`'s masks; positions in the turntable frame, mm. Raises FabScanError
-    when nothing is left.
+    The table (``options.table_cut``): ``profile`` (default) drops the table's own stripe — points below
+    ``lower_limit_mm`` where their stripe runs flat, and everything 0.3 mm under the table
+    (:func:`reconstruct.pointcloud.table_points_mask`) — and keeps an object's side down to the plate;
+    ``height`` drops everything below ``lower_limit_mm`` (FabScan's "lower limit"). Outliers
+    (``options.outlier_rule``): ``support`` (default, needs ``frame_steps``, each capture frame's turntable
+    step) drops points that no neighbouring turntable position confirms
+    (:func:`reconstruct.pointcloud.unsupported_mask`); ``statistical`` is PCL's rule on the mean distance to
+    ``outlier_k`` neighbours (``outlier_std_ratio`` std above the mean); ``outlier_std_ratio`` None: none.
+    Positions in the turntable frame, mm. Raises FabScanError when nothing is left.
     """
     radius = options.roi_radius_mm
     if radius is None:
         radius = float((getattr(rig, "provenance", None) or {}).get("turntable_radius_mm", DEFAULT_ROI_RADIUS_MM))
     height = options.roi_height_mm
-    keep = lower_limit_mask(cloud.positions, options.lower_limit_mm)
+    profile = options.table_cut == "profile" and cloud.frame is not None
+    if profile:
+        keep = ~table_points_mask(cloud.positions, cloud.frame, cloud.segment, options.lower_limit_mm)
+    else:
+        keep = lower_limit_mask(cloud.positions, options.lower_limit_mm)
     n_low = int((~keep).sum())
     roi = cylinder_roi_mask(cloud.positions, radius, height or np.inf)
     n_roi = int((keep & ~roi).sum())
     out = cloud.select(keep & roi)
     n_out = 0
+    rule = options.outlier_rule
+    if rule == "support" and (frame_steps is None or out.frame is None or rig is None or rig.turntable is None):
+        rule = "statistical"  # nothing to tell neighbouring turntable positions by
     if options.outlier_std_ratio is not None and len(out):
-        k, ratio = options.outlier_k, options.outlier_std_ratio
-        dim = out.dimmed
-        if dim is None or not dim.any() or dim.all():
-            inl = statistical_outlier_mask(out.positions, k, ratio)
+        if rule == "support":
+            inl = ~unsupported_mask(out.positions, out.frame, frame_steps, rig.turntable.steps_per_revolution)
         else:
-            # the points file's points judged among themselves, as if the dimmed rows were not there;
-            # the dimmed ones (mesh only) among all
-            inl = np.empty(len(out), bool)
-            inl[~dim] = statistical_outlier_mask(out.positions[~dim], k, ratio)
-            inl[dim] = statistical_outlier_mask(out.positions, k, ratio)[dim]
+            k, ratio = options.outlier_k, options.outlier_std_ratio
+            dim = out.dimmed
+            if dim is None or not dim.any() or dim.all():
+                inl = statistical_outlier_mask(out.positions, k, ratio)
+            else:
+                # the points file's points judged among themselves, as if the dimmed rows were not there;
+                # the dimmed ones (mesh only) among all
+                inl = np.empty(len(out), bool)
+                inl[~dim] = statistical_outlier_mask(out.positions[~dim], k, ratio)
+                inl[dim] = statistical_outlier_mask(out.positions, k, ratio)[dim]
         n_out = int((~inl).sum())
         out = out.select(inl)
-    filters = {"lower_limit_mm": options.lower_limit_mm, "roi_radius_mm": radius, "roi_height_mm": height,
-               "outlier_k": options.outlier_k if options.outlier_std_ratio is not None else None,
-               "outlier_std_ratio": options.outlier_std_ratio}
+    filters = {"lower_limit_mm": options.lower_limit_mm, "table_cut": "profile" if profile else "height",
+               "roi_radius_mm": radius, "roi_height_mm": height,
+               "outlier_rule": None if options.outlier_std_ratio is None else rule,
+               "outlier_k": options.outlier_k if options.outlier_std_ratio is not None and rule == "statistical"
+               else None,
+               "outlier_std_ratio": options.outlier_std_ratio if rule == "statistical" else None}
     counts = {"below_lower_limit": n_low, "outside_roi": n_roi, "outliers": n_out, "kept": len(out)}
     if len(out) == 0:
-        raise FabScanError(f"no points left after filtering ({n_low} below the lower limit of "
+        raise FabScanError(f"no points left after filtering ({n_low} on or under the table below "
                            f"{options.lower_limit_mm} mm, {n_roi} outside the ROI of radius {radius} mm)")
     return out, {"filters": filters, "counts": counts}
+
+
+# ---------------------------------------------------------------- the table
+
+
+TABLE_SOURCES_GUESSED = ("lowest board row",)
+"""The rig's ``uncertainty.turntable.table_source`` values that mean its table height is a guess (a turntable
+calibration without the board's base height), which the scan's own table stripe then replaces."""
+
+
+def _place_table(cloud: PointCloud, scan: ScanInput, options: ReconstructOptions) -> tuple[PointCloud, dict[str, Any]]:
+    """The scan's table plane (:func:`reconstruct.table.estimate_table_plane`) against the rig's, and the cloud
+    moved along the axis onto the scan's plane where ``options.table_from`` says so (``auto``: when the rig's
+    table height is a guess, :data:`TABLE_SOURCES_GUESSED`; ``scan``: always; ``rig``: never)."""
+    from reconstruct.table import estimate_table_plane
+
+    tu = (scan.rig.uncertainty or {}).get("turntable") or {}
+    source = tu.get("table_source")
+    rig_sigma = tu.get("table_height_sigma_mm")
+    radius = float((scan.rig.provenance or {}).get("turntable_radius_mm", DEFAULT_ROI_RADIUS_MM)) \
+        if options.roi_radius_mm is None else float(options.roi_radius_mm)
+    plane = estimate_table_plane(cloud, radius)
+    info: dict[str, Any] = {"rig_source": source, "rig_height_sigma_mm": rig_sigma,
+                            "scan": None if plane is None else plane.to_dict(), "used": "rig", "shift_mm": 0.0,
+                            "warnings": []}
+    if plane is None:
+        if options.table_from == "scan":
+            raise FabScanError(f"{scan.capture.path}: no stripe on the table found to place it by (--table-from scan)")
+        if source in TABLE_SOURCES_GUESSED:
+            info["warnings"].append("the rig's table height is a guess (calibrated without the board's base height) "
+                                    "and the scan shows no table stripe to correct it")
+        return cloud, info
+    use = options.table_from == "scan" or (options.table_from == "auto" and source in TABLE_SOURCES_GUESSED)
+    sigma = math.hypot(plane.sigma_mm, float(rig_sigma or 0.0))
+    if not use and abs(plane.height_mm) > max(3.0 * sigma, 0.05):
+        info["warnings"].append(
+            f"the scan's table stripe lies {plane.height_mm:+.2f} mm from the rig's table surface (3 sigma "
+            f"{3.0 * sigma:.2f} mm{'' if rig_sigma is not None else ', the rig states none'}): check the board's "
+            "base height, or use --table-from scan")
+    if use:
+        info.update(used="scan", shift_mm=-plane.height_mm)
+        p = cloud.positions.copy()
+        p[:, 2] -= plane.height_mm
+        cloud = replace(cloud, positions=p)
+    return cloud, info
 
 
 # ---------------------------------------------------------------- the whole run
@@ -671,7 +820,7 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     t_start = time.perf_counter()
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    scan = open_scan(capture_dir, rig_path)
+    scan = open_scan(capture_dir, rig_path, options.laser_colour)
     seconds["open"] = time.perf_counter() - t
     out_dir = Path(out_dir)
     created = not out_dir.exists()
@@ -715,15 +864,22 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         raw, stats = _triangulate_all(scan, options, progress)
         seconds.update(stats["seconds"])
         counts = dict(stats["counts"])
+        t = time.perf_counter()
+        raw, table_info = _place_table(raw, scan, options)
+        seconds["table"] = time.perf_counter() - t
 
         t = time.perf_counter()
         task = progress.task("filter", None, f"{len(raw):,} points")
-        cloud, fstats = filter_cloud(raw, options, scan.rig)
+        cloud, fstats = filter_cloud(raw, options, scan.rig,
+                                     np.array([f.turntable_step for f in scan.capture.frames], dtype=np.int64))
         del raw
         counts.update(fstats["counts"])
         seconds["filter"] = time.perf_counter() - t
         progress.update(task, total=1, completed=1)
 
+        if len(cloud) < 3:
+            raise FabScanError(f"{scan.capture.path}: only {len(cloud)} points left after filtering "
+                               f"({_colour_hint(scan)}nothing on the table?)")
         t = time.perf_counter()
         task = progress.task("normals", None, f"{len(cloud):,} points")
         k_normals = normal_neighbours(cloud, scan)
@@ -814,6 +970,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                         "(stripes too far apart)",
                 **asdict(scatter), "estimated": bool(np.isfinite(scatter.median_ratio)),
                 "median_ratio": float(scatter.median_ratio) if np.isfinite(scatter.median_ratio) else None}},
+        "table": table_info,
+        "extraction": {"laser_colours": {str(k): v for k, v in scan.colours.items()},
+                       "background": BACKGROUND_ESTIMATED if counts.get("estimated_background")
+                       else "laser-off frames",
+                       "estimated_background_frames": counts.get("estimated_background", 0),
+                       "notes": scan.notes},
         "mesh": mesh_info,
         "workers": options.workers or os.cpu_count() or 1,
         "parallel": options.parallel,
