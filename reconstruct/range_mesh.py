@@ -916,6 +916,14 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
         Fc = Fc[:, ::-1].copy()
         check = check_mesh(Vc, Fc, expected_genus)
     seconds["check"] = time.perf_counter() - t
+    if zip_pieces and check.genus is not None and check.genus != expected_genus:
+        # a handle: most likely a zip across a gap that is really there; mesh again without zipping
+        again = mesh_range_grid(cloud, frame_turntable_step, steps_per_revolution, frame_laser_step=frame_laser_step,
+                                camera_centres=camera_centres, table_z_mm=table_z_mm, expected_genus=expected_genus,
+                                merge_overlap=merge_overlap, zip_pieces=False, smooth=smooth)
+        if again.check.ok:
+            again.counts["zip_undone_for_genus"] = int(check.genus)
+            return again
     point_index = np.r_[used, np.full(len(Vc) - len(used), -1)]
     seconds["total"] = time.perf_counter() - t_all
     return RangeMesh(Vc, Fc, check, point_index.astype(np.int64), filled, Cc, measured_area,
@@ -1011,6 +1019,16 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
         tree = cKDTree(P[bverts])
         new = []
         done_pairs = set()
+        # each ladder joins two pieces not yet joined this round (a forest): a second bridge between
+        # two pieces would make a handle
+        root = {int(p): int(p) for p in np.unique(lab[bverts])}
+
+        def find(x: int) -> int:
+            while root[x] != x:
+                root[x] = root[root[x]]
+                x = root[x]
+            return x
+
         for li, L in enumerate(loops):
             d, j = tree.query(P[L], k=8, distance_upper_bound=float(lim[L].max()))
             match = np.full(len(L), -1)
@@ -1026,7 +1044,7 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
             other = np.where(match >= 0, loop_of[np.maximum(match, 0)], -1)
             for lj in np.unique(other[other >= 0]):
                 pair = (min(li, lj), max(li, lj))
-                if pair in done_pairs:
+                if pair in done_pairs or find(int(lab[L[0]])) == find(int(lab[loops[lj][0]])):
                     continue
                 sel = other == lj
                 if sel.sum() < 3:
@@ -1054,6 +1072,7 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
                 m = _zipper(A, B, P, 0, len(A) - 1, 0, len(B) - 1, np.full(len(A), -1), np.full(len(B), -1), out, 0)
                 new.append(out[:m, ::-1])  # against both rims
                 done_pairs.add(pair)
+                root[find(int(lab[L[0]]))] = find(int(lab[Lb[0]]))
         if not new:
             break
         T = np.concatenate(new)
