@@ -1044,7 +1044,7 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
             other = np.where(match >= 0, loop_of[np.maximum(match, 0)], -1)
             for lj in np.unique(other[other >= 0]):
                 pair = (min(li, lj), max(li, lj))
-                if pair in done_pairs or find(int(lab[L[0]])) == find(int(lab[loops[lj][0]])):
+                if pair in done_pairs:
                     continue
                 sel = other == lj
                 if sel.sum() < 3:
@@ -1070,44 +1070,81 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
                 B = Lb[(b0 - np.arange(steps + 1)) % len(Lb)]
                 out = np.empty((len(A) + len(B) + 2, 3), np.int64)
                 m = _zipper(A, B, P, 0, len(A) - 1, 0, len(B) - 1, np.full(len(A), -1), np.full(len(B), -1), out, 0)
-                new.append(out[:m, ::-1])  # against both rims
+                new.append((out[:m, ::-1], int(lab[L[0]]), int(lab[Lb[0]])))  # against both rims
                 done_pairs.add(pair)
-                root[find(int(lab[L[0]]))] = find(int(lab[Lb[0]]))
         if not new:
             break
-        T = np.concatenate(new)
-        fn, area = _face_normals(P, T)
-        e = _edges(T)
-        elen = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1).reshape(-1, 3)
-        good = (area > 0) & np.all(elen <= np.maximum(lim[e[:, 0]], lim[e[:, 1]]).reshape(-1, 3), axis=1)
-        # across a crack at a sharp edge (a side meeting a cap) the triangle faces between its points'
-        # normals: it must face their mean, and none of them the other way
-        cos_v = np.einsum("fj,fkj->fk", fn, Nrm[T])
-        mean_n = Nrm[T].sum(axis=1)
-        cos_m = np.einsum("fj,fj->f", fn, mean_n) / np.maximum(np.linalg.norm(mean_n, axis=1), 1e-300)
-        small = elen.max(axis=1) <= 2.0 * scale[T].max(axis=1)
-        sliver = small & (2.0 * area / np.maximum(elen.max(axis=1), 1e-300) < SLIVER_RATIO * elen.max(axis=1))
-        good &= ((cos_m >= NORMAL_COS) & np.all(cos_v >= FOLD_COS, axis=1)) | sliver
-        T = T[good]
-        if len(T) == 0:
+        # ladders one at a time, longest first: a triangle that reuses a directed edge or would give an
+        # edge a third face goes; what is left of a ladder must be one strip (two would be two bridges:
+        # a handle), joining two pieces not yet joined (a forest)
+        new.sort(key=lambda x: -len(x[0]))
+        used_d = set(_key(_edges(F), n).tolist())
+        count_u: dict[int, int] = {}
+        for k in _key(np.sort(_edges(F), axis=1), n).tolist():
+            count_u[k] = count_u.get(k, 0) + 1
+        accepted = []
+        for T, pa, pb in new:
+            T = T[_zip_triangles_ok(T, P, Nrm, scale, lim)]
+            if len(T) == 0 or find(pa) == find(pb):
+                continue
+            de = _key(_edges(T), n).reshape(-1, 3)
+            ue = _key(np.sort(_edges(T), axis=1), n).reshape(-1, 3)
+            ok = np.array([not any(k in used_d for k in d) and all(count_u.get(k, 0) < 2 for k in u)
+                           for d, u in zip(de.tolist(), ue.tolist())], bool)
+            T = _largest_strip(T[ok], n)
+            if len(T) == 0:
+                continue
+            for k in _key(_edges(T), n).tolist():
+                used_d.add(k)
+            for k in _key(np.sort(_edges(T), axis=1), n).tolist():
+                count_u[k] = count_u.get(k, 0) + 1
+            accepted.append(T)
+            root[find(pa)] = find(pb)
+        if not accepted:
             break
-        # existing faces win: a new triangle may not reuse a directed edge, nor give an edge a third face
-        ek = np.sort(_key(_edges(F), n))
-        uk = np.sort(_key(np.sort(_edges(F), axis=1), n))
-        te = _edges(T)
-        d_hit = _member(_key(te, n), ek).reshape(-1, 3).any(axis=1)
-        tk = _key(np.sort(te, axis=1), n)
-        count = np.searchsorted(uk, tk, side="right") - np.searchsorted(uk, tk, side="left")
-        T = T[~d_hit & ~(count >= 2).reshape(-1, 3).any(axis=1)]
-        T = T[_remove_nonmanifold(T, n, np.zeros(len(T)))]
-        if len(T) == 0:
-            break
+        T = np.concatenate(accepted)
         F2 = np.concatenate([F, T])
-        F2 = F2[_remove_nonmanifold(F2, n, np.r_[np.ones(len(F)), np.zeros(len(T))])] if len(T) else F2
+        F2 = F2[_remove_nonmanifold(F2, n, np.r_[np.ones(len(F)), np.zeros(len(T))])]
         F2 = F2[_remove_pinches(F2, n)]
+        if _genus_sum(F2, n) > _genus_sum(F, n):  # the clean-up made a handle after all: undo the round
+            break
         added += len(F2) - len(F)
         F = F2
     return F, max(added, 0)
+
+
+def _zip_triangles_ok(T: np.ndarray, P: np.ndarray, Nrm: np.ndarray, scale: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    """(T,) bool: zipping triangles within the rung limits that face their points' mean normal, none of
+    them the other way (a crack at a sharp edge, a side meeting a cap, faces between the two); slivers
+    between neighbouring samples by their edges only."""
+    fn, area = _face_normals(P, T)
+    e = _edges(T)
+    elen = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1).reshape(-1, 3)
+    good = (area > 0) & np.all(elen <= np.maximum(lim[e[:, 0]], lim[e[:, 1]]).reshape(-1, 3), axis=1)
+    cos_v = np.einsum("fj,fkj->fk", fn, Nrm[T])
+    mean_n = Nrm[T].sum(axis=1)
+    cos_m = np.einsum("fj,fj->f", fn, mean_n) / np.maximum(np.linalg.norm(mean_n, axis=1), 1e-300)
+    small = elen.max(axis=1) <= 2.0 * scale[T].max(axis=1)
+    sliver = small & (2.0 * area / np.maximum(elen.max(axis=1), 1e-300) < SLIVER_RATIO * elen.max(axis=1))
+    return good & (((cos_m >= NORMAL_COS) & np.all(cos_v >= FOLD_COS, axis=1)) | sliver)
+
+
+def _largest_strip(T: np.ndarray, n_vertices: int) -> np.ndarray:
+    """The largest edge-connected part of a ladder's triangles T (K,3)."""
+    if len(T) <= 1:
+        return T
+    lab = _piece_labels(T, n_vertices)
+    flab = lab[T[:, 0]]
+    return T[flab == np.bincount(flab).argmax()]
+
+
+def _genus_sum(F: np.ndarray, n_vertices: int) -> float:
+    """Sum of the genera of an edge-manifold mesh's pieces (with boundary): (2·pieces − χ − loops) / 2."""
+    used = np.unique(F)
+    edges = len(np.unique(_key(np.sort(_edges(F), axis=1), n_vertices)))
+    chi = len(used) - edges + len(F)
+    pieces = len(np.unique(_piece_labels(F, n_vertices)[used]))
+    return (2 * pieces - chi - len(boundary_loops(F, n_vertices))) / 2
 
 
 MIN_ZIP_VERTICES = 30
