@@ -1003,14 +1003,17 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
     The new triangles pass the ladders' tests; the clean-up makes the result edge-manifold again.
     Returns the faces and how many triangles were added."""
     lim = ACROSS_GAPS * scale + OVERLAP_SIGMAS * sigma
+    min_vertices = MIN_ZIP_VERTICES
     added = 0
     n = len(P)
     for _ in range(rounds):
         lab = _piece_labels(F, n)
         sizes = np.bincount(lab[lab >= 0])
-        if (sizes >= MIN_ZIP_VERTICES).sum() < 2:  # one piece (and crumbs): nothing to zip
+        if (sizes >= min_vertices).sum() < 2:  # one piece (and crumbs): nothing to zip
             break
-        loops = boundary_loops(F, n)
+        big = sizes >= min_vertices
+        # a crack runs along rims of some length; a small hole's rim (a few vertices) is patched instead
+        loops = [L for L in boundary_loops(F, n) if len(L) >= MIN_ZIP_LOOP]
         if len(loops) < 2:
             break
         bverts = np.concatenate(loops)
@@ -1035,7 +1038,7 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
             for c in range(d.shape[1]):
                 jj = np.minimum(j[:, c], len(bverts) - 1)
                 ok = np.isfinite(d[:, c]) & (match < 0) & (d[:, c] <= np.minimum(lim[L], lim[bverts[jj]]))
-                ok &= lab[bverts[jj]] != lab[L]
+                ok &= (lab[bverts[jj]] != lab[L]) & big[lab[bverts[jj]]] & big[lab[L]]
                 ok &= np.einsum("ij,ij->i", Nrm[L], Nrm[bverts[jj]]) > FOLD_COS  # a sharp edge may be zipped
                 match[ok] = jj[ok]
             if (match >= 0).sum() < 3:
@@ -1049,25 +1052,22 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
                 sel = other == lj
                 if sel.sum() < 3:
                     continue
-                # the longest cyclic run of sel
-                idx = np.flatnonzero(sel)
-                if sel.all():
-                    run = idx
-                else:
-                    start = idx[np.flatnonzero(~sel[idx - 1])] if len(idx) else idx
-                    best = max(((s0, _cyclic_run(sel, s0)) for s0 in start), key=lambda x: len(x[1]))
-                    run = best[1]
-                if len(run) < 3:
+                # the stretch of this rim that faces the other: the shortest arc holding its matches,
+                # if they fill at least a third of it (gaps between matches are bridged by the ladder)
+                Lb = loops[lj]
+                run = _cyclic_arc(np.flatnonzero(sel), len(L))
+                if run is None:  # the whole rim faces the other: a ring, opened at its first vertex
+                    run = np.arange(len(L))
+                if sel.sum() * 3 < len(run):
+                    continue
+                arc_b = _cyclic_arc(np.unique(pos_of[match[sel]]), len(Lb))
+                if arc_b is None:  # walk the whole other rim back from where the ring's start faces it
+                    arc_b = (int(pos_of[match[run[0]]]) - np.arange(len(Lb))[::-1]) % len(Lb) \
+                        if match[run[0]] >= 0 else np.arange(len(Lb))
+                if len(arc_b) > 3 * len(run) + 10 or len(arc_b) < 2:
                     continue
                 A = L[run]
-                pb = pos_of[match[run]]
-                Lb = loops[lj]
-                # the other rim runs the opposite way: walk it backwards from the first match to the last
-                b0, b1 = int(pb[0]), int(pb[-1])
-                steps = (b0 - b1) % len(Lb)
-                if steps == 0 or steps > 2 * len(run) + 10:
-                    continue
-                B = Lb[(b0 - np.arange(steps + 1)) % len(Lb)]
+                B = Lb[arc_b[::-1]]  # the other rim runs the opposite way
                 out = np.empty((len(A) + len(B) + 2, 3), np.int64)
                 m = _zipper(A, B, P, 0, len(A) - 1, 0, len(B) - 1, np.full(len(A), -1), np.full(len(B), -1), out, 0)
                 new.append((out[:m, ::-1], int(lab[L[0]]), int(lab[Lb[0]])))  # against both rims
@@ -1078,19 +1078,22 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
         # edge a third face goes; what is left of a ladder must be one strip (two would be two bridges:
         # a handle), joining two pieces not yet joined (a forest)
         new.sort(key=lambda x: -len(x[0]))
-        used_d = set(_key(_edges(F), n).tolist())
+        ek = np.sort(_key(_edges(F), n))                       # the mesh's directed edges
+        uk = np.sort(_key(np.sort(_edges(F), axis=1), n))      # and undirected ones, with repeats
+        used_d: set[int] = set()                               # the accepted ladders' own edges
         count_u: dict[int, int] = {}
-        for k in _key(np.sort(_edges(F), axis=1), n).tolist():
-            count_u[k] = count_u.get(k, 0) + 1
         accepted = []
         for T, pa, pb in new:
             T = T[_zip_triangles_ok(T, P, Nrm, scale, lim)]
             if len(T) == 0 or find(pa) == find(pb):
                 continue
-            de = _key(_edges(T), n).reshape(-1, 3)
-            ue = _key(np.sort(_edges(T), axis=1), n).reshape(-1, 3)
-            ok = np.array([not any(k in used_d for k in d) and all(count_u.get(k, 0) < 2 for k in u)
-                           for d, u in zip(de.tolist(), ue.tolist())], bool)
+            de = _key(_edges(T), n)
+            ue = _key(np.sort(_edges(T), axis=1), n)
+            in_mesh = np.searchsorted(uk, ue, side="right") - np.searchsorted(uk, ue, side="left")
+            ok = ~_member(de, ek).reshape(-1, 3).any(axis=1)
+            extra = np.array([count_u.get(k, 0) for k in ue.tolist()])
+            ok &= ~((in_mesh + extra) >= 2).reshape(-1, 3).any(axis=1)
+            ok &= ~np.array([k in used_d for k in de.tolist()], bool).reshape(-1, 3).any(axis=1)
             T = _largest_strip(T[ok], n)
             if len(T) == 0:
                 continue
@@ -1149,6 +1152,9 @@ def _genus_sum(F: np.ndarray, n_vertices: int) -> float:
 
 MIN_ZIP_VERTICES = 30
 """Pieces with fewer vertices are crumbs: not worth zipping (they are dropped with the other small pieces)."""
+MIN_ZIP_LOOP = 12
+"""Rims shorter than this (vertices) are small holes, patched, not cracks to zip."""
+
 
 
 def _member(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
@@ -1157,6 +1163,20 @@ def _member(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
         return np.zeros(len(keys), bool)
     at = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
     return sorted_keys[at] == keys
+
+
+def _cyclic_arc(idx: np.ndarray, n: int) -> np.ndarray | None:
+    """The shortest run of consecutive indices of a cyclic sequence of length n that holds all of ``idx``
+    (sorted, unique), in order; None when that is the whole cycle."""
+    if len(idx) == 0:
+        return None
+    gaps = np.diff(np.r_[idx, idx[0] + n])  # from each index to the next, round the cycle
+    k = int(np.argmax(gaps))  # the arc starts after the largest gap
+    start = int(idx[(k + 1) % len(idx)])
+    length = n - int(gaps[k]) + 1
+    if gaps[k] <= 1:
+        return None
+    return (start + np.arange(length)) % n
 
 
 def _cyclic_run(sel: np.ndarray, start: int) -> np.ndarray:
