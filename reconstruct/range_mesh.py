@@ -994,7 +994,7 @@ def _piece_labels(F: np.ndarray, n_vertices: int) -> np.ndarray:
 
 
 def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray, scale: np.ndarray,
-                rounds: int = 3) -> tuple[np.ndarray, int]:
+                rounds: int = 2) -> tuple[np.ndarray, int]:
     """Join pieces whose rims run side by side (a crack the ladders left, e.g. where one laser's or one
     grid's part meets another's, or where a depth test split a surface a little too eagerly): stretches of
     rim of one piece whose vertices each have a rim vertex of another piece within the ladders' rung limit
@@ -1006,9 +1006,10 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
     min_vertices = MIN_ZIP_VERTICES
     added = 0
     n = len(P)
+    genus = None
     for _ in range(rounds):
         lab = _piece_labels(F, n)
-        sizes = np.bincount(lab[lab >= 0])
+        sizes = np.bincount(lab[lab >= 0]) if (lab >= 0).any() else np.zeros(0, np.int64)
         if (sizes >= min_vertices).sum() < 2:  # one piece (and crumbs): nothing to zip
             break
         big = sizes >= min_vertices
@@ -1109,10 +1110,13 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
         F2 = np.concatenate([F, T])
         F2 = F2[_remove_nonmanifold(F2, n, np.r_[np.ones(len(F)), np.zeros(len(T))])]
         F2 = F2[_remove_pinches(F2, n)]
-        if _genus_sum(F2, n) > _genus_sum(F, n):  # the clean-up made a handle after all: undo the round
+        if genus is None:
+            genus = _genus_sum(F, n)
+        genus2 = _genus_sum(F2, n)
+        if genus2 > genus:  # the clean-up made a handle after all: undo the round
             break
         added += len(F2) - len(F)
-        F = F2
+        F, genus = F2, genus2
     return F, max(added, 0)
 
 
@@ -1141,12 +1145,21 @@ def _largest_strip(T: np.ndarray, n_vertices: int) -> np.ndarray:
     return T[flab == np.bincount(flab).argmax()]
 
 
+def _n_unique(a: np.ndarray) -> int:
+    """How many distinct values an int array holds (a sort: faster here than numpy's hashing unique)."""
+    if len(a) == 0:
+        return 0
+    s = np.sort(a, axis=None)
+    return int(1 + np.count_nonzero(s[1:] != s[:-1]))
+
+
 def _genus_sum(F: np.ndarray, n_vertices: int) -> float:
     """Sum of the genera of an edge-manifold mesh's pieces (with boundary): (2·pieces − χ − loops) / 2."""
-    used = np.unique(F)
-    edges = len(np.unique(_key(np.sort(_edges(F), axis=1), n_vertices)))
-    chi = len(used) - edges + len(F)
-    pieces = len(np.unique(_piece_labels(F, n_vertices)[used]))
+    used = np.zeros(n_vertices, bool)
+    used[F.reshape(-1)] = True
+    edges = _n_unique(_key(np.sort(_edges(F), axis=1), n_vertices))
+    chi = int(used.sum()) - edges + len(F)
+    pieces = _n_unique(_piece_labels(F, n_vertices)[used])
     return (2 * pieces - chi - len(boundary_loops(F, n_vertices))) / 2
 
 
