@@ -459,6 +459,11 @@ def _patch(X: np.ndarray, sigma: float, spacing: float, table_z: float | None,
     if K == 3:
         info.update(kind="triangle", planar=True)
         return np.zeros((0, 3)), np.array([[2, 1, 0]], np.int64), info
+    if K == 4:  # two triangles over the shorter diagonal, against the rim
+        info.update(kind="quad", planar=True)
+        if np.linalg.norm(X[0] - X[2]) <= np.linalg.norm(X[1] - X[3]):
+            return np.zeros((0, 3)), np.array([[2, 1, 0], [0, 3, 2]], np.int64), info
+        return np.zeros((0, 3)), np.array([[3, 2, 1], [1, 0, 3]], np.int64), info
     c, n, basis = _plane(rim)
     dist = (rim - c) @ n
     rms = float(np.sqrt(np.mean(dist**2)))
@@ -663,7 +668,7 @@ def close_holes(vertices: np.ndarray, faces: np.ndarray, *, sigma: np.ndarray | 
                 newC.append(np.asarray(colors)[loop][j])
             else:
                 newC.append(np.zeros((0, 3), np.uint8))
-        info["area_mm2"] = _area(np.r_[V, *newV] if newV else V, idx[pf]) if len(pf) else 0.0
+        info["area_mm2"] = _area(np.concatenate([X, inner]), pf) if len(pf) else 0.0
         info["perimeter_mm"] = float(seg.sum())
         info["z_range_mm"] = [float(X[:, 2].min()), float(X[:, 2].max())]
         if table_z_mm is not None:
@@ -1033,7 +1038,10 @@ def _zip_pieces(F: np.ndarray, P: np.ndarray, Nrm: np.ndarray, sigma: np.ndarray
                 x = root[x]
             return x
 
+        largest = int(np.argmax(sizes))
         for li, L in enumerate(loops):
+            if lab[L[0]] == largest or not big[lab[L[0]]]:
+                continue  # every join has a smaller side: look from there
             d, j = tree.query(P[L], k=8, distance_upper_bound=float(lim[L].max()))
             match = np.full(len(L), -1)
             for c in range(d.shape[1]):

@@ -221,7 +221,7 @@ def test_close_holes_of_an_open_box():
     V, F, C, filled, holes = close_holes(v, f[~top], table_z_mm=-15.0)
     chk = check_mesh(V, F)
     assert chk.ok, chk.summary()
-    assert filled.sum() >= 2 and holes[0]["kind"] == "plane" and holes[0]["area_mm2"] == pytest.approx(200.0)
+    assert filled.sum() >= 2 and holes[0]["kind"] == "quad" and holes[0]["area_mm2"] == pytest.approx(200.0)
     assert boundary_loops(F, len(V)) == []
 
 
