@@ -237,7 +237,7 @@ def _mesh_figures(res: Any) -> dict[str, str]:
         b = m.get("bottom")
         if b is not None:
             lo, hi = b["rim_z_range_mm"]
-            figs["mesh bottom"] = (f"closed at the lowest measured rim, {lo:.2f}-{hi:.2f} mm above the table"
+            figs["mesh bottom"] = (f"closed at the lowest measured rim, {lo:+.2f} to {hi:+.2f} mm from the table"
                                    + (", on the table plane" if m.get("bottom_closed_on_table") else ""))
     return figs
 

@@ -148,7 +148,7 @@ def summary(result) -> str:
             b = m.get("bottom")
             if b is not None:
                 lo, hi = b["rim_z_range_mm"]
-                lines.append(f"mesh: bottom closed at the measured rim, {lo:.2f}-{hi:.2f} mm above the table"
+                lines.append(f"mesh: bottom closed at the measured rim, {lo:+.2f} to {hi:+.2f} mm from the table"
                              + (" (on the table plane)" if m.get("bottom_closed_on_table") else ""))
         elif m.get("bottom_closed_on_table"):
             lines.append("mesh: bottom closed on the table plane (z = 0)")
