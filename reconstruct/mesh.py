@@ -47,6 +47,7 @@ __all__ = [
     "weld_close_vertices",
     "scanned_top_mm",
     "mesh_turntable_scan",
+    "points_to_mesh_distance",
 ]
 
 MIN_POINTS = 100  # below this Poisson has nothing to fit
@@ -178,6 +179,23 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
 
 
 # ---------------------------------------------------------------- building blocks
+
+
+def points_to_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) exact distance (mm) from each point (N,3) to a triangle mesh (vertices (V,3), faces (F,3)),
+    through libigl's AABB tree (gpytoolbox ``squared_distance``)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    if len(p) == 0:
+        return np.zeros(0)
+    d2, _, _ = gpytoolbox.squared_distance(p, np.asarray(vertices, dtype=np.float64),
+                                           np.asarray(faces, dtype=np.int32), use_cpp=True)
+    return np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64).reshape(-1), 0.0))
 
 
 def poisson_depth_for(positions: np.ndarray, sigma_mm: float | None = None, *, cells_per_spacing: float = 0.75,

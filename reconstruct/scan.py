@@ -59,6 +59,9 @@ POINT_FORMATS = {"ply": ("points.ply", False), "ply-ascii": ("points.ply", True)
 MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False),
                 "ply": ("mesh.ply", False)}
 MESHERS = ("range", "poisson")
+DROPPED_SHARE = 0.02
+"""When the range grid leaves more than this share of the measured surface out (pieces it cannot join),
+screened Poisson is made too, and the mesh closer to the measured points (99th percentile) is used."""
 DEFAULT_ROI_RADIUS_MM = 100.0  # the FabScan turntable's radius
 
 
@@ -769,16 +772,41 @@ def _mesh(scan: ScanInput, cloud: PointCloud, options: ReconstructOptions) -> tu
             info.update(_range_mesh_info(mesh))
         else:
             mesh = None
+    used = "range" if mesh is not None else "poisson"
+    if mesh is not None and mesh.dropped_area_mm2 > DROPPED_SHARE * mesh.measured_area_mm2:
+        # the grid left measured surface out (a piece it could not join: an ear across an unseen gap); the
+        # mesh that keeps closer to the measured points is used
+        alt, more = _poisson(cloud, options)
+        attempts += more
+        if alt.check.ok:
+            from reconstruct.mesh import points_to_mesh_distance
+
+            d_range = float(np.percentile(points_to_mesh_distance(cloud.positions, mesh.vertices, mesh.faces), 99))
+            d_alt = float(np.percentile(points_to_mesh_distance(cloud.positions, alt.vertices, alt.faces), 99))
+            share = mesh.dropped_area_mm2 / max(mesh.measured_area_mm2 + mesh.dropped_area_mm2, 1e-9)
+            info["compared"] = {"dropped_share": share, "points_p99_to_range_mm": d_range,
+                                "points_p99_to_poisson_mm": d_alt}
+            if d_alt < d_range:
+                info["fallback"] = (f"the range grid left {100 * share:.1f} % of the measured surface out in pieces "
+                                    f"it could not join ({mesh.dropped_area_mm2:.0f} mm²): 1 % of the points lie "
+                                    f"more than {d_range:.2f} mm from it, {d_alt:.2f} mm from screened Poisson's "
+                                    f"mesh: Poisson instead")
+                mesh, used = alt, "poisson"
     if mesh is None:
         mesh, more = _poisson(cloud, options)
         attempts += more
-        info.update({"depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm, "z_top_mm": mesh.z_top_mm,
-                     "bottom_closed_on_table": mesh.z_bottom_mm == 0.0, "seconds_by_step": mesh.seconds,
-                     "measured_area_mm2": None, "filled_area_mm2": None})
         if options.mesher == "range":
             info["fallback"] = "the range-grid mesh failed its check: screened Poisson instead"
+    if used == "poisson":
+        rejected = {k: info.pop(k) for k in ("filled_share", "dropped_area_mm2", "counts", "measured_area_mm2",
+                                             "filled_area_mm2", "bottom", "holes") if k in info}
+        if rejected:
+            info["range_mesh"] = rejected  # what the range grid gave, for the record
+        info.update({"depth": mesh.depth, "z_bottom_mm": mesh.z_bottom_mm, "z_top_mm": mesh.z_top_mm,
+                     "bottom_closed_on_table": mesh.z_bottom_mm == 0.0, "seconds_by_step": mesh.seconds,
+                     "measured_area_mm2": None, "filled_area_mm2": None, "bottom": None, "holes": None})
     check = mesh.check
-    info.update({"used": attempts[-1]["mesher"], "attempts": attempts, "check": asdict(check), "ok": check.ok,
+    info.update({"used": used, "attempts": attempts, "check": asdict(check), "ok": check.ok,
                  "problems": check.problems(), "summary": check.summary()})
     return mesh, info
 
