@@ -263,17 +263,23 @@ class MeshWrite:
     fmt: str
     check: MeshCheck
     offset_mm: np.ndarray
+    colours: bool = False  # per-vertex colours were written (PLY, OBJ)
 
 
 def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt: str | None = None,
                ascii: bool = False, positive_octant: bool = False, margin_mm: float = 1.0,
-               require_closed: bool = True, expected_genus: int = 0) -> MeshWrite:
+               require_closed: bool = True, expected_genus: int = 0,
+               vertex_colors: np.ndarray | None = None, check: MeshCheck | None = None) -> MeshWrite:
     """Check a mesh and write it as STL (binary, or ASCII with `ascii`), OBJ or PLY, via trimesh.
 
     vertices (V,3) mm in the turntable frame, faces (F,3) int, wound outward. The format comes from `fmt`
     or the suffix. With `positive_octant` the mesh is moved so that its lowest corner sits at
     (`margin_mm`, `margin_mm`, `margin_mm`), as the STL specification asks (all coordinates positive).
-    Unless `require_closed` is False, a mesh that fails :func:`check_mesh` is not written: FabScanError.
+    vertex_colors: (V,3) uint8 RGB per vertex, written by PLY (red green blue alpha per vertex) and OBJ
+    (``v x y z r g b``, 0..1); STL has no colours. Unless `require_closed` is False, a mesh that fails
+    :func:`check_mesh` is not written: FabScanError. ``check``: the caller's :func:`check_mesh` of these
+    very arrays, to save checking twice (the mesh is checked again when it is moved into the positive
+    octant: float32 may merge vertices there that it kept apart at the origin).
     """
     import trimesh
 
@@ -281,7 +287,8 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt
     fmt = _format_of(path, fmt, MESH_FORMATS)
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    check = check_mesh(v, f, expected_genus)
+    if check is None or positive_octant or check.n_faces != len(f) or check.expected_genus != expected_genus:
+        check = check_mesh(v + (margin_mm - v.min(axis=0) if positive_octant and len(v) else 0.0), f, expected_genus)
     if require_closed and not check.ok:
         raise FabScanError(f"refusing to write {path.name}: " + "; ".join(check.problems()))
     offset = np.zeros(3)
@@ -289,10 +296,18 @@ def write_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, fmt
         offset = margin_mm - v.min(axis=0)
         v = v + offset
     mesh = trimesh.Trimesh(vertices=v, faces=f, process=False, validate=False)
+    colours = vertex_colors is not None and fmt in ("ply", "obj")
+    if colours:
+        c = np.asarray(vertex_colors)
+        if c.shape != (len(v), 3):
+            raise FabScanError(f"vertex colours must be ({len(v)}, 3), got {c.shape}")
+        mesh.visual.vertex_colors = np.c_[c.astype(np.uint8), np.full(len(v), 255, np.uint8)]
     file_type = {"stl": "stl_ascii" if ascii else "stl", "obj": "obj", "ply": "ply"}[fmt]
     kwargs = {"encoding": "ascii" if ascii else "binary"} if fmt == "ply" else {}
+    if fmt == "obj":
+        kwargs = {"include_color": colours, "include_normals": False, "include_texture": False}
     data = mesh.export(file_type=file_type, **kwargs)
     if isinstance(data, str):
         data = data.encode("utf-8")
     atomic_write_bytes(path, data)
-    return MeshWrite(path, fmt, check, offset)
+    return MeshWrite(path, fmt, check, offset, colours)

@@ -5,4 +5,6 @@ from __future__ import annotations
 
 POINT_FORMATS = {"ply": ("points.ply", False), "ply-ascii": ("points.ply", True),
                  "pcd": ("points.pcd", False), "pts": ("points.pts", False)}
-MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False)}
+MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False),
+                "ply": ("mesh.ply", False)}
+MESHERS = ("range", "poisson")
