@@ -37,7 +37,7 @@ def resolve_inputs(inputs: Sequence[Path | str], board: BoardSpec | None) -> tup
     for item in inputs:
         p = Path(item)
         if p.is_dir() and (p / "capture.json").is_file():
-            from acquire.capture import read_capture
+            from calib.capture import read_capture
 
             cap = read_capture(p)
             frames = cap.frames_with_role("board")

@@ -11,15 +11,42 @@ from calib.errors import FormatError
 
 
 def read_cameramodel(path: Path | str) -> mrcal.cameramodel:
-    """Read an mrcal ``.cameramodel``; a missing or corrupt file is a one-line :class:`FormatError`."""
+    """Read and check an mrcal ``.cameramodel``; a missing, corrupt or implausible model (a size or an
+    intrinsic that is not finite or not positive) is a one-line :class:`FormatError` naming it."""
+    from calib.fileformat import recover_folder
+
     path = Path(path)
+    if path.is_dir():
+        raise FormatError(f"{path}: is a folder, not a camera model")
+    recover_folder(path.parent)  # a calibration killed while publishing: complete it first
     if not path.is_file():
         raise FormatError(f"{path}: no such camera model")
     try:
-        return mrcal.cameramodel(str(path))
+        model = mrcal.cameramodel(str(path))
     except Exception as e:  # mrcal raises plain Exception on a malformed model
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise FormatError(f"{path}: not a readable mrcal camera model ({first})") from None
+    check_cameramodel(model, path)
+    return model
+
+
+def check_cameramodel(model: mrcal.cameramodel, path: Path | str) -> None:
+    """Refuse a model whose image size is not positive or whose intrinsics are not finite, or whose focal
+    lengths are not positive (one line naming ``path``, the key and the value)."""
+    from calib.validate import MAX_IMAGE_SIDE, show
+
+    size = np.asarray(model.imagersize())
+    if size.shape != (2,) or not np.all((size >= 1) & (size <= MAX_IMAGE_SIDE)):
+        raise FormatError(f"{path}: imagersize = {show(size)}: must be [width, height], 1..{MAX_IMAGE_SIDE} px")
+    lensmodel, intr = model.intrinsics()
+    intr = np.asarray(intr, dtype=float)
+    if not np.all(np.isfinite(intr)):
+        raise FormatError(f"{path}: intrinsics = {show(intr)}: must be finite (no NaN or infinity)")
+    if not (intr[0] > 0 and intr[1] > 0):
+        raise FormatError(f"{path}: intrinsics = {show(intr)}: the focal lengths fx, fy must be positive")
+    extr = np.asarray(model.extrinsics_rt_fromref(), dtype=float)
+    if not np.all(np.isfinite(extr)):
+        raise FormatError(f"{path}: extrinsics = {show(extr)}: must be finite")
 
 
 def image_size(model: mrcal.cameramodel) -> tuple[int, int]:

@@ -254,47 +254,103 @@ def write_rig(path: Path | str, rig: Rig) -> None:
     write_json_atomic(path, rig_to_dict(rig, path))
 
 
-def read_rig(path: Path | str) -> Rig:
-    """Read a ``fabscan.rig/1`` file; the camera path is resolved relative to the rig file."""
-    path = Path(path)
-    doc = read_json(path)
+LASER_PLANE_MIN_DISTANCE_MM = 1.0
+"""A laser plane closer than this to the camera centre is seen edge-on: its stripe's rays run within the
+plane and cannot be triangulated (a plane of a real rig lies 50-500 mm from the camera)."""
+
+
+def parse_rig(doc: Any, path: Path) -> Rig:
+    """The rig of a ``fabscan.rig/1`` document; every fault a one-line FormatError naming ``path``, the key
+    and the value (:mod:`calib.validate`): numbers finite, directions and normals not zero, steps per
+    revolution positive integers, the direction +1 or -1, ids unique, no laser plane through the camera
+    centre, covariances of the right shape."""
+    from calib.validate import MAX_STEPS_PER_REVOLUTION, Fields
+
     check_format(doc, path, RIG_FORMAT, RIG_MAJOR)
-    if "camera" not in doc:
-        raise FormatError(f"{path}: has no 'camera'")
-    tt = doc.get("turntable")
+    top = Fields(doc, path)
+    camera = top.raw("camera")
+    if not isinstance(camera, str) or not camera.strip():
+        top.fail_value("camera", camera, "must be the path of the camera model (.cameramodel), relative to "
+                       "the rig file")
+    tt = top.sub("turntable", None, nullable=True)
     turntable = None
     if tt is not None:
-        if not isinstance(tt, dict):
-            raise FormatError(f"{path}: 'turntable' must be an object or null")
+        direction = tt.integer("direction", 1)
+        if direction not in (1, -1):
+            tt.fail_value(tt.key("direction"), direction, "must be 1 or -1 (the rotation's sign)")
         turntable = Turntable(
-            point=_vec(tt, "point", 3, path, "turntable"),
-            axis=_vec(tt, "axis", 3, path, "turntable"),
-            steps_per_revolution=int(tt.get("steps_per_revolution", 3200)),
-            direction=int(tt.get("direction", 1)),
+            point=tt.vector("point", 3),
+            axis=tt.vector("axis", 3, nonzero=True),
+            steps_per_revolution=tt.integer("steps_per_revolution", 3200, minimum=1,
+                                            maximum=MAX_STEPS_PER_REVOLUTION, what="microsteps"),
+            direction=direction,
         )
-    lasers = []
-    for i, ld in enumerate(doc.get("lasers", [])):
-        where = f"lasers[{i}]"
-        ax = ld.get("axis")
-        axis = None
-        if ax is not None:
-            axis = LaserAxis(
-                _vec(ax, "point", 3, path, where + ".axis"),
-                _vec(ax, "direction", 3, path, where + ".axis"),
-            )
+    lasers, seen = [], set()
+    for i, item in enumerate(top.items("lasers", [])):
+        ld = Fields(item, path, f"lasers[{i}]")
+        lid = ld.integer("id", i, minimum=0)
+        if lid in seen:
+            ld.fail_value(ld.key("id"), lid, "is listed twice")
+        seen.add(lid)
+        plane = ld.vector("plane", 4, nonzero=True)
+        d = plane[3] / np.linalg.norm(plane[:3])
+        if abs(d) < LASER_PLANE_MIN_DISTANCE_MM:
+            ld.fail_value(ld.key("plane"), plane, f"passes through the camera centre (d = {d:.3g} mm): the "
+                          "camera sees it edge-on and cannot triangulate; calibrate the laser again")
+        ax = ld.sub("axis", None, nullable=True)
+        axis = None if ax is None else LaserAxis(ax.vector("point", 3), ax.vector("direction", 3, nonzero=True))
         lasers.append(
             Laser(
-                id=int(ld.get("id", i)),
-                plane=_vec(ld, "plane", 4, path, where),
+                id=lid,
+                plane=plane,
                 axis=axis,
-                steps_per_revolution=int(ld.get("steps_per_revolution", 3200)),
-                colour=laser_colour_name(ld.get("colour"), f"{path}: {where}"),
+                steps_per_revolution=ld.integer("steps_per_revolution", 3200, minimum=1,
+                                                maximum=MAX_STEPS_PER_REVOLUTION, what="microsteps"),
+                colour=laser_colour_name(ld.raw("colour", None), f"{path}: {ld.key('colour')}"),
             )
         )
+    unc = top.sub("uncertainty", None, nullable=True)
+    prov = top.sub("provenance", None, nullable=True)
+    if unc is not None:
+        _check_uncertainty(unc)
     return Rig(
-        camera=(path.parent / doc["camera"]).resolve(),
+        camera=(path.parent / camera).resolve(),
         turntable=turntable,
         lasers=lasers,
-        uncertainty=doc.get("uncertainty", {}) or {},
-        provenance=doc.get("provenance", {}) or {},
+        uncertainty={} if unc is None else unc.doc,
+        provenance={} if prov is None else prov.doc,
     )
+
+
+def _check_uncertainty(unc: Any) -> None:
+    """The covariances `reconstruct` propagates: absent or null, or finite matrices of their shape."""
+    from calib.validate import Fields
+
+    tt = unc.sub("turntable", None, nullable=True)
+    if tt is not None:
+        for k in ("axis_cov", "point_cov", "axis_cov_with_camera", "point_cov_with_camera"):
+            tt.matrix(k, (3, 3))
+    lasers = unc.sub("lasers", None, nullable=True)
+    if lasers is not None:
+        for lid, item in lasers.doc.items():
+            if item is None:
+                continue
+            ld = Fields(item, unc.path, f"{lasers.key(str(lid))}")
+            for k in ("plane_cov", "plane_cov_with_camera"):
+                ld.matrix(k, (4, 4))
+            for k in ("axis_direction_cov", "axis_point_cov"):
+                ld.matrix(k, (3, 3))
+            if ld.raw("stripe_sigma_px", None) is not None:
+                ld.number("stripe_sigma_px", minimum=0.0)
+
+
+def read_rig(path: Path | str) -> Rig:
+    """Read and check a ``fabscan.rig/1`` file (:func:`parse_rig`); the camera path is resolved relative
+    to the rig file."""
+    from calib.fileformat import recover_folder
+
+    path = Path(path)
+    if path.is_dir():
+        raise FormatError(f"{path}: is a folder; give the rig file (rig.json)")
+    recover_folder(path.parent)  # a calibration killed while publishing: complete it first
+    return parse_rig(read_json(path), path)

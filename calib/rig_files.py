@@ -17,7 +17,7 @@ import cv2
 import mrcal
 import numpy as np
 
-from acquire.capture import Capture, read_capture
+from calib.capture import Capture, read_capture
 from calib.boards import BoardSpec, board_from_dict
 from calib.camera_model import check_image_size, read_cameramodel
 from calib.detect import DetectorOptions, detect_board

@@ -30,7 +30,7 @@ import mrcal
 import numpy as np
 from scipy.optimize import least_squares
 
-from acquire.capture import Capture, read_capture
+from calib.capture import Capture, read_capture
 from calib.boards import BoardSpec, board_from_dict
 from calib.camera_model import check_image_size, read_cameramodel
 from calib.errors import FabScanError

@@ -182,7 +182,7 @@ def test_acquire_command(tmp_path, capsys):
     assert acquire_main(["scan", "--preset", "small", "--steps", "3", "--no-texture", "-o", str(out)]) == 0
     assert "scan: 6 frames taken" in capsys.readouterr().out
     assert acquire_main(["scan", "--preset", "small", "-o", str(out)]) == 2
-    assert capsys.readouterr().err.strip().endswith("(use --resume to continue it, or another -o)")
+    assert capsys.readouterr().err.strip().endswith("continue it with --resume, replace it with --overwrite, or give another -o")
     assert acquire_main(["scan", "-o", str(out), "--resume"]) == 0
     assert "0 frames taken (resumed after 6)" in capsys.readouterr().out
 
