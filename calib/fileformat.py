@@ -276,6 +276,10 @@ class Publication:
         self.renames.append((tmp, final))
         return tmp
 
+    def add(self, ready: Path | str, final: Path | str) -> None:
+        """Publish ``ready``, a complete file already written on ``final``'s filesystem, as ``final``."""
+        self.renames.append((Path(ready), check_output_path(final)))
+
     def json(self, final: Path | str, doc: Any) -> Path:
         tmp = self.temp(final)
         try:

@@ -59,6 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--laser-colour", choices=("red", "green", "blue", "white"), default=None,
                    help="the lasers' colour, the signal colour frames are extracted on (default: what the "
                         "capture says, else the rig, else red)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an output folder that holds other files than an earlier result")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         outlier_rule="statistical" if args.outlier_std is not None else "support",
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
         workers=args.workers, parallel=args.parallel, laser_colour=args.laser_colour,
-        progress=False if args.quiet else None,
+        progress=False if args.quiet else None, overwrite=args.overwrite,
     )
 
     def body() -> int:

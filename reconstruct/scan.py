@@ -10,8 +10,10 @@ frames, extract the stripe, triangulate and colour it, and return only the point
 unit, so memory stays at a few frames per worker whatever the length of the scan.
 
 All points are in the turntable frame at step 0, mm (origin where the axis meets the table, z up).
-Output files go into a temporary folder inside ``out_dir`` and are renamed into place at the end, the
-report last; on any failure the temporary folder is removed, so nothing half-written is left behind.
+Output files go into a temporary folder inside ``out_dir`` and are published as one at the end (a journalled
+set of renames, :class:`calib.fileformat.Publication`); on any failure the temporary folder is removed, so
+nothing half-written is left behind, and an earlier result stays whole. Workers stop on any error and on Ctrl-C
+before it goes on (:func:`ordered_map`).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 from acquire.capture import Capture, Frame, read_capture
 from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
-from calib.fileformat import write_json_atomic
+from calib.fileformat import FolderLock, OutputError, Publication, cannot_write, write_json_atomic
 from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
 from reconstruct.laser_line import BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_stripe
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
@@ -84,6 +86,7 @@ class ReconstructOptions:
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
     table_from: where the table surface (z = 0) comes from: ``auto`` (the rig's, unless it is a guess:
     then the scan's own table stripe, :mod:`reconstruct.table`), ``scan`` or ``rig``.
+    overwrite: write into an output folder that holds other files than an earlier result.
     laser_colour: the lasers' colour (``red``, ``green``, ``blue`` or ``white``) for every laser, over what
     the capture says (``lasers[].colour``), else the rig, else red. It picks the signal colour frames are
     extracted on; grey frames are their own signal.
@@ -115,6 +118,7 @@ class ReconstructOptions:
     progress: bool | None = None
     laser_colour: str | None = None
     table_from: str = "auto"
+    overwrite: bool = False
 
     def check(self) -> None:
         """Refuse options that make no sense, in one line."""
@@ -124,8 +128,19 @@ class ReconstructOptions:
             raise FabScanError(f"mesh format '{self.mesh_format}' is not one of {', '.join(MESH_FORMATS)}")
         if self.parallel not in ("thread", "process"):
             raise FabScanError(f"parallel must be 'thread' or 'process', not '{self.parallel}'")
-        if self.workers is not None and self.workers < 1:
-            raise FabScanError(f"workers must be at least 1, got {self.workers}")
+        if self.workers is not None and not 1 <= self.workers <= 256:
+            raise FabScanError(f"--workers must be 1 to 256, got {self.workers}")
+        if self.mesh_depth is not None and not 4 <= self.mesh_depth <= 14:
+            raise FabScanError(f"--mesh-depth must be 4 to 14 (an octree of 2^depth cells a side), got {self.mesh_depth}")
+        if self.outlier_std_ratio is not None and not (math.isfinite(self.outlier_std_ratio)
+                                                       and self.outlier_std_ratio > 0):
+            raise FabScanError(f"--outlier-std must be a positive number, got {self.outlier_std_ratio}")
+        if not (self.outlier_k >= 1):
+            raise FabScanError(f"outlier_k must be at least 1, got {self.outlier_k}")
+        if self.roi_radius_mm is not None and not math.isfinite(self.roi_radius_mm):
+            raise FabScanError(f"the ROI radius must be finite, got {self.roi_radius_mm} mm")
+        if self.roi_height_mm is not None and math.isnan(self.roi_height_mm):
+            raise FabScanError("the ROI height must be a number of mm")
         if self.roi_radius_mm is not None and not self.roi_radius_mm > 0:
             raise FabScanError(f"the ROI radius must be positive, got {self.roi_radius_mm} mm")
         if self.roi_height_mm is not None and not self.roi_height_mm > 0:
@@ -228,6 +243,23 @@ def open_scan(capture_dir: Path | str, rig_path: Path | str, laser_colour: str |
             raise FormatError(f"{rig_path}: {e} but {capture.path} was scanned with laser {lid}") from None
     if any(f.laser is None for f, _ in pairs):
         raise FormatError(f"{capture.path}: a laser frame does not say which laser was on")
+    try:
+        turntable = rig.require_turntable()
+    except FormatError as e:
+        raise FormatError(f"{rig_path}: {e}") from None
+    cjson = capture.path / "capture.json"
+    if turntable.steps_per_revolution != capture.turntable_steps_per_revolution:
+        raise FormatError(f"{cjson} says turntable.steps_per_revolution = {capture.turntable_steps_per_revolution}, "
+                          f"{rig_path} says {turntable.steps_per_revolution}: the capture's steps are the scanner's "
+                          "microsteps, the rig's must count the same (calibrate with this scanner's setting)")
+    for meta in capture.lasers:
+        lid, spr = int(meta.get("id", 0)), meta.get("steps_per_revolution")
+        las = next((x for x in rig.lasers if x.id == lid), None)
+        moved = any(f.laser == lid and f.laser_step != 0 for f, _ in pairs)
+        if las is not None and spr is not None and moved and las.axis is not None and int(spr) != las.steps_per_revolution:
+            raise FormatError(f"{cjson} says lasers[id {lid}].steps_per_revolution = {spr}, {rig_path} says "
+                              f"{las.steps_per_revolution}: they must agree")
+    capture.check_files(("laser", "background", "texture"))
     model = rig.load_camera()
     check_image_size(model, capture.image_size, f"{capture.path}")
     index: dict[str, int] = {}
@@ -387,6 +419,9 @@ _PROCESS_WORKER: _Worker | None = None
 
 def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], options: ReconstructOptions,
                   colours: dict[int, str]) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
     global _PROCESS_WORKER
     _PROCESS_WORKER = _Worker(read_capture(capture_dir), read_rig(rig_path), frame_index, options, colours)
 
@@ -394,6 +429,38 @@ def _process_init(capture_dir: str, rig_path: str, frame_index: dict[str, int], 
 def _process_unit(unit: _Unit) -> _UnitResult:
     assert _PROCESS_WORKER is not None
     return _PROCESS_WORKER(unit)
+
+
+def ordered_map(fn: Any, items: list[Any], executor: Any, ahead: int) -> Iterator[Any]:
+    """``fn`` over ``items`` on ``executor`` (a ``concurrent.futures`` executor), results in order, at most
+    ``ahead`` submitted and not yet consumed (memory stays bounded).
+
+    On any error — a work item's, the consumer's, Ctrl-C — the items not yet started are cancelled and
+    those running are waited for before the error goes on: no worker outlives the call (a thread still
+    inside OpenCV or numba when the interpreter exits aborts the process with "terminate called without an
+    active exception")."""
+    from collections import deque
+
+    pending: deque = deque()
+    it = iter(items)
+    try:
+        for item in it:
+            pending.append(executor.submit(fn, item))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            result = pending.popleft().result()
+            nxt = next(it, _END)
+            if nxt is not _END:
+                pending.append(executor.submit(fn, nxt))
+            yield result
+    finally:
+        for f in pending:
+            f.cancel()
+        executor.shutdown(wait=True, cancel_futures=True)
+
+
+_END = object()
 
 
 def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions) -> Iterator[_UnitResult]:
@@ -405,18 +472,19 @@ def _map_units(scan: ScanInput, units: list[_Unit], options: ReconstructOptions)
         return
     if options.parallel == "process":
         import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
 
         ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-        with ctx.Pool(workers, initializer=_process_init,
-                      initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options,
-                                scan.colours)) as pool:
-            yield from pool.imap(_process_unit, units, chunksize=1)
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_process_init,
+                                   initargs=(str(scan.capture.path), str(scan.rig_path), scan.frame_index, options,
+                                             scan.colours))
+        yield from ordered_map(_process_unit, units, pool, 2 * workers)
         return
-    from multiprocessing.pool import ThreadPool
+    from concurrent.futures import ThreadPoolExecutor
 
     worker = _Worker(scan.capture, scan.rig, scan.frame_index, options, scan.colours)
-    with ThreadPool(workers) as pool:
-        yield from pool.imap(worker, units, chunksize=1)
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="reconstruct")
+    yield from ordered_map(worker, units, pool, 2 * workers)
 
 
 class _Progress:
@@ -480,16 +548,24 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     progress = progress or _Progress(options.progress)
     with progress if own else _nullcontext():
         task = progress.task("triangulate", n_frames, "0 points")
-        for res in _map_units(scan, units, options):
-            chunks.append(res)
-            counts["stripe_pixels"] += res.stripe_pixels
-            counts["dropped_degenerate"] += res.dropped_degenerate
-            counts["estimated_background"] += res.estimated_background
-            counts["triangulated"] += len(res.positions)
-            for k in seconds:
-                seconds[k] += res.seconds.get(k, 0.0)
-            progress.update(task, advance=res.frames, info=f"{counts['triangulated']:,} points")
+        results = _map_units(scan, units, options)
+        try:  # an error in the loop stops the workers now, not when its traceback is freed
+            for res in results:
+                chunks.append(res)
+                counts["stripe_pixels"] += res.stripe_pixels
+                counts["dropped_degenerate"] += res.dropped_degenerate
+                counts["estimated_background"] += res.estimated_background
+                counts["triangulated"] += len(res.positions)
+                for k in seconds:
+                    seconds[k] += res.seconds.get(k, 0.0)
+                progress.update(task, advance=res.frames, info=f"{counts['triangulated']:,} points")
+        finally:
+            results.close()
     wall = time.perf_counter() - t0
+    if counts["triangulated"] == 0 and counts["stripe_pixels"] > 0:
+        raise FabScanError(f"{scan.rig_path}: the stripe was found ({counts['stripe_pixels']:,} pixels in {n_frames} "
+                           "laser frames) but no camera ray meets a laser plane in front of the camera: the rig's "
+                           "laser plane is wrong (calibrate the laser again)")
     if counts["triangulated"] == 0:
         raise FabScanError(f"{scan.capture.path}: no laser line found in any of its {n_frames} laser frames "
                            f"({_colour_hint(scan)}laser off, or nothing on the table?)")
@@ -742,6 +818,12 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     in the report) and the report. The mesh is written only when its check passes; otherwise the points
     and the report are written, the report says why, and ``result.mesh_ok`` is False.
     Raises FabScanError (one line) on bad input or an empty result, leaving no partial files.
+
+    ``out_dir`` is locked for the run (a second run into it is refused, naming this one's PID); it must be
+    new, empty, or hold an earlier result (else ``options.overwrite``). The files are made in a hidden
+    ``.reconstruct-*.part`` folder in it and published as one (:class:`calib.fileformat.Publication`):
+    a run killed at any moment leaves the earlier result or the new one, never a mix; the report lists the
+    result's files with their sizes and SHA-256 (:func:`check_result`).
     """
     options = options or ReconstructOptions()
     options.check()
@@ -751,24 +833,91 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     scan = open_scan(capture_dir, rig_path, options.laser_colour)
     seconds["open"] = time.perf_counter() - t
     out_dir = Path(out_dir)
+    check_output_folder(out_dir, options.overwrite)
     created = not out_dir.exists()
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise FabScanError(f"cannot create the output folder {out_dir}: {e.strerror or e}") from None
-    tmp = Path(tempfile.mkdtemp(prefix=".reconstruct-", suffix=".part", dir=out_dir))
-    try:
-        result = _run(scan, out_dir, tmp, options, seconds, t_start)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if created:
+        with FolderLock(out_dir, "reconstruct"):
+            check_output_folder(out_dir, options.overwrite)  # again: under the lock, stale parts removed
+            tmp = Path(tempfile.mkdtemp(prefix=".reconstruct-", suffix=".part", dir=out_dir))
             try:
-                out_dir.rmdir()  # only if still empty
-            except OSError:
-                pass
+                return _run(scan, out_dir, tmp, options, seconds, t_start)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+    except OSError as e:
+        raise cannot_write(out_dir, e) from None
+    except BaseException:
+        if created and not (out_dir / REPORT_NAME).exists():
+            shutil.rmtree(out_dir, ignore_errors=True)  # the folder this run made, with nothing in it
         raise
-    shutil.rmtree(tmp, ignore_errors=True)
-    return result
+
+
+REPORT_NAME = "reconstruct-report.json"
+RESULT_NAMES = sorted({n for n, _ in POINT_FORMATS.values()} | {n for n, _ in MESH_FORMATS.values()} | {REPORT_NAME})
+"""The files a result consists of; a new result replaces or removes all of them."""
+
+
+def check_output_folder(out_dir: Path, overwrite: bool = False) -> None:
+    """Refuse an output folder that is a file, or that holds files and no earlier result of
+    `reconstruct` (it is not reconstruct's to write into) unless ``overwrite``; one line each."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"cannot write {out_dir}: is a file, not a folder")
+    for parent in out_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(f"cannot write {out_dir}: {parent} is a file, not a folder")
+            break
+    if not out_dir.is_dir() or overwrite or (out_dir / REPORT_NAME).is_file():
+        return
+    others = [p.name for p in out_dir.iterdir() if not p.name.startswith(".")]
+    if others:
+        raise FabScanError(f"{out_dir}: holds other files ({', '.join(sorted(others)[:3])}"
+                           f"{', ...' if len(others) > 3 else ''}) and no reconstruct result: give a new or empty "
+                           "folder, or --overwrite to write into it")
+
+
+def _publish(tmp: Path, out_dir: Path, names: list[str]) -> None:
+    """Move the result files ``names`` from ``tmp`` into ``out_dir`` as one (:class:`Publication`): the
+    report last, and every other result file of an earlier run removed, so that no old file passes for
+    this run's."""
+    with Publication(out_dir) as pub:
+        for name in names:
+            pub.add(tmp / name, out_dir / name)
+        for name in RESULT_NAMES:
+            if name not in names and (out_dir / name).exists():
+                pub.remove(out_dir / name)
+
+
+def file_digests(folder: Path, names: list[str]) -> dict[str, dict[str, Any]]:
+    """``{name: {"bytes": n, "sha256": hex}}`` of files in ``folder`` (the report's manifest of its result)."""
+    import hashlib
+
+    out = {}
+    for name in names:
+        h = hashlib.sha256()
+        with open(folder / name, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        out[name] = {"bytes": (folder / name).stat().st_size, "sha256": h.hexdigest()}
+    return out
+
+
+def check_result(out_dir: Path | str) -> dict[str, Any]:
+    """The report of the result in ``out_dir`` after checking that every file it lists is there with its
+    size and digest (a FormatError in one line otherwise): what a reader of a result relies on."""
+    from calib.fileformat import read_json, recover_folder
+
+    out_dir = Path(out_dir)
+    recover_folder(out_dir)
+    report = read_json(out_dir / REPORT_NAME)
+    files = report.get("files") if isinstance(report, dict) else None
+    if not isinstance(files, dict):
+        raise FormatError(f"{out_dir / REPORT_NAME}: lists no result files")
+    got = file_digests(out_dir, [n for n in files if (out_dir / n).is_file()])
+    for name, want in files.items():
+        if got.get(name) != want:
+            raise FormatError(f"{out_dir / name}: is not the file {REPORT_NAME} lists (missing, changed or cut "
+                              "short)")
+    return report
 
 
 def _without_dimmed(cloud: PointCloud) -> PointCloud:
@@ -919,16 +1068,11 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "parallel": options.parallel,
         "seconds": seconds,
     }
-    write_json_atomic(tmp / "reconstruct-report.json", report)
+    names = [fmt_name] + ([mesh_name] if mesh_name is not None else [])
+    report["files"] = file_digests(tmp, names)  # the report is the result's manifest: what belongs to it
+    write_json_atomic(tmp / REPORT_NAME, report)
+    _publish(tmp, out_dir, names + [REPORT_NAME])
     points_path = out_dir / fmt_name
-    os.replace(tmp / fmt_name, points_path)
-    mesh_path = None
-    if mesh_name is not None:
-        mesh_path = out_dir / mesh_name
-        os.replace(tmp / mesh_name, mesh_path)
-    elif options.mesh:  # a mesh of an earlier run must not pass for this run's
-        (out_dir / MESH_FORMATS[options.mesh_format][0]).unlink(missing_ok=True)
-    report_path = out_dir / "reconstruct-report.json"
-    os.replace(tmp / "reconstruct-report.json", report_path)
-    return ReconstructResult(points_path, mesh_path, report_path, cloud, mesh, report, meshed)
+    mesh_path = None if mesh_name is None else out_dir / mesh_name
+    return ReconstructResult(points_path, mesh_path, out_dir / REPORT_NAME, cloud, mesh, report, meshed)
 
