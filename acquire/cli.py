@@ -16,7 +16,9 @@ import sys
 import time
 from pathlib import Path
 
-from calib.errors import FabScanError
+from calib.cli_args import ArgumentParser, integer, number
+from calib.errors import FabScanError, one_line
+from calib.validate import MAX_STEPS_PER_REVOLUTION
 
 KINDS = ("scan", "camera-calibration", "laser-calibration", "turntable-calibration")
 RESOLUTION_NAMES = ("lowest", "low", "normal", "high", "higher", "overkill")
@@ -24,9 +26,14 @@ RESOLUTION_NAMES = ("lowest", "low", "normal", "high", "higher", "overkill")
 
 def _int_list(text: str) -> list[int]:
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{text}'") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one laser position")
+    if any(abs(v) > 12800 for v in values):
+        raise argparse.ArgumentTypeError(f"laser positions must lie within -12800..12800 microsteps, got '{text}'")
+    return values
 
 
 def _device(text: str) -> str:
@@ -38,13 +45,15 @@ def _device(text: str) -> str:
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
-        return w, h
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 1280x960, got '{text}'") from None
+    if not (1 <= w <= 16384 and 1 <= h <= 16384):
+        raise argparse.ArgumentTypeError(f"a camera image is 1..16384 px a side, got '{text}'")
+    return w, h
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="acquire", description="Take FabScan captures (scan or calibration).")
+    p = ArgumentParser(prog="acquire", description="Take FabScan captures (scan or calibration).")
     sub = p.add_subparsers(dest="kind", required=True, metavar="KIND")
     for kind in KINDS:
         s = sub.add_parser(kind, help=f"take a {kind} capture")
@@ -58,18 +67,18 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--scene", default=None, help="simulated scene file (default: datasets/scenes/cone.toml)")
         g.add_argument("--preset", default="full", choices=("full", "small"),
                        help="full: scene resolution and full sequences; small: half resolution, short sequences")
-        g.add_argument("--seed", type=int, default=0, help="noise seed of the simulator (default 0)")
+        g.add_argument("--seed", type=integer(0, 2**32 - 1), default=0, help="noise seed of the simulator (default 0)")
         h = s.add_argument_group("real scanner (--device serial)")
         h.add_argument("--camera", default=None, metavar="N|PATH",
                        help="camera index or device path (/dev/video2) or video file (default 0)")
         h.add_argument("--size", type=_size, default=None, metavar="WxH",
                        help="camera resolution to ask for (default 1280x960; on resume the capture's)")
-        h.add_argument("--exposure", type=float, default=None,
+        h.add_argument("--exposure", type=number(positive=True), default=None,
                        help="fixed exposure in the driver's units (V4L2: 100 us); default: the automatic "
                             "exposure's value once settled, then locked")
-        h.add_argument("--focus", type=float, default=None, help="fixed focus (driver units); autofocus is off")
-        h.add_argument("--step-rate", type=int, default=2000, help="top step rate, microsteps/s (default 2000)")
-        h.add_argument("--acceleration", type=int, default=10000,
+        h.add_argument("--focus", type=number(minimum=0.0), default=None, help="fixed focus (driver units); autofocus is off")
+        h.add_argument("--step-rate", type=integer(1, 100_000), default=2000, help="top step rate, microsteps/s (default 2000)")
+        h.add_argument("--acceleration", type=integer(0, 10_000_000), default=10000,
                        help="acceleration, microsteps/s^2, 0 for none (default 10000)")
         h.add_argument("--fixed-laser", action="store_true", help="the laser has no stepper")
         h.add_argument("--board", default=None,
@@ -79,9 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
             r.add_argument("--resolution", choices=RESOLUTION_NAMES, default=None,
                            help="turntable step: lowest 18, low 9, normal 4.5, high 2.25, higher 1.125, "
                                 "overkill 0.1125 degrees")
-            r.add_argument("--steps", type=int, default=None,
+            r.add_argument("--steps", type=integer(1, MAX_STEPS_PER_REVOLUTION), default=None,
                            help="turntable positions per revolution (full: 400, small: 60)")
-            s.add_argument("--degrees", type=float, default=None,
+            s.add_argument("--degrees", type=number(positive=True, maximum=360.0), default=None,
                            help="scan only this many degrees of the revolution (default 360)")
             s.add_argument("--laser-steps", type=_int_list, default=None,
                            help="positions of a movable laser while scanning, e.g. -100,0,100 (default 0); "
@@ -95,9 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="take no laser-off frames (as scanners without them do; the readers then "
                                 "estimate the background)")
         if kind == "camera-calibration":
-            s.add_argument("--poses", type=int, default=None, help="board poses (full: 30, small: 24)")
+            s.add_argument("--poses", type=integer(1, 1000), default=None, help="board poses (full: 30, small: 24)")
         elif kind == "turntable-calibration":
-            s.add_argument("--steps", type=int, default=None,
+            s.add_argument("--steps", type=integer(1, MAX_STEPS_PER_REVOLUTION), default=None,
                            help="turntable positions over 180 degrees (full: 73, small: 37); with markers on the "
                                 "turntable, over the full turn (full: 72, small: 36)")
     _add_import(sub)
@@ -120,19 +129,20 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
                        help=f"file-name pattern of the {role} frames (repeatable)")
     s.add_argument("--sidecar", type=Path, metavar="FILE",
                    help="CSV or TOML file: file, role and state columns, one row per frame")
-    s.add_argument("--steps-per-revolution", type=int, default=3200, metavar="N",
+    s.add_argument("--steps-per-revolution", type=integer(1, MAX_STEPS_PER_REVOLUTION), default=3200, metavar="N",
                    help="turntable microsteps per revolution: angles become steps (default 3200)")
-    s.add_argument("--laser-steps-per-revolution", type=int, default=None, metavar="N",
+    s.add_argument("--laser-steps-per-revolution", type=integer(1, MAX_STEPS_PER_REVOLUTION), default=None,
+                   metavar="N",
                    help="the same for a laser on a stepper (default: the turntable's)")
     s.add_argument("--laser-colour", action="append", default=None, metavar="COLOUR|ID=COLOUR",
                    help="red (default), green, blue or white, for every laser or one (0=green); repeatable")
-    s.add_argument("--laser-id", type=int, default=0, metavar="ID",
+    s.add_argument("--laser-id", type=integer(0, 1000), default=0, metavar="ID",
                    help="laser id of laser frames whose names carry no {laser}")
     s.add_argument("--index-degrees", default=None, metavar="DEG",
                    help="the table's turn per frame number, for patterns with {index} (e.g. 1.125)")
     s.add_argument("--board", default=None, metavar="SPEC",
                    help="board or target, e.g. chessboard:9x6:15mm (calibration kinds)")
-    s.add_argument("--board-base-mm", type=float, default=None, metavar="MM",
+    s.add_argument("--board-base-mm", type=number(-1000.0, 1000.0), default=None, metavar="MM",
                    help="height of the board's lowest row of points above the table (mm)")
     s.add_argument("--board-from-laser", action="store_true",
                    help="a pose without a board frame uses its laser frame as its board frame")
@@ -224,17 +234,66 @@ def _import(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.kind == "import":
-        from calib.errors import run_user_command
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse, before any device is opened or any file is created, what cannot be done: resuming a capture
+    that is not there, or with other sequence options than it was begun with (they are the capture's
+    own); replacing a capture, or a frames folder that is not one, without --overwrite; writing into a file."""
+    out = Path(args.output)
+    if args.resume and args.overwrite:
+        raise FabScanError("--resume continues the capture in -o and --overwrite replaces it: give one of them")
+    if out.exists() and not out.is_dir():
+        raise FabScanError(f"cannot write {out}: is a file, not a folder")
+    has = (out / "capture.json").is_file()
+    if args.resume:
+        if not has:
+            raise FabScanError(f"{out}: there is no capture to resume (no capture.json); leave out --resume to "
+                               "start one")
+        from acquire.capture import read_capture
+        from acquire.sequences import preset_options
 
-        return run_user_command("acquire import", lambda: _import(args))
+        cap = read_capture(out)
+        if cap.kind != args.kind:
+            raise FabScanError(f"{out}: holds a {cap.kind} capture, not a {args.kind} capture")
+        stored = cap.extra.get("sequence") or {}
+        given = {k: v for k, v in _sequence_options(args).items() if v is not None}
+        if "turntable_positions" in given and stored.get("turntable_target") == "markers":
+            given.pop("turntable_positions")
+        elif "marker_positions" in given:
+            given.pop("marker_positions")
+        wanted = preset_options(str(cap.device.get("preset", "full")) if cap.device.get("preset") in ("full", "small")
+                                else "full", **given).to_dict()
+        for key in given:
+            if key in stored and stored[key] != wanted[key]:
+                raise FabScanError(f"{out}: --resume continues the capture with its own options ({key} "
+                                   f"{stored[key]}); drop the option, or start a new capture with --overwrite")
+        given_opts = set(getattr(args, "argv", []) or [])
+        for opt, key in (("--scene", "scene"), ("--seed", "seed"), ("--preset", "preset")):
+            value, stored_value = getattr(args, key, None), cap.device.get(key)
+            if opt not in given_opts or stored_value is None or value is None:
+                continue
+            same = str(value) == str(stored_value) or (
+                key == "scene" and Path(str(value)).resolve() == Path(str(stored_value)).resolve())
+            if not same:
+                raise FabScanError(f"{out}: --resume continues the capture with its own {key} ({stored_value}); "
+                                   f"drop {opt}")
+        return
+    if has and not args.overwrite:
+        raise FabScanError(f"{out}: already holds a capture: continue it with --resume, replace it with "
+                           "--overwrite, or give another -o")
+    frames = out / "frames"
+    if not has and not args.overwrite and frames.is_dir() and any(frames.iterdir()):
+        raise FabScanError(f"{out}: holds a frames folder but no capture.json: not a capture, so not replaced; give "
+                           "another -o, or --overwrite to replace its frames")
+
+
+def run_acquire(args: argparse.Namespace, progress: "Progress | None" = None) -> tuple[str, "object"]:
+    """Take the capture ``args`` describe: ``(device, summary)``. A user error is a FabScanError whose
+    message ends with how to continue, when the frames taken so far are kept."""
     options = _sequence_options(args)
-    progress = Progress(args.kind)
-    device = "sim"
+    progress = progress or Progress(args.kind)
     # a capture already there and not ours to continue is not this run's to offer resuming
     args.writes = args.resume or args.overwrite or not (Path(args.output) / "capture.json").exists()
+    check_arguments(args)
     try:
         device = _which_device(args)
         if device == "sim":
@@ -248,18 +307,40 @@ def main(argv: list[str] | None = None) -> int:
             summary = _hardware(args, device, options, progress)
     except FabScanError as e:
         progress.end()
-        print(f"acquire: error: {e}{_kept(args)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
+        raise FabScanError(f"{one_line(e)}{_kept(args)}") from None
+    except OSError as e:
         progress.end()
-        print(f"acquire: interrupted{_kept(args) or '; nothing was written'}", file=sys.stderr)
-        return 130
+        from calib.errors import describe_os_error
+
+        raise FabScanError(f"{describe_os_error(e)}{_kept(args)}") from None
+    except BaseException:
+        progress.end()
+        raise
     progress.end()
-    resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
-    truth = f"; ground truth in {summary.path / 'truth'}" if device == "sim" else ""
-    print(f"{summary.kind}: {summary.frames_taken} frames taken{resumed}, {summary.frames_total} in "
-          f"{summary.path} ({summary.seconds:.1f} s){truth}")
-    return 0
+    return device, summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    from calib.errors import run_user_command
+
+    if args.kind == "import":
+        return run_user_command("acquire import", lambda: _import(args))
+
+    def body() -> int:
+        try:
+            device, summary = run_acquire(args)
+        except KeyboardInterrupt:
+            print(f"acquire: interrupted{_kept(args) or '; nothing was written'}", file=sys.stderr)
+            return 130
+        resumed = f" (resumed after {summary.resumed_from})" if summary.resumed_from else ""
+        truth = f"; ground truth in {summary.path / 'truth'}" if device == "sim" else ""
+        print(f"{summary.kind}: {summary.frames_taken} frames taken{resumed}, {summary.frames_total} in "
+              f"{summary.path} ({summary.seconds:.1f} s){truth}")
+        return 0
+
+    return run_user_command("acquire", body)
 
 
 def _kept(args: argparse.Namespace) -> str:

@@ -38,6 +38,7 @@ from acquire.capture import KINDS, CaptureWriter, Frame, read_capture
 from acquire.device import LaserInfo, Scanner
 from calib.boards import BoardSpec
 from calib.errors import FabScanError
+from calib.fileformat import FolderLock, OutputError
 
 TURNTABLE = "turntable"
 MARKERS = "markers"  # the bare turntable, its markers in view
@@ -191,6 +192,14 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
 
     if kind == "scan":
         n = _positive(opts.scan_positions, "scan positions (--steps)")
+        if n > turntable_spr:
+            raise FabScanError(f"--steps {n}: more turntable positions than the turntable's {turntable_spr} "
+                               "microsteps per revolution")
+        if not 0 < float(opts.scan_degrees) <= 360.0:
+            raise FabScanError(f"--degrees {opts.scan_degrees:g}: must be more than 0 and at most 360")
+        for s in opts.laser_steps:
+            if abs(int(s)) > 4 * MAX_LASER_STEPS:
+                raise FabScanError(f"--laser-steps {s}: beyond any laser's travel")
         count = max(1, int(round(n * opts.scan_degrees / 360.0)))
         for k in range(count):
             tt = int(round(k * turntable_spr / n))
@@ -222,9 +231,18 @@ def plan_capture(kind: str, lasers: list[LaserInfo], turntable_spr: int, opts: S
     return shots
 
 
+MAX_LASER_STEPS = 3200
+"""A laser's steps per revolution on the FabScan: its sweep stays well within one turn."""
+
+MAX_POSITIONS = 100_000
+"""More frames of one kind than any capture takes (a sanity bound before anything is written)."""
+
+
 def _positive(v: int, what: str) -> int:
-    if int(v) < 1:
-        raise FabScanError(f"the number of {what} must be at least 1, got {v}")
+    if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or int(v) < 1:
+        raise FabScanError(f"the number of {what} must be an integer of at least 1, got {v}")
+    if int(v) > MAX_POSITIONS:
+        raise FabScanError(f"the number of {what} must be at most {MAX_POSITIONS}, got {v}")
     return int(v)
 
 
@@ -276,9 +294,46 @@ def run_capture(
     many new frames (to test interruptions). Lasers and light are switched off at the end.
     """
     out = Path(out)
-    t0 = time.monotonic()
     if kind != "scan" and board is None:
         raise FabScanError(f"a {kind} capture needs a board (e.g. --board chessboard:9x6:15mm)")
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"cannot write {out}: is a file, not a folder")
+    if resume and not (out / "capture.json").is_file():
+        raise FabScanError(f"{out}: there is no capture to resume (no capture.json)")
+    made = not out.exists()
+    with FolderLock(out, f"acquire {kind}"):
+        try:
+            return _run_capture(kind, device, out, options, board, resume, overwrite, on_frame, progress, stop_after)
+        except BaseException:
+            if not resume:
+                _remove_if_empty(out, made)
+            raise
+
+
+def _remove_if_empty(out: Path, made: bool) -> None:
+    """After a failed new capture: if it recorded no frame, remove what it made (an empty capture would
+    only stand in the way of the next run)."""
+    try:
+        cap = read_capture(out)
+    except FabScanError:
+        return
+    if cap.frames:
+        return
+    if made:
+        for p in sorted(out.rglob("*"), key=lambda q: len(q.parts), reverse=True):
+            if p.name != ".fabscan.lock":
+                p.unlink() if p.is_file() or p.is_symlink() else p.rmdir()
+    else:
+        (out / "capture.json").unlink(missing_ok=True)
+        frames = out / "frames"
+        if frames.is_dir() and not any(frames.iterdir()):
+            frames.rmdir()
+
+
+def _run_capture(kind: str, device: Scanner, out: Path, options: SequenceOptions | None, board: BoardSpec | None,
+                 resume: bool, overwrite: bool, on_frame: Callable[[Frame, Shot], None] | None,
+                 progress: Callable[[int, int], None] | None, stop_after: int | None) -> CaptureSummary:
+    t0 = time.monotonic()
     if resume:
         if not (out / "capture.json").is_file():
             raise FabScanError(f"{out}: there is no capture to resume (no capture.json)")
@@ -302,6 +357,7 @@ def run_capture(
                                    "capture needs a board (e.g. --board chessboard:9x6:15mm)")
             options = replace(options, turntable_target="markers")
         board_entry = None if board is None or kind == "scan" else board.to_dict()
+        plan_capture(kind, device.lasers, device.turntable_steps_per_revolution, options)  # refused before writing
         base = getattr(device, "board_base_mm", None)
         base = base if isinstance(base, (int, float)) else None  # a device without it (or a test double)
         if (board_entry is not None and kind in ("laser-calibration", "turntable-calibration") and base is not None

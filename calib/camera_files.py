@@ -6,14 +6,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-
-
 from calib.boards import BoardSpec, board_from_dict
 from calib.camera_calibration import CameraCalibration, calibrate_mrcal, calibrate_opencv
 from calib.camera_report import CameraReport, build_report, write_opencv_yaml, write_plots
 from calib.detect import DetectorOptions, detect_images
 from calib.errors import FabScanError
-from calib.fileformat import write_json_atomic
+from calib.camera_model import check_cameramodel
+from calib.fileformat import Publication, check_output_path, locked_folders
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
 
@@ -82,36 +81,42 @@ def calibrate_camera_files(
     ``<stem>.detections.json`` (the detection cache), and in ``report_dir`` (default: the
     output's folder) ``camera-report.json`` and the PNG plots; ``opencv_yaml`` if given.
     """
-    output = Path(output)
+    output = check_output_path(output)
+    if output.suffix != ".cameramodel":
+        raise FabScanError(f"-o {output}: a camera model's name must end in .cameramodel")
     paths, board = resolve_inputs(inputs, board)
     if solver not in ("mrcal", "opencv"):
         raise FabScanError(f"--solver must be mrcal or opencv, not {solver}")
-    cache = output.with_name(output.stem + ".detections.json")
-    dets = detect_images(paths, board, detector, cache_file=cache, progress=progress)
-    if solver == "mrcal":
-        cal = calibrate_mrcal(dets, board, lensmodel, outlier_rejection=outlier_rejection)
-    else:
-        cal = calibrate_opencv(dets, board, lensmodel, reject_sigma=reject_sigma if outlier_rejection else 0.0)
-    missing = [d.path for d in dets if not d.found]
-    report = build_report(cal)
-    if missing:
-        report.warnings.insert(0, f"no board found in {len(missing)} of {len(dets)} images: " + ", ".join(Path(m).name for m in missing[:8]) + (" ..." if len(missing) > 8 else ""))
-        report.summary["images_without_board"] = missing
-    report.summary["board"] = board.to_dict()
-    report.summary["detector"] = (detector or DetectorOptions()).__dict__
-    output.parent.mkdir(parents=True, exist_ok=True)
-    cal.model.write(str(output), note=f"fabscan calibrate camera: {solver}, {cal.lensmodel}, "
-                    f"RMS {cal.rms_per_point:.4f} px per point, {len(cal.image_paths)} images")
-    written = [output, cache]
     rdir = Path(report_dir) if report_dir is not None else output.parent
-    rpath = rdir / "camera-report.json"
-    write_json_atomic(rpath, report.to_dict())
-    written.append(rpath)
-    if plots:
-        written += write_plots(cal, report, rdir)
-    if opencv_yaml is not None:
-        write_opencv_yaml(cal.model, Path(opencv_yaml))
-        written.append(Path(opencv_yaml))
+    yaml_dir = None if opencv_yaml is None else check_output_path(opencv_yaml).parent
+    cache = output.with_name(output.stem + ".detections.json")
+    with locked_folders(output.parent, rdir, yaml_dir, what="calibrate camera"):
+        dets = detect_images(paths, board, detector, cache_file=cache, progress=progress)
+        if solver == "mrcal":
+            cal = calibrate_mrcal(dets, board, lensmodel, outlier_rejection=outlier_rejection)
+        else:
+            cal = calibrate_opencv(dets, board, lensmodel, reject_sigma=reject_sigma if outlier_rejection else 0.0)
+        missing = [d.path for d in dets if not d.found]
+        report = build_report(cal)
+        if missing:
+            report.warnings.insert(0, f"no board found in {len(missing)} of {len(dets)} images: " + ", ".join(Path(m).name for m in missing[:8]) + (" ..." if len(missing) > 8 else ""))
+            report.summary["images_without_board"] = missing
+        report.summary["board"] = board.to_dict()
+        report.summary["detector"] = (detector or DetectorOptions()).__dict__
+        check_cameramodel(cal.model, output)
+        # the model, its report and plots as one: a run killed at any moment leaves the old set or the new
+        with Publication(output.parent) as pub:
+            cal.model.write(str(pub.temp(output)), note=f"fabscan calibrate camera: {solver}, {cal.lensmodel}, "
+                            f"RMS {cal.rms_per_point:.4f} px per point, {len(cal.image_paths)} images")
+            written = [output, cache]
+            rpath = rdir / "camera-report.json"
+            pub.json(rpath, report.to_dict())
+            written.append(rpath)
+            if plots:
+                written += write_plots(cal, report, rdir, target=pub.temp)
+            if opencv_yaml is not None:
+                write_opencv_yaml(cal.model, Path(opencv_yaml))
+                written.append(Path(opencv_yaml))
     return CameraCalibrationRun(cal, report, written)
 
 

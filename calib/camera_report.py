@@ -142,15 +142,25 @@ def build_report(cal: CameraCalibration, distance_mm: float | None = None) -> Ca
     return CameraReport(summary, per_image, rejected, cov, warnings)
 
 
-def write_plots(cal: CameraCalibration, report: CameraReport, out_dir: Path, stem: str = "camera") -> list[Path]:
-    """Write residual-vector, coverage and uncertainty PNG plots (headless); returns their paths."""
+def write_plots(cal: CameraCalibration, report: CameraReport, out_dir: Path, stem: str = "camera",
+                target: Any = None) -> list[Path]:
+    """Write residual-vector, coverage and uncertainty PNG plots (headless); returns their paths.
+
+    ``target(path)``, if given, is the file to write each plot's ``path`` into (a publication's temporary
+    file, :class:`calib.fileformat.Publication`); by default each is written atomically in place."""
+    from calib.fileformat import save_figure_atomic
+
+    def save(fig: Any, path: Path) -> None:
+        if target is None:
+            save_figure_atomic(fig, path, dpi=90)
+        else:
+            fig.savefig(target(path), dpi=90, format="png")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     w, h = (int(v) for v in cal.model.imagersize())
     paths = []
 
@@ -167,7 +177,7 @@ def write_plots(cal: CameraCalibration, report: CameraReport, out_dir: Path, ste
     ax.set_aspect("equal")
     ax.set_title(f"residuals (projected − observed, ×{scale:.0f}); RMS {cal.rms_per_point:.3f} px per point")
     paths.append(out_dir / f"{stem}-residuals.png")
-    fig.savefig(paths[-1], dpi=90)
+    save(fig, paths[-1])
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(8, 6))
@@ -176,7 +186,7 @@ def write_plots(cal: CameraCalibration, report: CameraReport, out_dir: Path, ste
     fig.colorbar(im, ax=ax, label="points per cell")
     ax.set_title(f"coverage: {report.summary['coverage_fraction']:.0%} of cells hold points")
     paths.append(out_dir / f"{stem}-coverage.png")
-    fig.savefig(paths[-1], dpi=90)
+    save(fig, paths[-1])
     plt.close(fig)
 
     try:
@@ -191,7 +201,7 @@ def write_plots(cal: CameraCalibration, report: CameraReport, out_dir: Path, ste
         fig.colorbar(cs, ax=ax, label="projection uncertainty, worst direction 1σ (px)")
         ax.set_title(f"projection uncertainty at {d:.0f} mm")
         paths.append(out_dir / f"{stem}-uncertainty.png")
-        fig.savefig(paths[-1], dpi=90)
+        save(fig, paths[-1])
         plt.close(fig)
     except Exception:  # pragma: no cover - mrcal cannot propagate for this model
         pass
@@ -209,10 +219,13 @@ def write_opencv_yaml(model: mrcal.cameramodel, path: Path) -> None:
         raise FabScanError(f"--opencv-yaml needs an OpenCV lens model, not {lensmodel}")
     w, h = (int(v) for v in model.imagersize())
     K = np.array([[intr[0], 0, intr[2]], [0, intr[1], intr[3]], [0, 0, 1]])
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    fs.write("image_width", w)
-    fs.write("image_height", h)
-    fs.write("camera_matrix", K)
-    fs.write("distortion_model", "plumb_bob" if len(intr) <= 9 else "rational_polynomial")
-    fs.write("distortion_coefficients", np.asarray(intr[4:], float).reshape(1, -1))
-    fs.release()
+    from calib.fileformat import atomic_output
+
+    with atomic_output(path) as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        fs.write("image_width", w)
+        fs.write("image_height", h)
+        fs.write("camera_matrix", K)
+        fs.write("distortion_model", "plumb_bob" if len(intr) <= 9 else "rational_polynomial")
+        fs.write("distortion_coefficients", np.asarray(intr[4:], float).reshape(1, -1))
+        fs.release()

@@ -6,7 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from calib.cli_args import ArgumentParser, integer, number
 from calib.errors import run_user_command
+from calib.validate import MAX_STEPS_PER_REVOLUTION
 
 
 def _add_camera(sub: argparse._SubParsersAction) -> None:
@@ -24,11 +26,11 @@ def _add_camera(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", choices=("auto", "sb", "classic"), default="auto",
                    help="chessboard detector: SB with classic fallback (auto), SB only, classic only")
     p.add_argument("--no-refine", action="store_true", help="do not refine SB corners with cornerSubPix")
-    p.add_argument("--subpix-window", type=int, default=None,
+    p.add_argument("--subpix-window", type=integer(1, 100), default=None,
                    help="cornerSubPix half window (px; default image width / 120: 5 at 640 px, 11 at 1280 px)")
-    p.add_argument("--subpix-iters", type=int, default=30)
-    p.add_argument("--subpix-eps", type=float, default=0.01)
-    p.add_argument("--reject-sigma", type=float, default=4.0,
+    p.add_argument("--subpix-iters", type=integer(1, 10000), default=30)
+    p.add_argument("--subpix-eps", type=number(positive=True), default=0.01)
+    p.add_argument("--reject-sigma", type=number(minimum=0.0), default=4.0,
                    help="opencv solver: drop points beyond K times the per-axis RMS and re-solve (0: off)")
     p.add_argument("--no-outlier-rejection", action="store_true")
     p.add_argument("--opencv-yaml", type=Path, help="also write OpenCV/ROS YAML intrinsics")
@@ -96,9 +98,11 @@ def _add_laser(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_laser(args: argparse.Namespace) -> int:
+    from calib.fileformat import FolderLock
     from calib.rig_files import calibrate_laser_capture
 
-    run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale)
+    with FolderLock(args.output.parent, "calibrate laser"):  # the rig is read, updated and written
+        run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale)
     for lid, c in sorted(run.calibrations.items()):
         _print_laser(lid, c.laser, c.normal_sigma_deg, c.distance_sigma_mm,
                      c.axis_sigma_deg if c.laser.axis is not None else None, f", step scale {c.step_scale:.4f}")
@@ -132,7 +136,7 @@ def _add_turntable(sub: argparse._SubParsersAction) -> None:
     p.add_argument("capture", type=Path, help="a turntable-calibration capture directory")
     p.add_argument("--camera", type=Path, required=True, help="camera model (.cameramodel)")
     p.add_argument("--rig", type=Path, required=True, help="rig file to update (created if absent)")
-    p.add_argument("--board-base-mm", type=float,
+    p.add_argument("--board-base-mm", type=number(-1000.0, 1000.0),
                    help="height of the board's lowest row of corners above the table (default: from the capture); "
                         "for markers, their height above the table surface (default 0: printed on it)")
     p.add_argument("--marker-layout", type=Path,
@@ -144,10 +148,12 @@ def _add_turntable(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_turntable(args: argparse.Namespace) -> int:
+    from calib.fileformat import FolderLock
     from calib.rig_files import calibrate_turntable_capture
 
-    run = calibrate_turntable_capture(args.capture, args.camera, args.rig, base_mm=args.board_base_mm,
-                                      fit_step_scale=not args.no_step_scale, marker_layout=args.marker_layout)
+    with FolderLock(args.rig.parent, "calibrate turntable"):  # the rig is read, updated and written
+        run = calibrate_turntable_capture(args.capture, args.camera, args.rig, base_mm=args.board_base_mm,
+                                          fit_step_scale=not args.no_step_scale, marker_layout=args.marker_layout)
     c = run.calibration
     a, pt = c.turntable.axis, c.turntable.point
     print(f"turntable: axis ({a[0]:.5f}, {a[1]:.5f}, {a[2]:.5f}) ± {c.axis_sigma_deg:.4f}°, through "
@@ -185,7 +191,7 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera-output", type=Path,
                    help="refined camera model to write (default: camera-refined.cameramodel next to the rig)")
     p.add_argument("--fix-intrinsics", action="store_true", help="hold the camera intrinsics fixed")
-    p.add_argument("--reject-sigma", type=float, default=4.0,
+    p.add_argument("--reject-sigma", type=number(positive=True), default=4.0,
                    help="reject observations beyond K sigmas of their group's noise and re-solve (default 4)")
     p.add_argument("--detection-cache", type=Path,
                    help="board detection cache to read and extend (default: <output stem>.detections.json; "
@@ -195,11 +201,14 @@ def _add_rig(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_rig(args: argparse.Namespace) -> int:
+    from calib.fileformat import locked_folders
     from calib.rig_joint import refine_rig
 
-    res = refine_rig(args.camera_capture, args.laser_capture, args.turntable_capture, args.camera, args.rig,
-                     output=args.output, fix_intrinsics=args.fix_intrinsics, reject_k=args.reject_sigma,
-                     camera_output=args.camera_output, detection_cache=args.detection_cache)
+    with locked_folders((args.output or args.rig).parent, args.camera_output and args.camera_output.parent,
+                        what="calibrate rig"):
+        res = refine_rig(args.camera_capture, args.laser_capture, args.turntable_capture, args.camera, args.rig,
+                         output=args.output, fix_intrinsics=args.fix_intrinsics, reject_k=args.reject_sigma,
+                         camera_output=args.camera_output, detection_cache=args.detection_cache)
     rig, unc = res.rig, res.rig.uncertainty
     tt, tu = rig.turntable, unc["turntable"]
     a, pt = tt.axis, tt.point
@@ -240,7 +249,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="rig file to write (rig.json)")
     p.add_argument("--camera-output", type=Path, metavar="FILE",
                    help="camera model to write (default camera.cameramodel beside -o)")
-    p.add_argument("--steps-per-revolution", type=int, default=None, metavar="N",
+    p.add_argument("--steps-per-revolution", type=integer(1, MAX_STEPS_PER_REVOLUTION), default=None, metavar="N",
                    help="turntable microsteps per revolution (Horus: 3200 by default; FabScanPi: its turntable.steps)")
     p.add_argument("--laser-colour", default=None, metavar="COLOUR",
                    help="red, green, blue or white (default: the file's, else red)")
@@ -262,6 +271,7 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def _run_import(args: argparse.Namespace) -> int:
     from calib.calibration_import import import_calibration, write_imported_calibration
+    from calib.fileformat import locked_folders
 
     cal = import_calibration(args.horus, args.fabscanpi, image_size=args.image_size,
                              laser_colour=args.laser_colour, steps_per_revolution=args.steps_per_revolution,
@@ -280,13 +290,15 @@ def _run_import(args: argparse.Namespace) -> int:
               f"{pt[2]:.2f}) mm on the table, direction {tt.direction:+d}, {tt.steps_per_revolution} steps per revolution")
     for n in cal.notes:
         print(f"  note: {n}")
-    written = write_imported_calibration(cal, args.output, args.camera_output, overwrite=args.overwrite)
+    with locked_folders(args.output.parent, args.camera_output and args.camera_output.parent,
+                        what="calibrate import"):
+        written = write_imported_calibration(cal, args.output, args.camera_output, overwrite=args.overwrite)
     print("wrote: " + ", ".join(str(p) for p in written))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
+    parser = ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_camera(sub)
     _add_laser(sub)

@@ -88,10 +88,9 @@ def read_grey(path: Path | str) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise FabScanError(f"{p}: no such image file")
-    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FabScanError(f"{p}: not a readable image")
-    return img
+    from calib.fileformat import read_image
+
+    return read_image(p, cv2.IMREAD_GRAYSCALE)
 
 
 def subpix_window(opt: DetectorOptions, width: int) -> int:
@@ -226,7 +225,9 @@ def detect_images(
     if cache_file is not None and transform is None and Path(cache_file).is_file():
         try:
             cache = json.loads(Path(cache_file).read_text()).get("detections", {})
-        except (json.JSONDecodeError, OSError, AttributeError):
+        except (json.JSONDecodeError, OSError, AttributeError, UnicodeDecodeError):
+            cache = {}  # a cache is only a shortcut: a damaged one is detected anew
+        if not isinstance(cache, dict):
             cache = {}
     for p in paths:  # fail fast on a missing file, before any work
         if not p.is_file():
@@ -235,7 +236,10 @@ def detect_images(
 
     def work(i: int) -> Detection:
         if transform is None and keys[i] in cache:
-            return Detection.from_dict(cache[keys[i]])
+            try:
+                return Detection.from_dict(cache[keys[i]])
+            except (KeyError, TypeError, ValueError, AttributeError):
+                pass  # a damaged entry: detect again
         grey = read_grey(paths[i])
         if transform is not None:
             grey = transform(grey)
@@ -246,14 +250,20 @@ def detect_images(
     with ThreadPoolExecutor(max_workers=n_workers) as pool:
         futures = {pool.submit(work, i): i for i in range(len(paths))}
         done = 0
-        for fut in futures:
-            results[futures[fut]] = fut.result()
-            done += 1
-            if progress:
-                progress(done, len(paths))
+        try:
+            for fut in futures:
+                results[futures[fut]] = fut.result()
+                done += 1
+                if progress:
+                    progress(done, len(paths))
+        except BaseException:  # an unreadable image, Ctrl-C: the images not yet started are not
+            for fut in futures:
+                fut.cancel()
+            raise
     dets = [r for r in results if r is not None]
     if cache_file is not None and transform is None:
         cache.update({k: d.to_dict() for k, d in zip(keys, dets)})
-        Path(cache_file).parent.mkdir(parents=True, exist_ok=True)
-        Path(cache_file).write_text(json.dumps({"format": "fabscan.detections/1", "detections": cache}))
+        from calib.fileformat import write_bytes_atomic
+
+        write_bytes_atomic(cache_file, json.dumps({"format": "fabscan.detections/1", "detections": cache}).encode())
     return dets

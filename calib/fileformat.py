@@ -402,7 +402,8 @@ class FolderLock:
     """An exclusive lock on a folder a command writes (``fcntl.flock`` on ``<folder>/.fabscan.lock``).
 
     A second run is refused with one line naming the first's PID and command; the lock goes with its
-    process (a killed run holds none). The holder taking it again (a pipeline running a stage into a folder
+    process (a killed run holds none; its lock file, left behind, is taken over), and the lock file is
+    removed when the run ends. The holder taking it again (a pipeline running a stage into a folder
     it holds) just nests. On taking it, a publication left half done is completed and stale temporary
     files are removed (:func:`recover_folder`, :func:`clean_stale`)."""
 
@@ -411,29 +412,37 @@ class FolderLock:
         self.what = what or _command_name()
 
     def __enter__(self) -> "FolderLock":
+        self.created = not self.folder.exists()
         make_folder(self.folder)
         key = str(self.folder.resolve())
         if key in _HELD:
             _HELD[key][1] += 1
             return self
         path = self.folder / LOCK_NAME
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as e:
-            raise cannot_write(path, e) from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        while True:
             try:
-                holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "pid unknown"
-            except OSError:
-                holder = "pid unknown"
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as e:
+                raise cannot_write(path, e) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                try:
+                    holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "pid unknown"
+                except OSError:
+                    holder = "pid unknown"
+                os.close(fd)
+                raise FabScanError(f"{self.folder}: in use by another run ({holder}); wait for it to end, or "
+                                   "give another output folder") from None
+            except OSError as e:  # a filesystem without locks
+                os.close(fd)
+                raise cannot_write(path, e) from None
+            try:  # the file a holder removed on its way out is not the lock any more: take the new one
+                if os.fstat(fd).st_ino == os.stat(path).st_ino:
+                    break
+            except FileNotFoundError:
+                pass
             os.close(fd)
-            raise FabScanError(f"{self.folder}: in use by another run ({holder}); wait for it to end, or "
-                               "give another output folder") from None
-        except OSError as e:  # a filesystem without locks
-            os.close(fd)
-            raise cannot_write(path, e) from None
         try:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"pid {os.getpid()}, {self.what}, since {time.strftime('%H:%M:%S')}".encode(), 0)
@@ -456,8 +465,10 @@ class FolderLock:
         held[1] -= 1
         if held[1] == 0:
             del _HELD[key]
-            try:
-                os.ftruncate(held[0], 0)
+            try:  # removed while still held (a newcomer checks that the file it locked is still there)
+                os.unlink(self.folder / LOCK_NAME)
+                if getattr(self, "created", False) and not os.listdir(self.folder):
+                    os.rmdir(self.folder)  # a folder made for a run that wrote nothing: gone
             except OSError:
                 pass
             os.close(held[0])

@@ -250,8 +250,15 @@ def rig_to_dict(rig: Rig, rig_path: Path | str) -> dict[str, Any]:
 
 
 def write_rig(path: Path | str, rig: Rig) -> None:
-    """Write ``rig`` as ``fabscan.rig/1`` JSON (atomically)."""
-    write_json_atomic(path, rig_to_dict(rig, path))
+    """Write ``rig`` as ``fabscan.rig/1`` JSON (atomically), after checking it as :func:`read_rig` will
+    (a solve that produced NaN, a zero axis or a plane through the camera is refused in one line and
+    nothing is written)."""
+    doc = rig_to_dict(rig, path)
+    try:
+        parse_rig(doc, Path(path))
+    except FormatError as e:
+        raise FormatError(f"not written: {e}") from None
+    write_json_atomic(path, doc)
 
 
 LASER_PLANE_MIN_DISTANCE_MM = 1.0

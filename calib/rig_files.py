@@ -22,7 +22,7 @@ from calib.boards import BoardSpec, board_from_dict
 from calib.camera_model import check_image_size, read_cameramodel
 from calib.detect import DetectorOptions, detect_board
 from calib.errors import FabScanError
-from calib.fileformat import write_json_atomic
+from calib.fileformat import Publication
 from calib.laser import LaserCalibration, LaserView, Stripe, calibrate_laser
 from calib.pose import board_pose
 from calib.rig import Rig, _jsonable, read_rig, write_rig
@@ -277,10 +277,12 @@ def calibrate_laser_capture(
         },
         "board_frames_without_board": missing,
     }
-    write_rig(output, rig)
     rpath = output.with_name("laser-report.json")
-    write_json_atomic(rpath, _jsonable(report))
-    written = [output, rpath, _plot_laser(cals, output.with_name("laser-report.png"))]
+    with Publication(output.parent) as pub:  # rig, report and plot as one (docs/formats.md, "Atomicity")
+        write_rig(pub.temp(output), rig)
+        pub.json(rpath, _jsonable(report))
+        _plot_laser(cals, pub.temp(output.with_name("laser-report.png")))
+    written = [output, rpath, output.with_name("laser-report.png")]
     return LaserRun(rig, cals, report, written)
 
 
@@ -374,18 +376,20 @@ def calibrate_turntable_capture(
     }
     rpath = rig_path.with_name("turntable-report.json")
     written = [rig_path, rpath]
-    if board.is_markers:
-        from calib.markers import layout_document
+    with Publication(rig_path.parent) as pub:  # rig, reports, layout and plot as one (docs/formats.md)
+        if board.is_markers:
+            from calib.markers import layout_document
 
-        report["markers"] = {str(k): v for k, v in cal.marker_corners.items()}
-        lpath = rig_path.with_name("turntable-markers.json")
-        write_json_atomic(lpath, layout_document(
-            cal.marker_corners, board, "turntable frame at step 0 of the rig written with it (calib.rig.Turntable."
-            "T_cam_table), mm; the table surface is z = 0"))
-        written.append(lpath)
-    write_rig(rig_path, rig)
-    write_json_atomic(rpath, _jsonable(report))
-    png = _plot_turntable(cal, obs, model, board, rig_path.with_name("turntable-report.png"))
+            report["markers"] = {str(k): v for k, v in cal.marker_corners.items()}
+            lpath = rig_path.with_name("turntable-markers.json")
+            pub.json(lpath, layout_document(
+                cal.marker_corners, board, "turntable frame at step 0 of the rig written with it (calib.rig."
+                "Turntable.T_cam_table), mm; the table surface is z = 0"))
+            written.append(lpath)
+        write_rig(pub.temp(rig_path), rig)
+        pub.json(rpath, _jsonable(report))
+        _plot_turntable(cal, obs, model, board, pub.temp(rig_path.with_name("turntable-report.png")))
+    png = rig_path.with_name("turntable-report.png")
     return TurntableRun(rig, cal, report, written + [png])
 
 

@@ -34,7 +34,7 @@ from calib.capture import Capture, read_capture
 from calib.boards import BoardSpec, board_from_dict
 from calib.camera_model import check_image_size, read_cameramodel
 from calib.errors import FabScanError
-from calib.fileformat import write_json_atomic
+from calib.fileformat import Publication
 from calib.laser import _basis, _plane_at, _plane_from_params, stripe_line_residual
 from calib.pose import board_pose
 from calib.rig import Laser, LaserAxis, Rig, Turntable, _jsonable, read_rig, write_rig
@@ -597,8 +597,7 @@ def refine_rig(
         intr_cov = cov[si, si]
         out_model = mrcal.cameramodel(intrinsics=(lm, x[si].copy()), imagersize=model.imagersize())
         cam_path = Path(camera_output) if camera_output is not None else output.with_name("camera-refined.cameramodel")
-        cam_path.parent.mkdir(parents=True, exist_ok=True)
-        out_model.write(str(cam_path), note="fabscan calibrate rig: intrinsics refined jointly with the rig")
+        model_path = cam_path  # written with the rig and its report, as one (below)
         written.append(cam_path)
         cam_path = cam_path.resolve()
 
@@ -629,7 +628,6 @@ def refine_rig(
     }
     prov["rig"]["board_frames_without_board"] = {"laser": las_missing, "turntable": tt_missing}
     out_rig = Rig(camera=cam_path, turntable=turntable, lasers=lasers, uncertainty=unc, provenance=prov)
-    write_rig(output, out_rig)
     written.insert(0, output)
     # how far the joint solve moved the separate solves' results
     changes: dict[str, Any] = {
@@ -649,7 +647,12 @@ def refine_rig(
         "changes_from_seed": changes, "warnings": warnings,
     }
     rpath = output.with_name("rig-report.json")
-    write_json_atomic(rpath, _jsonable(report))
+    with Publication(output.parent) as pub:  # model, rig and report as one (docs/formats.md, "Atomicity")
+        if not fix_intrinsics:
+            out_model.write(str(pub.temp(model_path)), note="fabscan calibrate rig: intrinsics refined jointly with "
+                            "the rig")
+        write_rig(pub.temp(output), out_rig)
+        pub.json(rpath, _jsonable(report))
     written.append(rpath)
     for g, n in rejected.items():
         tot = n + points[g]

@@ -60,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="the lasers' colour, the signal colour frames are extracted on (default: what the "
                         "capture says, else the rig, else red)")
     p.add_argument("--overwrite", action="store_true",
-                   help="write into an output folder that holds other files than an earlier result")
+                   help="replace result files (points.ply, mesh.stl, ...) in -o that no earlier reconstruct run wrote")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 

@@ -819,8 +819,8 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     and the report are written, the report says why, and ``result.mesh_ok`` is False.
     Raises FabScanError (one line) on bad input or an empty result, leaving no partial files.
 
-    ``out_dir`` is locked for the run (a second run into it is refused, naming this one's PID); it must be
-    new, empty, or hold an earlier result (else ``options.overwrite``). The files are made in a hidden
+    ``out_dir`` is locked for the run (a second run into it is refused, naming this one's PID); result files
+    in it that are not an earlier result are not replaced (without ``options.overwrite``). The files are made in a hidden
     ``.reconstruct-*.part`` folder in it and published as one (:class:`calib.fileformat.Publication`):
     a run killed at any moment leaves the earlier result or the new one, never a mix; the report lists the
     result's files with their sizes and SHA-256 (:func:`check_result`).
@@ -857,8 +857,9 @@ RESULT_NAMES = sorted({n for n, _ in POINT_FORMATS.values()} | {n for n, _ in ME
 
 
 def check_output_folder(out_dir: Path, overwrite: bool = False) -> None:
-    """Refuse an output folder that is a file, or that holds files and no earlier result of
-    `reconstruct` (it is not reconstruct's to write into) unless ``overwrite``; one line each."""
+    """Refuse an output folder that is a file, or whose result files (points.ply, mesh.stl, ...) are not an
+    earlier result of `reconstruct` (no report: they are not reconstruct's to replace) unless ``overwrite``;
+    one line each. Other files in the folder are left alone."""
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"cannot write {out_dir}: is a file, not a folder")
     for parent in out_dir.parents:
@@ -868,11 +869,10 @@ def check_output_folder(out_dir: Path, overwrite: bool = False) -> None:
             break
     if not out_dir.is_dir() or overwrite or (out_dir / REPORT_NAME).is_file():
         return
-    others = [p.name for p in out_dir.iterdir() if not p.name.startswith(".")]
-    if others:
-        raise FabScanError(f"{out_dir}: holds other files ({', '.join(sorted(others)[:3])}"
-                           f"{', ...' if len(others) > 3 else ''}) and no reconstruct result: give a new or empty "
-                           "folder, or --overwrite to write into it")
+    theirs = [n for n in RESULT_NAMES if (out_dir / n).exists()]
+    if theirs:
+        raise FabScanError(f"{out_dir}: holds {', '.join(theirs)} but no {REPORT_NAME}: not a result of reconstruct, "
+                           "so not replaced; give another folder, or --overwrite to replace them")
 
 
 def _publish(tmp: Path, out_dir: Path, names: list[str]) -> None:
