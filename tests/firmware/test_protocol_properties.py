@@ -201,3 +201,10 @@ def test_no_stream_moves_an_unknown_stepper_or_leaves_the_rate_clamp(protocol, s
             assert a in (TURNTABLE, LASER)
         if kind == 5:
             assert b > 0 and (c == 0 or 16 <= c <= 10000)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.integers(0, 65535), st.integers(0, 40), st.integers(9990, 10010)), st.integers(1, 255))
+def test_set_rate_then_step(protocol, rate, steps):
+    stream = [223, rate >> 8, rate & 0xFF, 202, steps]
+    assert protocol(stream) == model(stream)
