@@ -13,6 +13,8 @@ coordinates in the layout's frame, else their layout is fitted (see :mod:`calib.
 
 from __future__ import annotations
 
+import math
+
 import re
 from dataclasses import dataclass
 from typing import Any
@@ -139,10 +141,15 @@ def board_from_dict(d: dict[str, Any]) -> BoardSpec:
     try:
         t = d["type"]
         key = {"chessboard": "inner_corners", "charuco": "squares"}.get(t, "circles")
-        cols, rows = (int(v) for v in d[key])
-        return _make(t, cols, rows, float(d["square_mm"]), d.get("marker_mm"), d.get("dictionary"))
-    except (KeyError, TypeError, ValueError) as e:
-        raise FabScanError(f"board entry {d!r} is incomplete ({e})") from None
+        cols, rows = d[key]
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (cols, rows)):
+            raise ValueError(f"{key} must be two integers, got {d[key]!r}")
+        square = d["square_mm"]
+        if isinstance(square, bool) or not isinstance(square, (int, float)):
+            raise ValueError(f"square_mm must be a number, got {square!r}")
+        return _make(t, cols, rows, float(square), d.get("marker_mm"), d.get("dictionary"))
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
+        raise FabScanError(f"board entry {d!r} is incomplete or wrong ({e})") from None
 
 
 def _make(t: str, cols: int, rows: int, square: float, marker: Any, dictionary: Any) -> BoardSpec:
@@ -152,10 +159,13 @@ def _make(t: str, cols: int, rows: int, square: float, marker: Any, dictionary: 
         raise FabScanError(f"board type '{t}' is not one of {', '.join(BOARD_TYPES)}")
     if cols < 2 or rows < 2:
         raise FabScanError(f"a {t} needs at least 2x2 points, got {cols}x{rows}")
-    if not square > 0:
-        raise FabScanError(f"board square size must be positive, got {square}")
+    if cols > 1000 or rows > 1000:
+        raise FabScanError(f"a {t} has at most 1000x1000 points, got {cols}x{rows}")
+    if not (square > 0 and math.isfinite(square)):
+        raise FabScanError(f"board square size must be a positive number of mm, got {square}")
     if t == "charuco":
-        if marker is None or not 0 < float(marker) < square:
+        if (marker is None or isinstance(marker, bool) or not isinstance(marker, (int, float, str))
+                or not 0 < float(marker) < square):
             raise FabScanError("a charuco board needs a marker size smaller than its square size")
         import cv2
 

@@ -146,23 +146,34 @@ def read_marker_layout(path: Path | str, marker_mm: float) -> dict[int, np.ndarr
     if not isinstance(doc, dict):
         raise FormatError(f"{path}: a marker layout must be an object with 'format' and 'markers'")
     check_format(doc, path, LAYOUT_FORMAT, 1)
-    if "marker_mm" in doc and abs(float(doc["marker_mm"]) - marker_mm) > 1e-6 * marker_mm:
-        raise FormatError(f"{path}: its markers are {doc['marker_mm']} mm, the target's {marker_mm:g} mm")
+    from calib.validate import check_number, check_vector, show
+
+    if "marker_mm" in doc:
+        size = check_number(doc["marker_mm"], path, "marker_mm", positive=True)
+        if abs(size - marker_mm) > 1e-6 * marker_mm:
+            raise FormatError(f"{path}: its markers are {doc['marker_mm']} mm, the target's {marker_mm:g} mm")
     entries = doc.get("markers")
     if not isinstance(entries, list) or not entries:
         raise FormatError(f"{path}: has no 'markers' list")
     out: dict[int, np.ndarray] = {}
     for k, e in enumerate(entries):
-        try:
-            mid = int(e["id"])
-            if "corners_mm" in e:
-                c = np.asarray(e["corners_mm"], float).reshape(4, 3)
-            else:
-                c = flat_marker_corners(np.asarray(e["centre_mm"], float).reshape(2), float(e.get("angle_deg", 0.0)),
-                                        marker_mm, float(e.get("z_mm", 0.0)))
-        except (KeyError, TypeError, ValueError):
-            raise FormatError(f"{path}: markers[{k}] needs 'id' and 'corners_mm' (4 x [x, y, z]) or 'centre_mm' "
-                              "([x, y]) with 'angle_deg'") from None
+        where = f"markers[{k}]"
+        if not isinstance(e, dict) or "id" not in e or not ("corners_mm" in e or "centre_mm" in e):
+            raise FormatError(f"{path}: {where} = {show(e)}: needs 'id' and 'corners_mm' (4 x [x, y, z]) or "
+                              "'centre_mm' ([x, y]) with 'angle_deg'")
+        mid = e["id"]
+        if isinstance(mid, bool) or not isinstance(mid, int) or mid < 0:
+            raise FormatError(f"{path}: {where}.id = {show(mid)}: must be an integer >= 0")
+        if "corners_mm" in e:
+            rows = e["corners_mm"]
+            if not isinstance(rows, list) or len(rows) != 4:
+                raise FormatError(f"{path}: {where}.corners_mm = {show(rows)}: must be 4 corners [x, y, z]")
+            c = np.array([check_vector(r, 3, path, f"{where}.corners_mm[{i}]") for i, r in enumerate(rows)])
+        else:
+            centre = check_vector(e["centre_mm"], 2, path, f"{where}.centre_mm")
+            angle = check_number(e.get("angle_deg", 0.0), path, f"{where}.angle_deg")
+            z = check_number(e.get("z_mm", 0.0), path, f"{where}.z_mm")
+            c = flat_marker_corners(centre, angle, marker_mm, z)
         if mid in out:
             raise FormatError(f"{path}: marker id {mid} is listed twice")
         out[mid] = c
