@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from calib.cli_args import ArgumentParser, integer, number
 from calib.errors import run_user_command
 
 PROG = "reconstruct"
@@ -18,7 +19,7 @@ PROG = "reconstruct"
 def _parser() -> argparse.ArgumentParser:
     from reconstruct.scan import MESH_FORMATS, POINT_FORMATS
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog=PROG,
         description="Reconstruct a turntable laser scan: points (turntable frame, mm), a watertight mesh and "
                     "reconstruct-report.json. `reconstruct accuracy ...` compares a result with a reference.",
@@ -30,14 +31,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="point cloud format (default: binary PLY with normals, colours and sigma)")
     p.add_argument("--mesh", action=argparse.BooleanOptionalAction, default=True, help="mesh the points (default on)")
     p.add_argument("--mesh-format", choices=tuple(MESH_FORMATS), default="stl", help="mesh format (default binary STL)")
-    p.add_argument("--mesh-depth", type=int, default=None, help="Poisson octree depth (default: from the point spacing)")
+    p.add_argument("--mesh-depth", type=integer(4, 14), default=None, help="Poisson octree depth (default: from the point spacing)")
     p.add_argument("--positive-octant", action="store_true", help="move the mesh to x, y, z >= 1 mm (STL rule)")
-    p.add_argument("--lower-limit", type=float, default=None, metavar="MM",
+    p.add_argument("--lower-limit", type=number(-1000.0, 1000.0), default=None, metavar="MM",
                    help="the table's stripe below this height goes (default 1 mm with --table-cut profile, where "
                         "an object's side is kept below it; 0.5 mm with --table-cut height)")
-    p.add_argument("--roi-radius", type=float, default=None, metavar="MM",
+    p.add_argument("--roi-radius", type=number(positive=True), default=None, metavar="MM",
                    help="region-of-interest cylinder radius about the axis (default 100 mm)")
-    p.add_argument("--roi-height", type=float, default=None, metavar="MM", help="ROI height (default unlimited)")
+    p.add_argument("--roi-height", type=number(positive=True), default=None, metavar="MM", help="ROI height (default unlimited)")
     p.add_argument("--table-cut", choices=("profile", "height"), default="profile",
                    help="how the table's stripe goes: 'profile' (default) drops the points below --lower-limit "
                         "where the stripe runs flat and keeps an object's side down to the plate; 'height' drops "
@@ -46,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="where the table surface comes from: the rig's, unless it is a guess (auto, default), or "
                         "the scan's own stripe on the table (scan), or the rig's always (rig)")
     p.add_argument("--no-outliers", action="store_true", help="skip outlier removal")
-    p.add_argument("--outlier-std", type=float, default=None,
+    p.add_argument("--outlier-std", type=number(positive=True), default=None,
                    help="PCL's statistical outlier removal at this many std devs instead of the default rule "
                         "(points that no neighbouring turntable position confirms)")
     p.add_argument("--no-colour", action="store_true", help="do not colour points from texture frames")
@@ -54,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-surface-scatter", action="store_true",
                    help="leave out of the sigma the extra scatter the points show about their neighbouring "
                         "stripes' surface (docs/reconstruct.md)")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="parallel workers (default: CPU count)")
+    p.add_argument("--workers", type=integer(1, 256), default=None, metavar="N", help="parallel workers (default: CPU count)")
     p.add_argument("--parallel", choices=("thread", "process"), default="thread", help="worker kind (default thread)")
     p.add_argument("--laser-colour", choices=("red", "green", "blue", "white"), default=None,
                    help="the lasers' colour, the signal colour frames are extracted on (default: what the "

@@ -1,0 +1,313 @@
+"""The CLI fault suite: bad inputs and faults in every command, each ending in one clear line.
+
+Every case asserts the exit code, exactly one line on stderr (no traceback, no library warning), words of
+that line, and that the files already there — a capture, a rig, a camera model, an earlier result — are
+unchanged byte for byte. The cases are those of issue 15's study that a test can make (docs/faults.md
+lists them all, with what they did before and do now). Commands run in this process (their `main`), so the
+suite stays within about two minutes; the kill tests below run commands in child processes.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------- the world the cases break
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A small simulated scan, its true rig and camera model, and a reconstruction of it."""
+    from acquire.sim import simulate_capture
+    from reconstruct.scan import ReconstructOptions, reconstruct_capture
+
+    d = tmp_path_factory.mktemp("world")
+    simulate_capture("scan", d / "scan", preset="small", scan_positions=6)
+    rig = d / "scan" / "truth" / "rig.json"
+    reconstruct_capture(d / "scan", rig, d / "result", ReconstructOptions(mesh=False, workers=2, progress=False))
+    return {"dir": d, "scan": d / "scan", "rig": rig, "camera": d / "scan" / "truth" / "camera.cameramodel",
+            "result": d / "result"}
+
+
+def snapshot(*roots: Path) -> dict[Path, bytes]:
+    """Every file under ``roots`` (or the file itself) and its bytes."""
+    out = {}
+    for r in roots:
+        r = Path(r)
+        if r.is_file():
+            out[r] = r.read_bytes()
+        elif r.is_dir():
+            for p in sorted(r.rglob("*")):
+                if p.is_file() and p.name != ".fabscan.lock":  # a killed run's lock file: no output
+                    out[p] = p.read_bytes()
+    return out
+
+
+def run_main(cmd: str, argv: list[str]) -> int:
+    from acquire.cli import main as acquire_main
+    from calib.cli import main as calibrate_main
+    from fabscan.cli import main as fabscan_main
+    from reconstruct.cli import main as reconstruct_main
+
+    main = {"acquire": acquire_main, "calibrate": calibrate_main, "reconstruct": reconstruct_main,
+            "fabscan": fabscan_main}[cmd]
+    try:
+        return int(main(argv))
+    except SystemExit as e:  # argparse's usage errors
+        return int(e.code)
+
+
+def expect_one_line(capfd, rc: int, want_rc: int, words: str) -> str:
+    out, err = capfd.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err, err
+    assert len(lines) == 1, f"stderr has {len(lines)} lines:\n{err}"
+    assert rc == want_rc, f"exit {rc}, wanted {want_rc}: {err}"
+    assert words in lines[0], lines[0]
+    return lines[0]
+
+
+def copy_capture(src: Path, dst: Path, edit=None) -> Path:
+    shutil.copytree(src, dst)
+    if edit is not None:
+        doc = json.loads((dst / "capture.json").read_text())
+        edit(doc)
+        (dst / "capture.json").write_text(json.dumps(doc))
+    return dst
+
+
+def copy_rig(world, dst: Path, edit=None) -> Path:
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copy(world["camera"], dst / "camera.cameramodel")
+    doc = json.loads(world["rig"].read_text())
+    if edit is not None:
+        edit(doc)
+    (dst / "rig.json").write_text(json.dumps(doc))
+    return dst / "rig.json"
+
+
+def first(doc, role):
+    return next(f for f in doc["frames"] if f["role"] == role)
+
+
+# ---------------------------------------------------------------- reconstruct
+
+def _recon_cases():
+    def cap_edit(edit, words):
+        def make(world, tmp):
+            cap = copy_capture(world["scan"], tmp / "cap", edit)
+            return ["reconstruct", [str(cap), "--rig", str(world["rig"]), "-o", str(world["result"]), "--quiet"],
+                    [cap, world["result"]], 2, words]
+        return make
+
+    def rig_edit(edit, words):
+        def make(world, tmp):
+            rig = copy_rig(world, tmp / "rig", edit)
+            return ["reconstruct", [str(world["scan"]), "--rig", str(rig), "-o", str(world["result"]), "--quiet"],
+                    [rig.parent, world["result"]], 2, words]
+        return make
+
+    def frame_fault(fault, words):
+        def make(world, tmp):
+            cap = copy_capture(world["scan"], tmp / "cap")
+            doc = json.loads((cap / "capture.json").read_text())
+            fault(cap / first(doc, "laser")["file"])
+            return ["reconstruct", [str(cap), "--rig", str(world["rig"]), "-o", str(world["result"]), "--quiet",
+                                    "--workers", "3"], [world["result"]], 2, words]
+        return make
+
+    def opts(extra, words):
+        def make(world, tmp):
+            return ["reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(world["result"])]
+                    + extra, [world["result"]], 2, words]
+        return make
+
+    def truncate(p: Path):
+        p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2])
+
+    def wrong_size(p: Path):
+        import cv2
+
+        cv2.imwrite(str(p), np.zeros((10, 10), np.uint8))
+
+    return {
+        "capture spr 0": cap_edit(lambda d: d["turntable"].update(steps_per_revolution=0),
+                                  "turntable.steps_per_revolution = 0"),
+        "capture spr negative": cap_edit(lambda d: d["turntable"].update(steps_per_revolution=-3200), "-3200"),
+        "capture spr string": cap_edit(lambda d: d["turntable"].update(steps_per_revolution="3200 steps"),
+                                       '"3200 steps"'),
+        "capture step NaN": cap_edit(lambda d: first(d, "laser").update(turntable_step=float("nan")),
+                                     "turntable_step = nan"),
+        "capture step huge": cap_edit(lambda d: first(d, "laser").update(turntable_step=1e300), "turntable_step"),
+        "capture image size 0": cap_edit(lambda d: d.update(image_size=[0, 480]), "image_size[0] = 0"),
+        "capture frames not a list": cap_edit(lambda d: d.update(frames={"a": 1}), "frames"),
+        "capture kind calibration": cap_edit(lambda d: d.update(kind="laser-calibration"), "not a scan"),
+        "capture future version": cap_edit(lambda d: d.update(format="fabscan.capture/2"), "version 2"),
+        "capture laser frame without laser": cap_edit(lambda d: first(d, "laser").update(laser=None),
+                                                      "must say which laser"),
+        "capture frame outside": cap_edit(lambda d: first(d, "laser").update(file="../../x.png"), "inside"),
+        "capture frame missing": cap_edit(lambda d: first(d, "laser").update(file="frames/nope.png"),
+                                          "missing or empty"),
+        "capture spr disagrees with rig": cap_edit(lambda d: d["turntable"].update(steps_per_revolution=6400),
+                                                   "must count the same"),
+        "rig zero axis": rig_edit(lambda d: d["turntable"].update(axis=[0, 0, 0]), "zero vector"),
+        "rig zero normal": rig_edit(lambda d: d["lasers"][0].update(plane=[0, 0, 0, 100]), "zero vector"),
+        "rig plane through camera": rig_edit(lambda d: d["lasers"][0].update(plane=d["lasers"][0]["plane"][:3] + [0.0]),
+                                             "passes through the camera centre"),
+        "rig camera null": rig_edit(lambda d: d.update(camera=None), "camera = null"),
+        "rig turntable null": rig_edit(lambda d: d.update(turntable=None), "calibrate turntable"),
+        "rig spr 0": rig_edit(lambda d: d["turntable"].update(steps_per_revolution=0), "steps_per_revolution = 0"),
+        "rig spr string": rig_edit(lambda d: d["turntable"].update(steps_per_revolution="3200 steps"),
+                                   '"3200 steps"'),
+        "rig point inf": rig_edit(lambda d: d["turntable"].update(point=[0, float("inf"), 0]), "finite"),
+        "rig no laser 0": rig_edit(lambda d: d["lasers"][0].update(id=5), "no laser 0"),
+        "rig covariance wrong": rig_edit(lambda d: d.setdefault("uncertainty", {}).update(
+            lasers={"0": {"plane_cov": [[1, 2], [3, 4]]}}), "4x4"),
+        "rig laser plane misses": rig_edit(lambda d: d["lasers"][0].update(
+            plane=[-x for x in d["lasers"][0]["plane"][:3]] + [-d["lasers"][0]["plane"][3] + 5000.0]),
+            "laser plane is wrong"),
+        "frame truncated": frame_fault(truncate, "truncated PNG"),
+        "frame empty": frame_fault(lambda p: p.write_bytes(b""), "missing or empty"),
+        "frame wrong size": frame_fault(wrong_size, "is 10x10 px"),
+        "frame not an image": frame_fault(lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n" + b"x" * 100), "PNG"),
+        "workers 0": opts(["--workers", "0"], "argument --workers: must be at least 1"),
+        "workers huge": opts(["--workers", "100000"], "argument --workers: must be at most 256"),
+        "mesh depth 99": opts(["--mesh-depth", "99"], "--mesh-depth"),
+        "roi radius nan": opts(["--roi-radius", "nan"], "argument --roi-radius: expected a finite number"),
+        "outlier std negative": opts(["--outlier-std", "-1"], "--outlier-std"),
+        "bad format choice": opts(["--format", "xyz"], "invalid choice"),
+    }
+
+
+RECON = _recon_cases()
+
+
+@pytest.mark.parametrize("case", list(RECON))
+def test_reconstruct_fault(case, world, tmp_path, capfd):
+    cmd, argv, protected, want_rc, words = RECON[case](world, tmp_path)
+    before = snapshot(*protected)
+    rc = run_main(cmd, argv)
+    expect_one_line(capfd, rc, want_rc, words)
+    assert snapshot(*protected) == before
+
+
+def test_reconstruct_output_is_a_file_or_under_one(world, tmp_path, capfd):
+    f = tmp_path / "file"
+    f.write_text("mine")
+    for out, words in ((f, "is a file"), (f / "sub", "is a file, not a folder")):
+        rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet"])
+        expect_one_line(capfd, rc, 2, words)
+    assert f.read_text() == "mine"
+
+
+def test_reconstruct_refuses_result_files_it_did_not_write(world, tmp_path, capfd):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "points.ply").write_text("someone else's")
+    rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet"])
+    expect_one_line(capfd, rc, 2, "--overwrite")
+    assert (out / "points.ply").read_text() == "someone else's"
+
+
+def test_reconstruct_second_run_is_refused_naming_the_first(world, tmp_path, capfd):
+    out = world["result"]
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from calib.fileformat import FolderLock\n"
+        f"with FolderLock({str(out)!r}, 'reconstruct'):\n    print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, cwd=REPO)
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        before = snapshot(out)
+        rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet"])
+        line = expect_one_line(capfd, rc, 2, "in use by another run")
+        assert f"pid {holder.pid}" in line
+        assert snapshot(out) == before
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+# ---------------------------------------------------------------- full disk, read-only filesystem
+
+def _mount_tmpfs(where: Path, options: str) -> bool:
+    where.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], capture_output=True)
+    return r.returncode == 0
+
+
+def fill(path: Path) -> None:
+    """Fill the disk ``path`` is on."""
+    try:
+        with open(path, "wb", buffering=0) as f:
+            while True:
+                f.write(b"x" * 1024)
+    except OSError:
+        pass
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A tiny tmpfs (a disk that fills), or skip where mounting is not allowed."""
+    mounted = []
+
+    def make(size_kb: int, ro: bool = False) -> Path:
+        where = tmp_path / f"disk{len(mounted)}"
+        if not _mount_tmpfs(where, f"size={size_kb}k" + (",ro" if ro else "")):
+            pytest.skip("cannot mount a tmpfs here (needs root): the full-disk and read-only cases are skipped")
+        mounted.append(where)
+        return where
+
+    yield make
+    for m in mounted:
+        subprocess.run(["umount", "-l", str(m)], capture_output=True)
+
+
+def test_reconstruct_on_a_full_disk_keeps_the_earlier_result(world, small_disk, capfd):
+    size = sum(p.stat().st_size for p in world["result"].iterdir() if p.is_file())
+    disk = small_disk(size // 1024 + 24)  # room for one result, not for a second beside it
+    shutil.copytree(world["result"], disk / "result")
+    before = snapshot(disk / "result")
+    rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(disk / "result"),
+                                  "--quiet", "--no-mesh", "--format", "ply-ascii"])
+    expect_one_line(capfd, rc, 2, "No space left on device")
+    assert snapshot(disk / "result") == before
+    assert not [p for p in (disk / "result").iterdir() if p.name.startswith(".")]
+
+
+def test_read_only_filesystem(world, small_disk, capfd):
+    disk = small_disk(64, ro=True)
+    rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(disk / "out"),
+                                  "--quiet"])
+    expect_one_line(capfd, rc, 2, "Read-only file system")
+    rc = run_main("acquire", ["scan", "--preset", "small", "--steps", "2", "-o", str(disk / "cap")])
+    expect_one_line(capfd, rc, 2, "Read-only file system")
+
+
+def test_calibrate_camera_on_a_full_disk_keeps_the_model(world, small_disk, capfd, tmp_path):
+    disk = small_disk(16)
+    model = disk / "camera.cameramodel"
+    model.write_bytes(b"not replaced" * 100)
+    fill(disk / "filler")
+    from acquire.sim import simulate_capture
+
+    cap = simulate_capture("camera-calibration", tmp_path / "cam", preset="small", board_poses=10)
+    before = snapshot(model)
+    rc = run_main("calibrate", ["camera", str(cap.path), "-o", str(model), "--no-plots", "--quiet",
+                                "--solver", "opencv"])
+    expect_one_line(capfd, rc, 2, "cannot write")
+    assert snapshot(model) == before
