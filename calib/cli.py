@@ -82,6 +82,19 @@ class _progress:
             self.bar.__exit__(*exc)
 
 
+def _check_inputs(camera: Path, rig: Path) -> None:
+    """Read the camera model and the rig a calibration updates before any work: a broken one is refused
+    at once, not after the solve."""
+    from calib.camera_model import read_cameramodel
+    from calib.fileformat import check_output_path
+    from calib.rig import read_rig
+
+    read_cameramodel(camera)
+    check_output_path(rig)
+    if rig.exists():
+        read_rig(rig)
+
+
 def _add_laser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "laser",
@@ -101,6 +114,7 @@ def _run_laser(args: argparse.Namespace) -> int:
     from calib.fileformat import FolderLock
     from calib.rig_files import calibrate_laser_capture
 
+    _check_inputs(args.camera, args.output)
     with FolderLock(args.output.parent, "calibrate laser"):  # the rig is read, updated and written
         run = calibrate_laser_capture(args.capture, args.camera, args.output, fit_step_scale=args.fit_step_scale)
     for lid, c in sorted(run.calibrations.items()):
@@ -151,6 +165,7 @@ def _run_turntable(args: argparse.Namespace) -> int:
     from calib.fileformat import FolderLock
     from calib.rig_files import calibrate_turntable_capture
 
+    _check_inputs(args.camera, args.rig)
     with FolderLock(args.rig.parent, "calibrate turntable"):  # the rig is read, updated and written
         run = calibrate_turntable_capture(args.capture, args.camera, args.rig, base_mm=args.board_base_mm,
                                           fit_step_scale=not args.no_step_scale, marker_layout=args.marker_layout)

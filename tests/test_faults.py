@@ -311,3 +311,220 @@ def test_calibrate_camera_on_a_full_disk_keeps_the_model(world, small_disk, capf
                                 "--solver", "opencv"])
     expect_one_line(capfd, rc, 2, "cannot write")
     assert snapshot(model) == before
+
+
+# ---------------------------------------------------------------- calibrate
+
+@pytest.fixture(scope="module")
+def calib_world(world):
+    """A calibration folder (rig + camera model as `calibrate` would leave them) and a few board images."""
+    d = world["dir"] / "cal"
+    d.mkdir(exist_ok=True)
+    shutil.copy(world["camera"], d / "camera.cameramodel")
+    shutil.copy(world["rig"], d / "rig.json")
+    imgs = world["dir"] / "imgs"
+    imgs.mkdir(exist_ok=True)
+    frames = sorted((world["scan"] / "frames").glob("*.png"))[:3]
+    for i, f in enumerate(frames):
+        shutil.copy(f, imgs / f"{i}.png")
+    return {"cal": d, "rig": d / "rig.json", "camera": d / "camera.cameramodel", "imgs": imgs}
+
+
+def _calib_cases():
+    def camera(argv, words, prep=None, rc=2):
+        def make(world, cw, tmp):
+            if prep is not None:
+                prep(world, cw, tmp)
+            return ["calibrate", ["camera"] + [a.format(tmp=tmp, **{k: str(v) for k, v in {**world, **cw}.items()})
+                                             for a in argv], [cw["cal"], cw["imgs"]], rc, words]
+        return make
+
+    def other(sub, argv, words, prep=None, rc=2):
+        def make(world, cw, tmp):
+            if prep is not None:
+                prep(world, cw, tmp)
+            return ["calibrate", [sub] + [a.format(tmp=tmp, **{k: str(v) for k, v in {**world, **cw}.items()})
+                                          for a in argv], [cw["cal"], world["scan"]], rc, words]
+        return make
+
+    def truncated_jpeg(world, cw, tmp):
+        import cv2
+
+        (tmp / "j").mkdir()
+        ok, data = cv2.imencode(".jpg", np.full((48, 64), 128, np.uint8))
+        (tmp / "j" / "a.jpg").write_bytes(data.tobytes()[:200])
+
+    def corrupt_model(world, cw, tmp):
+        (tmp / "bad.cameramodel").write_text("{ 'lensmodel': 'LENSMODEL_PINHOLE', 'intrinsics': [")
+
+    def nan_model(world, cw, tmp):
+        text = cw["camera"].read_text()
+        import re
+
+        m = re.search(r"'intrinsics': \[\s*([-0-9.e]+)", text)
+        (tmp / "nan.cameramodel").write_text(text[:m.start(1)] + "1e400" + text[m.end(1):])
+
+    def small_model(world, cw, tmp):
+        from calib.camera_model import pinhole_model
+
+        pinhole_model(500, 500, 100, 80, (200, 160)).write(str(tmp / "small.cameramodel"))
+
+    def file_as_parent(world, cw, tmp):
+        (tmp / "f").write_text("x")
+
+    def bad_layout(world, cw, tmp):
+        (tmp / "layout.json").write_text(json.dumps({"format": "fabscan.marker-layout/1", "markers": [
+            {"id": 0, "corners_mm": [[0, 0, 0], [1, 0, "x"], [1, 1, 0], [0, 1, 0]]}]}))
+
+    return {
+        "camera: -o is a folder": camera(["{imgs}", "--board", "chessboard:9x6:15mm", "-o", "{cal}"], "is a folder"),
+        "camera: -o under a file": camera(["{imgs}", "--board", "chessboard:9x6:15mm", "-o", "{tmp}/f/c.cameramodel"],
+                                          "is a file, not a folder", file_as_parent),
+        "camera: -o not .cameramodel": camera(["{imgs}", "--board", "chessboard:9x6:15mm", "-o", "{tmp}/c.txt"],
+                                              ".cameramodel"),
+        "camera: no input": camera(["{tmp}/nope", "--board", "chessboard:9x6:15mm", "-o", "{tmp}/c.cameramodel"],
+                                   "no such file or folder"),
+        "camera: bad board": camera(["{imgs}", "--board", "chessboard:9x6", "-o", "{tmp}/c.cameramodel"], "board"),
+        "camera: subpix window 0": camera(["{imgs}", "--board", "chessboard:9x6:15mm", "-o", "{tmp}/c.cameramodel",
+                                           "--subpix-window", "0"], "must be at least 1"),
+        "camera: subpix eps nan": camera(["{imgs}", "--board", "chessboard:9x6:15mm", "-o", "{tmp}/c.cameramodel",
+                                          "--subpix-eps", "nan"], "finite"),
+        "camera: truncated JPEG": camera(["{tmp}/j", "--board", "chessboard:9x6:15mm", "-o", "{tmp}/c.cameramodel"],
+                                         "truncated JPEG", truncated_jpeg),
+        "camera: no board in images": camera(["{imgs}", "--board", "chessboard:9x6:15mm", "-o",
+                                              "{tmp}/c.cameramodel"], "board"),
+        "laser: scan capture": other("laser", ["{scan}", "--camera", "{camera}", "-o", "{tmp}/rig.json"],
+                                     "laser-calibration capture"),
+        "laser: corrupt camera model": other("laser", ["{scan}", "--camera", "{tmp}/bad.cameramodel", "-o",
+                                                       "{tmp}/rig.json"], "bad.cameramodel", corrupt_model),
+        "laser: existing rig corrupt": other("laser", ["{scan}", "--camera", "{camera}", "-o", "{tmp}/rig.json"],
+                                             "not valid JSON", lambda w, c, t: (t / "rig.json").write_text("{")),
+        "turntable: base nan": other("turntable", ["{scan}", "--camera", "{camera}", "--rig", "{rig}",
+                                                   "--board-base-mm", "nan"], "finite"),
+        "turntable: base inf": other("turntable", ["{scan}", "--camera", "{camera}", "--rig", "{rig}",
+                                                   "--board-base-mm", "inf"], "finite"),
+        "turntable: base huge": other("turntable", ["{scan}", "--camera", "{camera}", "--rig", "{rig}",
+                                                    "--board-base-mm", "1e9"], "at most 1000"),
+        "turntable: NaN camera model": other("turntable", ["{scan}", "--camera", "{tmp}/nan.cameramodel", "--rig",
+                                                           "{rig}"], "intrinsics", nan_model),
+        "turntable: camera of another size": other("turntable", ["{scan}", "--camera", "{tmp}/small.cameramodel",
+                                                                 "--rig", "{rig}"], "turntable-calibration", small_model),
+        "turntable: bad marker layout": other("turntable", ["{scan}", "--camera", "{camera}", "--rig", "{rig}",
+                                                            "--marker-layout", "{tmp}/layout.json"],
+                                              "turntable-calibration", bad_layout),
+        "rig: reject sigma 0": other("rig", ["--laser-capture", "{scan}", "--turntable-capture", "{scan}",
+                                             "--camera", "{camera}", "--rig", "{rig}", "--reject-sigma", "0"],
+                                     "must be positive"),
+        "import: steps 0": other("import", ["--horus", "{tmp}/h.json", "-o", "{tmp}/rig.json",
+                                            "--steps-per-revolution", "0"], "must be at least 1"),
+        "import: no file": other("import", ["--horus", "{tmp}/h.json", "-o", "{tmp}/rig.json"], "h.json"),
+        "import: would replace": other("import", ["--horus", str(REPO / "tests" / "data" / "nope.json"), "-o",
+                                                  "{rig}"], "nope.json"),
+    }
+
+
+CALIB = _calib_cases()
+
+
+@pytest.mark.parametrize("case", list(CALIB))
+def test_calibrate_fault(case, world, calib_world, tmp_path, capfd):
+    cmd, argv, protected, want_rc, words = CALIB[case](world, calib_world, tmp_path)
+    before = snapshot(*protected)
+    rc = run_main(cmd, argv)
+    expect_one_line(capfd, rc, want_rc, words)
+    assert snapshot(*protected) == before
+
+
+# ---------------------------------------------------------------- acquire and fabscan
+
+def _acquire_cases():
+    def case(argv, words, prep=None, rc=2, gone=None):
+        def make(world, tmp):
+            if prep is not None:
+                prep(world, tmp)
+            return ["acquire", [a.format(tmp=tmp, scan=world["scan"], result=world["result"]) for a in argv],
+                    [world["scan"], world["result"]], rc, words, gone and Path(gone.format(tmp=tmp))]
+        return make
+
+    return {
+        "degrees 1e12": case(["scan", "--degrees", "1e12", "-o", "{tmp}/c"], "at most 360", gone="{tmp}/c"),
+        "degrees -90": case(["scan", "--degrees", "-90", "-o", "{tmp}/c"], "must be positive", gone="{tmp}/c"),
+        "degrees nan": case(["scan", "--degrees", "nan", "-o", "{tmp}/c"], "finite", gone="{tmp}/c"),
+        "steps 100000": case(["scan", "--preset", "small", "--steps", "100000", "-o", "{tmp}/c"],
+                             "more turntable positions", gone="{tmp}/c"),
+        "steps 0": case(["scan", "--steps", "0", "-o", "{tmp}/c"], "at least 1", gone="{tmp}/c"),
+        "poses 0": case(["camera-calibration", "--poses", "0", "-o", "{tmp}/c"], "at least 1", gone="{tmp}/c"),
+        "laser steps junk": case(["scan", "--laser-steps", "a,b", "-o", "{tmp}/c"], "integers", gone="{tmp}/c"),
+        "size 0x0": case(["scan", "--size", "0x0", "-o", "{tmp}/c"], "1..16384", gone="{tmp}/c"),
+        "bad device": case(["scan", "--device", "usb", "-o", "{tmp}/c"], "sim, serial", gone="{tmp}/c"),
+        "serial port missing": case(["scan", "--device", "serial:/dev/ttyNOPE", "-o", "{tmp}/c"], "/dev/ttyNOPE",
+                                    gone="{tmp}/c"),
+        "scene missing": case(["scan", "--scene", "{tmp}/nope.toml", "-o", "{tmp}/c"], "nope.toml", gone="{tmp}/c"),
+        "resume nothing": case(["scan", "--resume", "-o", "{tmp}/c"], "no capture to resume", gone="{tmp}/c"),
+        "resume other steps": case(["scan", "--resume", "--steps", "80", "-o", "{scan}"], "its own options"),
+        "resume other seed": case(["scan", "--resume", "--seed", "5", "-o", "{scan}"], "its own seed"),
+        "resume and overwrite": case(["scan", "--resume", "--overwrite", "-o", "{scan}"], "give one of them"),
+        "capture exists": case(["scan", "-o", "{scan}"], "--overwrite"),
+        "output is a file": case(["scan", "-o", "{tmp}/f"], "is a file", lambda w, t: (t / "f").write_text("x")),
+        "resume calibration kind": case(["laser-calibration", "--resume", "-o", "{scan}"], "not a laser-calibration"),
+    }
+
+
+ACQUIRE = _acquire_cases()
+
+
+@pytest.mark.parametrize("case", list(ACQUIRE))
+def test_acquire_fault(case, world, tmp_path, capfd):
+    cmd, argv, protected, want_rc, words, gone = ACQUIRE[case](world, tmp_path)
+    before = snapshot(*protected)
+    rc = run_main(cmd, argv)
+    expect_one_line(capfd, rc, want_rc, words)
+    assert snapshot(*protected) == before
+    if gone is not None:
+        assert not gone.exists(), f"{gone} was left behind"
+
+
+def test_resume_retakes_a_deleted_frame(world, tmp_path, capfd):
+    cap = copy_capture(world["scan"], tmp_path / "cap")
+    doc = json.loads((cap / "capture.json").read_text())
+    victim = cap / doc["frames"][4]["file"]
+    want = victim.read_bytes()
+    victim.unlink()
+    rc = run_main("acquire", ["scan", "--resume", "-o", str(cap)])
+    out, err = capfd.readouterr()
+    assert rc == 0, err
+    assert f"frames taken (resumed after 4)" in out
+    assert victim.read_bytes() == want  # the simulator is deterministic: the same frame again
+
+
+def _fabscan_cases():
+    def bad_ref(world, tmp):
+        (tmp / "ref.toml").write_text('format = "fabscan.object/1"\ntype = "truncated_cone"\nheight_mm = "tall"\n')
+
+    return {
+        "demo over a capture": (["demo", "--quick", "-o", "{scan}"], "--overwrite", None, None),
+        "demo over a reconstruction": (["demo", "--quick", "-o", "{result}"], "--overwrite", None, None),
+        "scan bad reference": (["scan", "--preset", "small", "-o", "{tmp}/o", "--reference", "{tmp}/ref.toml"],
+                               "ref.toml", bad_ref, "{tmp}/o"),
+        "scan no scanner": (["scan", "--device", "serial:/dev/ttyNOPE", "--board", "chessboard:9x6:15mm", "-o",
+                             "{tmp}/o"], "/dev/ttyNOPE", None, "{tmp}/o"),
+        "scan calibration missing": (["scan", "-o", "{tmp}/o", "--calibration", "{tmp}"], "holds no", None, "{tmp}/o"),
+        "scan bad resolution": (["scan", "-o", "{tmp}/o", "--resolution", "ultra"], "resolution", None, "{tmp}/o"),
+    }
+
+
+FABSCAN = _fabscan_cases()
+
+
+@pytest.mark.parametrize("case", list(FABSCAN))
+def test_fabscan_fault(case, world, tmp_path, capfd):
+    argv, words, prep, gone = FABSCAN[case]
+    if prep is not None:
+        prep(world, tmp_path)
+    argv = [a.format(tmp=tmp_path, scan=world["scan"], result=world["result"]) for a in argv]
+    before = snapshot(world["scan"], world["result"])
+    rc = run_main("fabscan", argv)
+    expect_one_line(capfd, rc, 2, words)
+    assert snapshot(world["scan"], world["result"]) == before
+    if gone is not None:
+        assert not Path(gone.format(tmp=tmp_path)).exists()
