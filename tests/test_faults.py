@@ -528,3 +528,159 @@ def test_fabscan_fault(case, world, tmp_path, capfd):
     assert snapshot(world["scan"], world["result"]) == before
     if gone is not None:
         assert not Path(gone.format(tmp=tmp_path)).exists()
+
+
+# ---------------------------------------------------------------- killed at random moments
+
+class ForkServer:
+    """tests/fault_server.py: runs a command in a forked child; the test may SIGKILL it after ``delay`` s."""
+
+    def __init__(self) -> None:
+        env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.p = subprocess.Popen([sys.executable, str(REPO / "tests" / "fault_server.py")], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+
+    def run(self, cmd: str, argv: list[str], delay: float | None = None) -> tuple[int, bool, float]:
+        """(exit status or -signal, whether it was killed, seconds it ran)."""
+        t0 = time.monotonic()
+        self.p.stdin.write(json.dumps({"cmd": cmd, "argv": argv}) + "\n")
+        self.p.stdin.flush()
+        pid = json.loads(self.p.stdout.readline())["pid"]
+        killed = False
+        if delay is not None:
+            time.sleep(delay)
+            try:
+                os.kill(pid, signal.SIGKILL)
+                killed = True
+            except ProcessLookupError:
+                pass
+        status = json.loads(self.p.stdout.readline())["status"]
+        took = time.monotonic() - t0
+        if os.WIFSIGNALED(status):
+            return -os.WTERMSIG(status), killed, took
+        return os.WEXITSTATUS(status), False, took
+
+    def close(self) -> None:
+        self.p.stdin.close()
+        self.p.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def fork_server():
+    s = ForkServer()
+    yield s
+    s.close()
+
+
+def _delays(rng: np.random.Generator, n: int, full: float) -> list[float]:
+    """Half of them anywhere in the run, half about its end, where the files are published."""
+    return [float(rng.uniform(0, full)) if i % 2 else float(rng.uniform(0.7 * full, 1.0 * full))
+            for i in range(n)]
+
+
+def _no_leftovers(folder: Path) -> None:
+    left = [p.name for p in folder.iterdir() if p.name.startswith(".") and p.name != ".fabscan.lock"]
+    assert not left, f"left behind in {folder}: {left}"
+
+
+def kill_reconstruct(world, tmp_path, fork_server, n: int, seed: int) -> dict[str, int]:
+    from reconstruct.scan import RESULT_NAMES, check_result
+
+    out = tmp_path / "out"
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    base = [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet", "--no-mesh", "--workers", "2"]
+    for _ in range(2):  # the second run's time is a run's time (the first one warms the caches)
+        rc, _, full = fork_server.run("reconstruct", base + ["--lower-limit", "1"])
+        assert rc == 0
+    rng = np.random.default_rng(seed)
+    seen = {"killed": 0, "finished": 0, "old": 0, "new": 0}
+    for i, delay in enumerate(_delays(rng, n, full)):
+        limit = ["--lower-limit", "2" if i % 2 == 0 else "1"]
+        want_new = 2.0 if i % 2 == 0 else 1.0
+        rc, killed, _ = fork_server.run("reconstruct", base + limit, delay)
+        assert killed or rc == 0, f"run {i} ended with {rc}"
+        seen["killed" if killed else "finished"] += 1
+        report = check_result(out)  # completes a publication the kill interrupted, then checks every file
+        got = report["filters"]["lower_limit_mm"]
+        seen["new" if got == want_new else "old"] += 1
+        assert set(p.name for p in out.iterdir() if p.name in RESULT_NAMES) == {"points.ply", "reconstruct-report.json"}
+    rc, _, _ = fork_server.run("reconstruct", base + ["--lower-limit", "1"])
+    assert rc == 0
+    check_result(out)
+    _no_leftovers(out)
+    return seen
+
+
+@pytest.fixture(scope="module")
+def laser_captures(world):
+    """A small simulated laser-calibration capture, and a copy without one pose's stripes (another result)."""
+    from acquire.sim import simulate_capture
+
+    a = world["dir"] / "laser-a"
+    if not a.exists():
+        simulate_capture("laser-calibration", a, preset="small")
+    b = world["dir"] / "laser-b"
+    if not b.exists():
+        def drop(doc):
+            steps = sorted({f["turntable_step"] for f in doc["frames"]})
+            doc["frames"] = [f for f in doc["frames"] if not (f["role"] == "laser" and f["turntable_step"] == steps[0])]
+        copy_capture(a, b, drop)
+    return a, b
+
+
+def kill_calibrate(world, laser_captures, tmp_path, fork_server, n: int, seed: int) -> dict[str, int]:
+    from calib.fileformat import read_image
+    from calib.rig import read_rig
+
+    out = tmp_path / "cal"
+    out.mkdir(parents=True)
+    shutil.copy(world["camera"], out / "camera.cameramodel")
+
+    def argv(cap):
+        return ["laser", str(cap), "--camera", str(out / "camera.cameramodel"), "-o", str(out / "rig.json")]
+
+    for _ in range(2):
+        rc, _, full = fork_server.run("calibrate", argv(laser_captures[0]))
+        assert rc == 0
+    rng = np.random.default_rng(seed)
+    seen = {"killed": 0, "finished": 0}
+    for i, delay in enumerate(_delays(rng, n, full)):
+        rc, killed, _ = fork_server.run("calibrate", argv(laser_captures[i % 2]), delay)
+        assert killed or rc == 0, f"run {i} ended with {rc}"
+        seen["killed" if killed else "finished"] += 1
+        rig = read_rig(out / "rig.json")  # completes a publication the kill interrupted
+        report = json.loads((out / "laser-report.json").read_text())
+        for las in rig.lasers:  # the report and the rig are of one run
+            assert np.allclose(report["lasers"][str(las.id)]["plane"], las.plane, atol=1e-12, rtol=0)
+        read_image(out / "laser-report.png")
+    _no_leftovers(out)
+    return seen
+
+
+@pytest.fixture(scope="module")
+def tiny_scan(world):
+    """A scan of three turntable positions: a run short enough to be killed many times."""
+    from acquire.sim import simulate_capture
+
+    d = world["dir"] / "tiny"
+    if not d.exists():
+        simulate_capture("scan", d, preset="small", scan_positions=3)
+    return {**world, "scan": d}
+
+
+def test_kill_reconstruct_at_random_moments(tiny_scan, tmp_path, fork_server):
+    seen = kill_reconstruct(tiny_scan, tmp_path, fork_server, n=8, seed=1)
+    assert seen["killed"] >= 3 and seen["old"] + seen["new"] == 8
+
+
+def test_kill_calibrate_at_random_moments(world, laser_captures, tmp_path, fork_server):
+    seen = kill_calibrate(world, laser_captures, tmp_path, fork_server, n=4, seed=2)
+    assert seen["killed"] >= 2
+
+
+@pytest.mark.slow
+def test_kill_reconstruct_and_calibrate_many_times(tiny_scan, laser_captures, tmp_path, fork_server):
+    a = kill_reconstruct(tiny_scan, tmp_path / "r", fork_server, n=60, seed=11)
+    b = kill_calibrate(tiny_scan, laser_captures, tmp_path / "c", fork_server, n=50, seed=12)
+    print(f"reconstruct: {a}; calibrate laser: {b}")
+    assert a["killed"] + b["killed"] >= 50, (a, b)
