@@ -321,6 +321,14 @@ def run_acquire(args: argparse.Namespace, progress: "Progress | None" = None) ->
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while parsing or loading, before the command's edge is set up
+        print("acquire: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     from calib.errors import run_user_command

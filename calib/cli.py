@@ -313,6 +313,14 @@ def _run_import(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while parsing or loading, before the command's edge is set up
+        print("calibrate: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog="calibrate", description="Calibrate the parts of a turntable laser scanner.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_camera(sub)

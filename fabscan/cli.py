@@ -14,6 +14,14 @@ RUN_FILE = "fabscan-run.json"
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while parsing or loading, before the command's edge is set up
+        print("fabscan: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog="fabscan", description="Run the FabScan toolkit's stages end to end.")
     sub = parser.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="the whole pipeline on the built-in simulated scanner, scored against its truth")

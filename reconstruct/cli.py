@@ -79,6 +79,14 @@ def _accuracy(argv: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while the modules load, before the command's edge is set up
+        print(f"{PROG}: interrupted (nothing written)", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "accuracy":
         return _accuracy(argv[1:])

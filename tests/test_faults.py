@@ -653,6 +653,8 @@ def kill_calibrate(world, laser_captures, tmp_path, fork_server, n: int, seed: i
         for las in rig.lasers:  # the report and the rig are of one run
             assert np.allclose(report["lasers"][str(las.id)]["plane"], las.plane, atol=1e-12, rtol=0)
         read_image(out / "laser-report.png")
+    rc, _, _ = fork_server.run("calibrate", argv(laser_captures[0]))  # the next run removes a killed one's files
+    assert rc == 0
     _no_leftovers(out)
     return seen
 
