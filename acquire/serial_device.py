@@ -417,6 +417,10 @@ class SerialDevice:
 def _reason(e: BaseException) -> str:
     """The last line of an exception's message, for one-line errors."""
     text = str(e).strip() or type(e).__name__
+    if isinstance(getattr(e, "errno", None), int) and e.errno > 0:  # pyserial's "[Errno 2] could not open port..."
+        import os
+
+        return os.strerror(e.errno)
     if "returned no data" in text:  # pyserial's words for a port that went away
         return "the device disconnected"
     return text.splitlines()[-1]
