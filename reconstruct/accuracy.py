@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from acquire.sim.objects import ReferenceObject, load_object, mesh_distance
+from calib.objects import ReferenceObject, load_object, mesh_distance
 from calib.errors import FabScanError, FormatError
 
 __all__ = [
@@ -744,7 +744,7 @@ class Truth:
 
         mesh = self.mesh
         if mesh is None:
-            from acquire.sim.objects import object_mesh
+            from calib.objects import object_mesh
 
             assert self.object is not None
             mesh = object_mesh(self.object)

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from acquire.capture import Capture, Frame, read_capture
+from calib.capture import Capture, Frame, read_capture
 from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
 from calib.fileformat import FolderLock, OutputError, Publication, cannot_write, write_json_atomic
