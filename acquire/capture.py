@@ -15,3 +15,4 @@ from calib.capture import (  # noqa: F401  (re-exported)
     laser_colour_name,
     read_capture,
 )
+from calib.fileformat import read_image  # noqa: F401  (re-exported)

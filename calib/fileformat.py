@@ -93,8 +93,9 @@ def cannot_write(path: Path | str, e: OSError) -> OutputError:
 # ---------------------------------------------------------------- images
 
 def read_image(path: Path | str, flags: int | None = None):  # -> np.ndarray
-    """Decode an image file (OpenCV flags, default IMREAD_UNCHANGED); a missing, unreadable, truncated or
-    undecodable file is a one-line :class:`FormatError` naming it.
+    """Decode an image file as OpenCV's ``imread(path, flags)`` would (BGR channel order; default
+    IMREAD_UNCHANGED); a missing, unreadable, truncated or undecodable file is a one-line
+    :class:`FormatError` naming it. A PNG read unchanged is decoded by imagecodecs (twice as fast).
 
     A PNG must end with its IEND chunk and a JPEG with its end-of-image marker: OpenCV decodes a truncated
     file of either into an image whose missing part is grey (and prints a warning), which would pass for a
@@ -117,7 +118,23 @@ def read_image(path: Path | str, flags: int | None = None):  # -> np.ndarray
         raise FormatError(f"{path}: truncated PNG ({len(data)} bytes, no end chunk): the file was cut short")
     if data.startswith(b"\xff\xd8") and b"\xff\xd9" not in data[-64:]:
         raise FormatError(f"{path}: truncated JPEG ({len(data)} bytes, no end marker): the file was cut short")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    flags = cv2.IMREAD_UNCHANGED if flags is None else flags
+    if flags == cv2.IMREAD_UNCHANGED and data.startswith(b"\x89PNG"):
+        # imagecodecs (zlib-ng and libpng's filters, without OpenCV's copies): half the time of cv2.imread on
+        # 1280x960 frames, grey or colour (bench/bench_reconstruct.py); its RGB(A) turned to BGR(A)
+        try:
+            import imagecodecs
+
+            img = imagecodecs.png_decode(data)
+        except Exception:  # not a PNG imagecodecs reads: OpenCV decides
+            img = None
+        if img is not None:
+            if img.ndim == 3 and img.shape[2] in (3, 4):  # cvtColor: 10x faster than numpy's fancy index
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR if img.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+            elif img.ndim == 3 and img.shape[2] == 1:
+                img = img[:, :, 0]
+            return img
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None:
         raise FormatError(f"{path}: not a readable image")
     return img

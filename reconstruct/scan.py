@@ -10,9 +10,11 @@ frames, extract the stripe, triangulate and colour it, and return only the point
 unit, so memory stays at a few frames per worker whatever the length of the scan.
 
 All points are in the turntable frame at step 0, mm (origin where the axis meets the table, z up).
-Output files go into a temporary folder inside ``out_dir`` and are published as one at the end (a journalled
-set of renames, :class:`calib.fileformat.Publication`); on any failure the temporary folder is removed, so
-nothing half-written is left behind, and an earlier result stays whole. Workers stop on any error and on Ctrl-C
+Output files are written into a temporary folder inside ``out_dir`` and published with journalled renames
+(:class:`calib.fileformat.Publication`): the points as soon as they are ready (an earlier run's report and
+mesh removed with them), then the mesh and the report as one, the report last; the report names this run's
+files with their sizes and SHA-256, and a folder without one holds an unfinished run. On any failure the
+temporary folder is removed, so nothing half-written is left behind. Workers stop on any error and on Ctrl-C
 before it goes on (:func:`ordered_map`).
 """
 
@@ -56,9 +58,7 @@ __all__ = [
 ]
 
 REPORT_FORMAT = "fabscan.reconstruct-report/1"
-POINT_FORMATS = {"ply": ("points.ply", False), "ply-ascii": ("points.ply", True),
-                 "pcd": ("points.pcd", False), "pts": ("points.pts", False)}
-MESH_FORMATS = {"stl": ("mesh.stl", False), "stl-ascii": ("mesh.stl", True), "obj": ("mesh.obj", False)}
+from reconstruct.formats import MESH_FORMATS, POINT_FORMATS  # noqa: E402  (re-exported)
 DEFAULT_ROI_RADIUS_MM = 100.0  # the FabScan turntable's radius
 
 
@@ -282,6 +282,7 @@ class _Unit:
     turntable_step: int
     pairs: tuple[tuple[Frame, Frame | None], ...]
     texture: Frame | None
+    images: dict[str, np.ndarray] | None = field(default=None, compare=False)  # by file: frames in memory (live)
 
 
 @dataclass
@@ -360,11 +361,15 @@ class _Worker:
         backgrounds: dict[str, np.ndarray] = {}
         pos, pix, frm, las, covs, noi, dim, seg = [], [], [], [], [], [], [], []
         pixels_in = dropped = estimated = 0
+        def image(f: Frame) -> np.ndarray:
+            held = None if unit.images is None else unit.images.get(f.file)
+            return held if held is not None else self.capture.image(f)
+
         for lf, bf in unit.pairs:
             t0 = time.perf_counter()
             if bf is not None and bf.file not in backgrounds:
-                backgrounds[bf.file] = self.capture.image(bf)
-            laser_img = self.capture.image(lf)
+                backgrounds[bf.file] = image(bf)
+            laser_img = image(lf)
             t1 = time.perf_counter()
             colour = self.colours.get(int(lf.laser), DEFAULT_LASER_COLOUR)
             line = extract_stripe(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
@@ -399,7 +404,7 @@ class _Worker:
         colors = None
         if unit.texture is not None and len(positions):
             t0 = time.perf_counter()
-            tex = self.capture.image(unit.texture)
+            tex = image(unit.texture)
             if unit.texture.turntable_step == unit.turntable_step:
                 uv = pixel  # the same table position: the same pixel sees the same point
             else:
@@ -538,30 +543,40 @@ def _triangulate_all(scan: ScanInput, options: ReconstructOptions, progress: _Pr
     """:func:`triangulate_capture` without the worst-direction sigma (the points keep their covariance;
     `reconstruct` takes the sigma along the normal from it once the normals are known)."""
     units = _units(scan, options.colour)
-    n_frames = len(scan.pairs)
     chunks: list[_UnitResult] = []
-    counts = {"laser_frames": n_frames, "turntable_steps": len(units), "stripe_pixels": 0,
-              "dropped_degenerate": 0, "triangulated": 0, "estimated_background": 0}
-    seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
+    points = 0
     t0 = time.perf_counter()
     own = progress is None
     progress = progress or _Progress(options.progress)
     with progress if own else _nullcontext():
-        task = progress.task("triangulate", n_frames, "0 points")
+        task = progress.task("triangulate", len(scan.pairs), "0 points")
         results = _map_units(scan, units, options)
         try:  # an error in the loop stops the workers now, not when its traceback is freed
             for res in results:
                 chunks.append(res)
-                counts["stripe_pixels"] += res.stripe_pixels
-                counts["dropped_degenerate"] += res.dropped_degenerate
-                counts["estimated_background"] += res.estimated_background
-                counts["triangulated"] += len(res.positions)
-                for k in seconds:
-                    seconds[k] += res.seconds.get(k, 0.0)
-                progress.update(task, advance=res.frames, info=f"{counts['triangulated']:,} points")
+                points += len(res.positions)
+                progress.update(task, advance=res.frames, info=f"{points:,} points")
         finally:
             results.close()
-    wall = time.perf_counter() - t0
+    return collect_units(scan, chunks, len(units), time.perf_counter() - t0)
+
+
+def collect_units(scan: ScanInput, chunks: list[_UnitResult], n_units: int, wall: float
+                  ) -> tuple[PointCloud, dict[str, Any]]:
+    """The raw cloud and the stage's counts from the work units' results (in turntable-step order), as
+    :func:`triangulate_capture` makes them; ``wall`` the stage's seconds. Raises FabScanError when no
+    laser line was found."""
+    n_frames = sum(c.frames for c in chunks)
+    counts = {"laser_frames": n_frames, "turntable_steps": n_units, "stripe_pixels": 0,
+              "dropped_degenerate": 0, "triangulated": 0, "estimated_background": 0}
+    seconds = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0}
+    for res in chunks:
+        counts["stripe_pixels"] += res.stripe_pixels
+        counts["dropped_degenerate"] += res.dropped_degenerate
+        counts["estimated_background"] += res.estimated_background
+        counts["triangulated"] += len(res.positions)
+        for k in seconds:
+            seconds[k] += res.seconds.get(k, 0.0)
     if counts["triangulated"] == 0 and counts["stripe_pixels"] > 0:
         raise FabScanError(f"{scan.rig_path}: the stripe was found ({counts['stripe_pixels']:,} pixels in {n_frames} "
                            "laser frames) but no camera ray meets a laser plane in front of the camera: the rig's "
@@ -810,7 +825,8 @@ def _mesh_depths(cloud: PointCloud, options: ReconstructOptions) -> list[int]:
 
 
 def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: Path | str,
-                        options: ReconstructOptions | None = None) -> ReconstructResult:
+                        options: ReconstructOptions | None = None,
+                        triangulated: tuple[PointCloud, dict[str, Any]] | None = None) -> ReconstructResult:
     """Reconstruct a scan capture with a rig into ``out_dir``: points, mesh and ``reconstruct-report.json``.
 
     Files (mm, turntable frame; see :data:`POINT_FORMATS`, :data:`MESH_FORMATS`): ``points.ply`` (or
@@ -824,6 +840,8 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     ``.reconstruct-*.part`` folder in it and published as one (:class:`calib.fileformat.Publication`):
     a run killed at any moment leaves the earlier result or the new one, never a mix; the report lists the
     result's files with their sizes and SHA-256 (:func:`check_result`).
+    ``triangulated``: the raw cloud and its stage's stats when they were made already (a live scan,
+    :mod:`reconstruct.live`); the capture is then not decoded again.
     """
     options = options or ReconstructOptions()
     options.check()
@@ -840,7 +858,7 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
             check_output_folder(out_dir, options.overwrite)  # again: under the lock, stale parts removed
             tmp = Path(tempfile.mkdtemp(prefix=".reconstruct-", suffix=".part", dir=out_dir))
             try:
-                return _run(scan, out_dir, tmp, options, seconds, t_start)
+                return _run(scan, out_dir, tmp, options, seconds, t_start, triangulated)
             finally:
                 shutil.rmtree(tmp, ignore_errors=True)
     except OSError as e:
@@ -875,15 +893,15 @@ def check_output_folder(out_dir: Path, overwrite: bool = False) -> None:
                            "so not replaced; give another folder, or --overwrite to replace them")
 
 
-def _publish(tmp: Path, out_dir: Path, names: list[str]) -> None:
-    """Move the result files ``names`` from ``tmp`` into ``out_dir`` as one (:class:`Publication`): the
-    report last, and every other result file of an earlier run removed, so that no old file passes for
-    this run's."""
+def _publish(tmp: Path, out_dir: Path, names: list[str], keep: list[str] = ()) -> None:
+    """Move the result files ``names`` from ``tmp`` into ``out_dir`` as one (:class:`Publication`), and remove
+    every other result file (but ``keep``, this run's already published), so that no file of an earlier run
+    passes for this run's."""
     with Publication(out_dir) as pub:
         for name in names:
             pub.add(tmp / name, out_dir / name)
         for name in RESULT_NAMES:
-            if name not in names and (out_dir / name).exists():
+            if name not in names and name not in keep and (out_dir / name).exists():
                 pub.remove(out_dir / name)
 
 
@@ -933,12 +951,12 @@ def _without_dimmed(cloud: PointCloud) -> PointCloud:
 
 
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
-         t_start: float) -> ReconstructResult:
+         t_start: float, triangulated: tuple[PointCloud, dict[str, Any]] | None = None) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
     from reconstruct.mesh import camera_viewpoints, mesh_turntable_scan, orient_normals_to_viewpoints
 
     with _Progress(options.progress) as progress:
-        raw, stats = _triangulate_all(scan, options, progress)
+        raw, stats = triangulated if triangulated is not None else _triangulate_all(scan, options, progress)
         seconds.update(stats["seconds"])
         counts = dict(stats["counts"])
         t = time.perf_counter()
@@ -994,7 +1012,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         fmt_name, ascii_pts = POINT_FORMATS[options.point_format]
         t = time.perf_counter()
         write_point_cloud(tmp / fmt_name, cloud, ascii=ascii_pts)
+        # the points are published before the mesh is made (a live scan's are ready at once), with the earlier
+        # run's report and other result files removed, so that the report, written last, names this run's files
+        _publish(tmp, out_dir, [fmt_name])
+        points_path = out_dir / fmt_name
         seconds["write_points"] = time.perf_counter() - t
+        seconds["points_ready"] = time.perf_counter() - t_start
 
         mesh = None
         mesh_info: dict[str, Any] = {"requested": options.mesh}
@@ -1068,11 +1091,11 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "parallel": options.parallel,
         "seconds": seconds,
     }
-    names = [fmt_name] + ([mesh_name] if mesh_name is not None else [])
-    report["files"] = file_digests(tmp, names)  # the report is the result's manifest: what belongs to it
+    names = [REPORT_NAME] + ([mesh_name] if mesh_name is not None else [])
+    report["files"] = file_digests(out_dir, [fmt_name])  # the report is the result's manifest: what belongs to it
+    report["files"].update(file_digests(tmp, names[1:]))
     write_json_atomic(tmp / REPORT_NAME, report)
-    _publish(tmp, out_dir, names + [REPORT_NAME])
-    points_path = out_dir / fmt_name
+    _publish(tmp, out_dir, names, keep=[fmt_name])
     mesh_path = None if mesh_name is None else out_dir / mesh_name
     return ReconstructResult(points_path, mesh_path, out_dir / REPORT_NAME, cloud, mesh, report, meshed)
 
