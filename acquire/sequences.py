@@ -305,7 +305,8 @@ def run_capture(
     made = not out.exists()
     with FolderLock(out, f"acquire {kind}"):
         try:
-            return _run_capture(kind, device, out, options, board, resume, overwrite, on_frame, progress, stop_after)
+            return _run_capture(kind, device, out, options, board, resume, overwrite, on_frame, on_image, progress,
+                                stop_after)
         except BaseException:
             if not resume:
                 _remove_if_empty(out, made)
@@ -334,6 +335,7 @@ def _remove_if_empty(out: Path, made: bool) -> None:
 
 def _run_capture(kind: str, device: Scanner, out: Path, options: SequenceOptions | None, board: BoardSpec | None,
                  resume: bool, overwrite: bool, on_frame: Callable[[Frame, Shot], None] | None,
+                 on_image: Callable[[Frame, np.ndarray], None] | None,
                  progress: Callable[[int, int], None] | None, stop_after: int | None) -> CaptureSummary:
     t0 = time.monotonic()
     if resume:

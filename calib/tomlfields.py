@@ -15,6 +15,8 @@ from calib.errors import FormatError
 from calib.fileformat import read_text
 
 _MISSING = object()
+MAX_MAGNITUDE = 1e7
+"""No entry of a vector is larger (mm, px, degrees: 10 km is no scanner's)."""
 
 
 def read_toml(path: Path | str) -> dict[str, Any]:
@@ -96,6 +98,8 @@ class Fields:
         a = np.asarray(v, dtype=float)
         if not np.all(np.isfinite(a)):
             raise self.fail(key, "must be finite")
+        if np.any(np.abs(a) > MAX_MAGNITUDE):
+            raise self.fail(key, f"must be within ±{MAX_MAGNITUDE:g} in every entry, got {v!r}")
         if lo is not None and np.any(a < lo):
             raise self.fail(key, f"must be at least {lo:g} in every entry, got {v!r}")
         return a

@@ -28,6 +28,9 @@ MAX_STEPS_PER_REVOLUTION = 10_000_000
 MAX_IMAGE_SIDE = 65_535
 """Largest image side a capture or camera model may state (px)."""
 
+MAX_MAGNITUDE = 1e7
+"""Largest entry of a vector in a document (mm, px: 10 km is no scanner's)."""
+
 MAX_STEP = 2**53
 """Largest magnitude of a step count (an integer a JSON reader keeps exactly)."""
 
@@ -195,6 +198,8 @@ def check_vector(v: Any, n: int, path: Path | str, key: str, nonzero: bool = Fal
     a = np.asarray(v, dtype=float)
     if not np.all(np.isfinite(a)):
         raise FormatError(f"{path}: {key} = {show(v)}: must be finite (no NaN or infinity)")
+    if np.any(np.abs(a) > MAX_MAGNITUDE):
+        raise FormatError(f"{path}: {key} = {show(v)}: must be within ±{MAX_MAGNITUDE:g} in every entry")
     if nonzero and not np.linalg.norm(a[:3]) > 1e-12:
         raise FormatError(f"{path}: {key} = {show(v)}: is a zero vector (it must give a direction)")
     if nonzero and not np.isfinite(np.linalg.norm(a[:3])):

@@ -67,10 +67,11 @@ def mutated(draw, base: dict, keep: tuple[str, ...] = ("format",)) -> dict:
     return doc
 
 
-def _one_line(e: FormatError, path: Path) -> None:
+def _one_line(e: FormatError, path: Path, referenced: tuple[str, ...] = ()) -> None:
+    """One line, naming the file (or a file it refers to: a scene's object file)."""
     msg = str(e)
     assert "\n" not in msg, msg
-    assert msg.startswith(str(path)), msg
+    assert msg.startswith((str(path),) + referenced), msg
 
 
 def _write_json(name: str, doc: Any) -> Path:
@@ -368,7 +369,7 @@ def test_scene_loader(doc):
     try:
         scene = load_scene(path, "small")
     except FormatError as e:
-        _one_line(e, path)
+        _one_line(e, path, (str(REPO / "datasets"),))
         return
     rig = scene.rig(d / "camera.cameramodel")
     _check_rig(rig)

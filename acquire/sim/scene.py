@@ -346,7 +346,10 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
     obj = None
     if f.has("object"):
         o = f.table("object")
-        ref = load_object((path.parent / o.string("file")).resolve())
+        ref_path = (path.parent / o.string("file")).resolve()
+        if not ref_path.is_file():
+            raise o.fail("file", f"names {ref_path}, which is not a reference object file (.toml)")
+        ref = load_object(ref_path)
         offset = o.vector("offset_mm", 2, [0.0, 0.0])
         yaw = o.number("yaw_deg", 0.0)
         tilt = o.number("tilt_deg", 0.0, lo=0.0, hi=30.0)
