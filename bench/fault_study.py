@@ -328,7 +328,10 @@ def cases() -> list[Case]:
                                                             "--quiet", "--no-mesh"], env=w.env, cwd=w.tree,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         (d / "first.pid").write_text(str(first_run.pid))
-        time.sleep(4.0)
+        t0 = time.monotonic()  # until the first run is at work in the folder (it locks it, or makes its part)
+        while time.monotonic() - t0 < 30 and first_run.poll() is None and not (
+                (d / "out" / ".fabscan.lock").exists() or any((d / "out").glob(".reconstruct-*.part"))):
+            time.sleep(0.05)
         return ["reconstruct", str(w.scan), "--rig", str(w.rig), "-o", str(d / "out"), "--quiet", "--no-mesh"]
     out.append(Case("reconstruct", "second run into a folder a run is writing", race))
 

@@ -44,6 +44,27 @@ def describe_os_error(e: OSError) -> str:
     return f"{name}: {reason}"
 
 
+def load_modules(*names: str) -> None:
+    """Import modules with Ctrl-C held back until they are loaded: some libraries catch every exception
+    while importing their optional parts (a KeyboardInterrupt then vanishes and the command runs on), and
+    an interrupt inside a JIT compile can leave a library that crashes at exit. A Ctrl-C pressed meanwhile
+    arrives when the imports are done, as a KeyboardInterrupt at the command's edge."""
+    import importlib
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        for name in names:
+            importlib.import_module(name)
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        for name in names:
+            importlib.import_module(name)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+
+
 def run_user_command(prog: str, fn: Callable[[], int], interrupted: str = "interrupted") -> int:
     """Run a command's body at the user's edge: a :class:`FabScanError` becomes one line
     ``prog: error: ...`` and exit status 2, an ``OSError`` one line and 1, Ctrl-C one line

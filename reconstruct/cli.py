@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from calib.cli_args import ArgumentParser, integer, number
-from calib.errors import run_user_command
+from calib.errors import load_modules, run_user_command
 
 PROG = "reconstruct"
 
@@ -91,6 +91,16 @@ def _main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "accuracy":
         return _accuracy(argv[1:])
     args = _parser().parse_args(argv)
+
+    def body() -> int:
+        load_modules("reconstruct.scan", "reconstruct.stripe_fit", "reconstruct.export",
+                     *(("reconstruct.mesh", "trimesh") if args.mesh else ()))
+        return _reconstruct(args)
+
+    return run_user_command(PROG, body, interrupted="interrupted (nothing written)")
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
     from reconstruct.scan import ReconstructOptions, reconstruct_capture
 
     options = ReconstructOptions(
@@ -104,16 +114,13 @@ def _main(argv: list[str] | None = None) -> int:
         progress=False if args.quiet else None, overwrite=args.overwrite,
     )
 
-    def body() -> int:
-        result = reconstruct_capture(args.capture, args.rig, args.output, options)
-        print(summary(result))
-        if not result.mesh_ok:
-            print(f"{PROG}: error: the mesh failed its check and was not written: "
-                  + "; ".join(result.mesh.check.problems()), file=sys.stderr)
-            return 1
-        return 0
-
-    return run_user_command(PROG, body, interrupted="interrupted (nothing written)")
+    result = reconstruct_capture(args.capture, args.rig, args.output, options)
+    print(summary(result))
+    if not result.mesh_ok:
+        print(f"{PROG}: error: the mesh failed its check and was not written: "
+              + "; ".join(result.mesh.check.problems()), file=sys.stderr)
+        return 1
+    return 0
 
 
 def summary(result) -> str:
