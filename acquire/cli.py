@@ -361,6 +361,10 @@ def _main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         try:
+            from calib.errors import load_modules
+
+            load_modules("acquire.sequences", *(("acquire.sim",) if args.device in (None, "sim") else ()),
+                         *(("reconstruct.live", "reconstruct.scan") if getattr(args, "rig", None) else ()))
             device, summary, live = run_acquire(args)
         except KeyboardInterrupt:
             print(f"acquire: interrupted{_kept(args) or '; nothing was written'}{getattr(args, 'partial', '')}",

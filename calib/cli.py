@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from calib.cli_args import ArgumentParser, integer, number
-from calib.errors import run_user_command
+from calib.errors import load_modules, run_user_command
 from calib.validate import MAX_STEPS_PER_REVOLUTION
 
 
@@ -342,7 +342,15 @@ def _main(argv: list[str] | None = None) -> int:
     _add_rig(sub)
     _add_import(sub)
     args = parser.parse_args(argv)
-    return run_user_command(f"calibrate {args.command}", lambda: args.func(args))
+    modules = {"camera": ("calib.camera_files", "matplotlib.pyplot"), "laser": ("calib.rig_files", "matplotlib.pyplot"),
+               "turntable": ("calib.rig_files", "matplotlib.pyplot"), "rig": ("calib.rig_joint",),
+               "import": ("calib.calibration_import",)}.get(args.command, ())
+
+    def body() -> int:
+        load_modules(*modules)  # Ctrl-C held back while they load (calib.errors.load_modules)
+        return args.func(args)
+
+    return run_user_command(f"calibrate {args.command}", body)
 
 
 if __name__ == "__main__":

@@ -584,6 +584,8 @@ def _no_leftovers(folder: Path) -> None:
 
 
 def kill_reconstruct(world, tmp_path, fork_server, n: int, seed: int) -> dict[str, int]:
+    from calib.fileformat import recover_folder
+    from reconstruct.accuracy import load_scan
     from reconstruct.scan import RESULT_NAMES, check_result
 
     out = tmp_path / "out"
@@ -593,17 +595,25 @@ def kill_reconstruct(world, tmp_path, fork_server, n: int, seed: int) -> dict[st
         rc, _, full = fork_server.run("reconstruct", base + ["--lower-limit", "1"])
         assert rc == 0
     rng = np.random.default_rng(seed)
-    seen = {"killed": 0, "finished": 0, "old": 0, "new": 0}
+    seen = {"killed": 0, "finished": 0, "old": 0, "new": 0, "unfinished": 0}
     for i, delay in enumerate(_delays(rng, n, full)):
         limit = ["--lower-limit", "2" if i % 2 == 0 else "1"]
         want_new = 2.0 if i % 2 == 0 else 1.0
         rc, killed, _ = fork_server.run("reconstruct", base + limit, delay)
         assert killed or rc == 0, f"run {i} ended with {rc}"
         seen["killed" if killed else "finished"] += 1
-        report = check_result(out)  # completes a publication the kill interrupted, then checks every file
+        recover_folder(out)  # what every reader does first: completes a publication the kill interrupted
+        names = {p.name for p in out.iterdir() if p.name in RESULT_NAMES}
+        if "reconstruct-report.json" not in names:
+            # killed between publishing the points and the report: an unfinished run, its points whole
+            assert names == {"points.ply"}, names
+            assert len(load_scan(out / "points.ply").points) > 100
+            seen["unfinished"] += 1
+            continue
+        report = check_result(out)  # every file the report lists, whole and the one it names
         got = report["filters"]["lower_limit_mm"]
         seen["new" if got == want_new else "old"] += 1
-        assert set(p.name for p in out.iterdir() if p.name in RESULT_NAMES) == {"points.ply", "reconstruct-report.json"}
+        assert names == {"points.ply", "reconstruct-report.json"}
     rc, _, _ = fork_server.run("reconstruct", base + ["--lower-limit", "1"])
     assert rc == 0
     check_result(out)
@@ -672,7 +682,7 @@ def tiny_scan(world):
 
 def test_kill_reconstruct_at_random_moments(tiny_scan, tmp_path, fork_server):
     seen = kill_reconstruct(tiny_scan, tmp_path, fork_server, n=8, seed=1)
-    assert seen["killed"] >= 3 and seen["old"] + seen["new"] == 8
+    assert seen["killed"] >= 3 and seen["old"] + seen["new"] + seen["unfinished"] == 8
 
 
 def test_kill_calibrate_at_random_moments(world, laser_captures, tmp_path, fork_server):
