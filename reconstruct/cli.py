@@ -10,7 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from calib.errors import run_user_command
+from calib.cli_args import ArgumentParser, integer, number
+from calib.errors import load_modules, run_user_command
 
 PROG = "reconstruct"
 
@@ -18,7 +19,7 @@ PROG = "reconstruct"
 def _parser() -> argparse.ArgumentParser:
     from reconstruct.formats import MESH_FORMATS, MESHERS, POINT_FORMATS
 
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog=PROG,
         description="Reconstruct a turntable laser scan: points (turntable frame, mm), a watertight mesh and "
                     "reconstruct-report.json. `reconstruct accuracy ...` compares a result with a reference.",
@@ -33,15 +34,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mesher", choices=MESHERS, default="range",
                    help="range: the scan's own range grid, measured vertices kept, holes closed inside their rims "
                         "(default); poisson: screened Poisson clipped to the scanned height (docs/meshing.md)")
-    p.add_argument("--mesh-depth", type=int, default=None,
+    p.add_argument("--mesh-depth", type=integer(4, 14), default=None,
                    help="Poisson octree depth (--mesher poisson; default: from the point spacing)")
     p.add_argument("--positive-octant", action="store_true", help="move the mesh to x, y, z >= 1 mm (STL rule)")
-    p.add_argument("--lower-limit", type=float, default=None, metavar="MM",
+    p.add_argument("--lower-limit", type=number(-1000.0, 1000.0), default=None, metavar="MM",
                    help="the table's stripe below this height goes (default 1 mm with --table-cut profile, where "
                         "an object's side is kept below it; 0.5 mm with --table-cut height)")
-    p.add_argument("--roi-radius", type=float, default=None, metavar="MM",
+    p.add_argument("--roi-radius", type=number(positive=True), default=None, metavar="MM",
                    help="region-of-interest cylinder radius about the axis (default 100 mm)")
-    p.add_argument("--roi-height", type=float, default=None, metavar="MM", help="ROI height (default unlimited)")
+    p.add_argument("--roi-height", type=number(positive=True), default=None, metavar="MM", help="ROI height (default unlimited)")
     p.add_argument("--table-cut", choices=("profile", "height"), default="profile",
                    help="how the table's stripe goes: 'profile' (default) drops the points below --lower-limit "
                         "where the stripe runs flat and keeps an object's side down to the plate; 'height' drops "
@@ -50,7 +51,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="where the table surface comes from: the rig's, unless it is a guess (auto, default), or "
                         "the scan's own stripe on the table (scan), or the rig's always (rig)")
     p.add_argument("--no-outliers", action="store_true", help="skip outlier removal")
-    p.add_argument("--outlier-std", type=float, default=None,
+    p.add_argument("--outlier-std", type=number(positive=True), default=None,
                    help="PCL's statistical outlier removal at this many std devs instead of the default rule "
                         "(points that no neighbouring turntable position confirms)")
     p.add_argument("--no-colour", action="store_true", help="do not colour points from texture frames")
@@ -58,11 +59,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-surface-scatter", action="store_true",
                    help="leave out of the sigma the extra scatter the points show about their neighbouring "
                         "stripes' surface (docs/reconstruct.md)")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="parallel workers (default: CPU count)")
+    p.add_argument("--workers", type=integer(1, 256), default=None, metavar="N", help="parallel workers (default: CPU count)")
     p.add_argument("--parallel", choices=("thread", "process"), default="thread", help="worker kind (default thread)")
     p.add_argument("--laser-colour", choices=("red", "green", "blue", "white"), default=None,
                    help="the lasers' colour, the signal colour frames are extracted on (default: what the "
                         "capture says, else the rig, else red)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace result files (points.ply, mesh.stl, ...) in -o that no earlier reconstruct run wrote")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -80,10 +83,28 @@ def _accuracy(argv: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while the modules load, before the command's edge is set up
+        print(f"{PROG}: interrupted (nothing written)", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "accuracy":
         return _accuracy(argv[1:])
     args = _parser().parse_args(argv)
+
+    def body() -> int:
+        load_modules("reconstruct.scan", "reconstruct.stripe_fit", "reconstruct.export",
+                     *(("reconstruct.mesh", "trimesh") if args.mesh else ()))
+        return _reconstruct(args)
+
+    return run_user_command(PROG, body, interrupted="interrupted (nothing written)")
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
     from reconstruct.scan import ReconstructOptions, reconstruct_capture
 
     options = ReconstructOptions(
@@ -95,19 +116,16 @@ def main(argv: list[str] | None = None) -> int:
         outlier_rule="statistical" if args.outlier_std is not None else "support",
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
         workers=args.workers, parallel=args.parallel, laser_colour=args.laser_colour,
-        progress=False if args.quiet else None,
+        progress=False if args.quiet else None, overwrite=args.overwrite,
     )
 
-    def body() -> int:
-        result = reconstruct_capture(args.capture, args.rig, args.output, options)
-        print(summary(result))
-        if not result.mesh_ok:
-            print(f"{PROG}: error: the mesh failed its check and was not written: "
-                  + "; ".join(result.mesh.check.problems()), file=sys.stderr)
-            return 1
-        return 0
-
-    return run_user_command(PROG, body, interrupted="interrupted (nothing written)")
+    result = reconstruct_capture(args.capture, args.rig, args.output, options)
+    print(summary(result))
+    if not result.mesh_ok:
+        print(f"{PROG}: error: the mesh failed its check and was not written: "
+              + "; ".join(result.mesh.check.problems()), file=sys.stderr)
+        return 1
+    return 0
 
 
 def summary(result) -> str:
