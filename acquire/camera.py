@@ -200,6 +200,13 @@ class OpenCVCamera:
             frame = cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)
         return frame
 
+    def set_exposure(self, exposure: float) -> float | None:
+        """Fix the exposure (driver units) from now on; what the camera reports back. The next grab settles."""
+        self.exposure = self._ask("exposure", float(exposure))
+        self.exposure_mode = "fixed"
+        self._changed = True
+        return self.exposure
+
     def invalidate(self) -> None:
         """Tell the camera the scene changed (a move, a laser or the light): the next grab settles."""
         self._changed = True

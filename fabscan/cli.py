@@ -30,8 +30,40 @@ def main(argv: list[str] | None = None) -> int:
     sc.add_argument("--resolution", help="scan resolution: lowest, low, normal, high, higher, overkill")
     sc.add_argument("--scene", help="simulated scene (with --device sim)")
     sc.add_argument("--preset", default="full", choices=("full", "small"), help="simulator preset")
+    _add_serve(sub)
     args = parser.parse_args(argv)
+    if args.command == "serve":
+        return run_user_command("fabscan serve", lambda: _serve(args))
     return run_user_command(f"fabscan {args.command}", lambda: _run(args))
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("serve", help="the scanner in a browser: preview, calibration wizard, scan, results",
+                       description="Start a local web server for the scanner (docs/serve.md) and print its address.")
+    s.add_argument("--device", default="sim", help="sim (default), serial (the first FabScan found) or serial:PORT")
+    s.add_argument("--camera", help="camera index or device path (real scanner; default 0)")
+    s.add_argument("--port", type=int, default=8000, help="port to listen on (default 8000)")
+    s.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1, this machine only); any other needs the token printed")
+    s.add_argument("--workdir", type=Path, default=Path("fabscan-work"),
+                   help="folder for captures, calibration and scans (default ./fabscan-work)")
+    s.add_argument("--board", help="calibration board of a real scanner, e.g. chessboard:9x6:15mm")
+    s.add_argument("--scene", type=Path, help="simulated scene (with --device sim; default the cone)")
+    s.add_argument("--preset", default="full", choices=("full", "small"), help="simulator preset (default full)")
+    s.add_argument("--seed", type=int, default=0, help="simulator noise seed")
+
+
+def _serve(args: argparse.Namespace) -> int:
+    if not (args.device in ("sim", "serial") or args.device.startswith("serial:")):
+        raise FabScanError(f"--device must be sim, serial or serial:PORT, not '{args.device}'")
+    if not 0 < args.port < 65536:
+        raise FabScanError(f"--port must be 1 to 65535, not {args.port}")
+    from fabscan.serve.app import ServeConfig
+    from fabscan.serve.server import serve
+
+    serve(ServeConfig(workdir=args.workdir, device=args.device, camera=args.camera, host=args.host, port=args.port,
+                      scene=args.scene, preset=args.preset, seed=args.seed, board=args.board))
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
