@@ -302,7 +302,7 @@ def create_app(config: ServeConfig) -> FastAPI:
     async def api_upload_reference(request: Request, name: str):
         from fabscan.serve.workfolder import NAME_RE
 
-        stem = Path(name).stem if name.endswith(".toml") else name
+        stem = name[:-5] if name.endswith(".toml") else name
         if not NAME_RE.match(stem):
             raise FabScanError(f"'{name[:80]}' is not a file name for a reference object (letters, digits, . _ -)")
         body = await request.body()
@@ -313,7 +313,7 @@ def create_app(config: ServeConfig) -> FastAPI:
         if source not in ("horus", "fabscanpi"):
             raise FabScanError(f"calibration source '{source[:40]}' is not one of horus, fabscanpi")
         if runner.current is not None:
-            raise Busy("a job is running: import the calibration when it is done")
+            raise Busy("the scanner is busy with a job: import the calibration when it is done")
         body = await request.body()
         return await run_in_threadpool(_import_calibration, work, flows, source, body)
 
@@ -394,8 +394,6 @@ def _stl_to_obj(stl: Path, obj: Path) -> None:
 def _save_reference(work: WorkFolder, stem: str, body: bytes) -> dict[str, Any]:
     """An uploaded reference object (a ``datasets/objects``-style TOML of a cone, cylinder or sphere), checked
     by the same loader as ``reconstruct accuracy --reference``, kept in ``uploads/``."""
-    import tempfile
-
     from reconstruct.accuracy import load_reference
 
     try:
@@ -403,13 +401,10 @@ def _save_reference(work: WorkFolder, stem: str, body: bytes) -> dict[str, Any]:
     except UnicodeDecodeError:
         raise FabScanError("the reference object is not a UTF-8 TOML file") from None
     work.uploads.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", suffix=".toml", dir=work.uploads, delete=False) as f:
-        f.write(text)
-        tmp = Path(f.name)
+    tmp = work.uploads / f"{stem}.upload.toml"  # its name is in the loader's messages
+    tmp.write_text(text)
     try:
         ref = load_reference(tmp)
-        if ref.type == "mesh":
-            raise FabScanError("an uploaded reference must be a cone, cylinder or sphere")
         tmp.replace(work.uploads / f"{stem}.toml")
     finally:
         tmp.unlink(missing_ok=True)
