@@ -48,6 +48,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--workdir", type=Path, default=Path("fabscan-work"),
                    help="folder for captures, calibration and scans (default ./fabscan-work)")
     s.add_argument("--board", help="calibration board of a real scanner, e.g. chessboard:9x6:15mm")
+    s.add_argument("--size", metavar="WxH", help="camera resolution of a real scanner (default 1280x960)")
     s.add_argument("--scene", type=Path, help="simulated scene (with --device sim; default the cone)")
     s.add_argument("--preset", default="full", choices=("full", "small"), help="simulator preset (default full)")
     s.add_argument("--seed", type=int, default=0, help="simulator noise seed")
@@ -58,11 +59,18 @@ def _serve(args: argparse.Namespace) -> int:
         raise FabScanError(f"--device must be sim, serial or serial:PORT, not '{args.device}'")
     if not 0 < args.port < 65536:
         raise FabScanError(f"--port must be 1 to 65535, not {args.port}")
+    size = None
+    if args.size:
+        try:
+            size = tuple(int(v) for v in args.size.lower().split("x"))
+            assert len(size) == 2 and min(size) > 0
+        except (ValueError, AssertionError):
+            raise FabScanError(f"--size must be WIDTHxHEIGHT, e.g. 1280x960, not '{args.size}'") from None
     from fabscan.serve.app import ServeConfig
     from fabscan.serve.server import serve
 
     serve(ServeConfig(workdir=args.workdir, device=args.device, camera=args.camera, host=args.host, port=args.port,
-                      scene=args.scene, preset=args.preset, seed=args.seed, board=args.board))
+                      scene=args.scene, preset=args.preset, seed=args.seed, board=args.board, size=size))
     return 0
 
 

@@ -48,7 +48,7 @@ DOWNLOADS = {"ply": ("points.ply", "application/octet-stream"), "stl": ("mesh.st
 @dataclass
 class ServeConfig:
     """How ``fabscan serve`` runs: the work folder, the device (``sim`` or ``serial[:PORT]``, ``camera``,
-    the simulator's ``scene``/``preset``/``seed``, the calibration ``board``), where it listens, the token
+    the simulator's ``scene``/``preset``/``seed``, a real camera's ``size`` and the calibration ``board``), where it listens, the token
     (None: generated when the bind is not local, none on a local one), the largest request body (bytes) and
     the points a live cloud shows at most."""
 
@@ -62,6 +62,7 @@ class ServeConfig:
     preset: str = "full"
     seed: int = 0
     board: str | None = None
+    size: tuple[int, int] | None = None
     max_body: int = 1 << 20
     live_points: int = 60_000
 
@@ -131,7 +132,7 @@ def create_app(config: ServeConfig) -> FastAPI:
     ``flows`` and ``config``."""
     work = WorkFolder(config.workdir)
     device = ServeDevice(config.device, config.camera, scene=config.scene, preset=config.preset, seed=config.seed,
-                         board=config.board)
+                         board=config.board, size=config.size)
     runner = JobRunner()
     flows = Flows(work, device, runner)
 

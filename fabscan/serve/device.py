@@ -74,14 +74,16 @@ class ServeDevice:
     """The device ``spec`` (``sim`` or ``serial[:PORT]``) with its preview.
 
     Simulator: ``scene`` (default the cone), ``preset`` (``full`` or ``small``), ``seed``. Real scanner:
-    ``camera`` (index or device path), ``board`` (the calibration board, e.g. ``chessboard:9x6:15mm``).
+    ``camera`` (index or device path), ``board`` (the calibration board, e.g. ``chessboard:9x6:15mm``), ``size``
+    (the camera resolution to ask for, default 1280x960).
     ``prompt(message)`` is how a real scanner asks the user to place the board (the running job's
     question on the page). A real scanner is opened on first use; a failure is kept as :attr:`error`
     (one line) and tried again on the next use.
     """
 
     def __init__(self, spec: str = "sim", camera: str | None = None, *, scene: Path | str | None = None,
-                 preset: str = "full", seed: int = 0, board: str | None = None, prompt=None) -> None:
+                 preset: str = "full", seed: int = 0, board: str | None = None, size: tuple[int, int] | None = None,
+                 prompt=None) -> None:
         if not (spec == "sim" or spec == "serial" or spec.startswith("serial:")):
             raise FabScanError(f"device must be sim, serial or serial:PORT, not '{spec}'")
         self.spec = spec
@@ -90,6 +92,7 @@ class ServeDevice:
         self.camera_source = camera
         self.scene, self.preset, self.seed = scene, preset, int(seed)
         self.board_text = board
+        self.size = tuple(size) if size is not None else (1280, 960)
         self._board: BoardSpec | None = parse_board(board) if board else None
         self.prompt = prompt
         self.lock = threading.RLock()  # held while the device is driven (preview grab, settings, job)
@@ -102,6 +105,7 @@ class ServeDevice:
         self.overlay_corners = True
         self.overlay_laser = True
         self.job_running = False
+        self.job_waiting = False  # the job waits for the user (to place the board): the preview runs meanwhile
         self._frame: tuple[int, bytes, dict[str, Any]] | None = None  # (seq, jpeg, meta)
         self._seq = 0
         self._watchers = 0
@@ -128,7 +132,7 @@ class ServeDevice:
                     from acquire.hardware import open_scanner
 
                     self.scanner = open_scanner(self.port, 0 if self.camera_source is None else self.camera_source,
-                                                prompt=self._ask)
+                                                size=self.size, prompt=self._ask)
                     self.exposure = getattr(self.scanner.camera, "exposure", None)
                 self.error = None
             except FabScanError as e:
@@ -284,7 +288,7 @@ class ServeDevice:
                     self._thread = None
                     return
             t0 = time.monotonic()
-            if not self.job_running:
+            if not self.job_running or self.job_waiting:
                 try:
                     self._preview_once()
                 except FabScanError as e:
@@ -297,7 +301,7 @@ class ServeDevice:
 
     def _preview_once(self) -> None:
         with self.lock:
-            if self.job_running:
+            if self.job_running and not self.job_waiting:
                 return
             sc = self.open()
             image = sc.grab()
@@ -314,6 +318,27 @@ class ServeDevice:
             overlay["board_found"] = bool(overlay["corners"])
         h, w = image.shape[:2]
         self._publish(encode_jpeg(image), {"source": "preview", "width": w, "height": h, **overlay})
+
+    def begin_job(self) -> None:
+        """A job drives the device from now on (waits for a preview frame being grabbed)."""
+        self.job_running = True
+        with self.lock:
+            pass
+
+    def end_job(self) -> None:
+        self.job_running = False
+        self.job_waiting = False
+
+    def wait_for_user(self, ask) -> None:
+        """``ask()`` (the job's question to the user) with the live preview running meanwhile, so that the user
+        sees the board's corners while placing it; the device is the job's again when it returns."""
+        self.job_waiting = True
+        try:
+            ask()
+        finally:
+            self.job_waiting = False
+            with self.lock:  # a preview grab in progress ends before the job moves the device again
+                pass
 
     def show_job_frame(self, image: np.ndarray, caption: str) -> None:
         """A frame a job has just taken, as the preview (at most :data:`JOB_PREVIEW_FPS` a second)."""

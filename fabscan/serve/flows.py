@@ -54,7 +54,7 @@ class Flows:
         job = self.runner.current
         if job is None:
             raise FabScanError(f"the scanner needs the user, but no job is running: {message}")
-        job.ask(message)
+        self.device.wait_for_user(lambda: job.ask(message))
 
     # ---------------------------------------------------------------- device captures
     def _capture(self, job: Job, kind: str, out: Path, on_image=None, **options: Any) -> None:
@@ -68,26 +68,25 @@ class Flows:
             if on_image is not None:
                 on_image(frame, image)
 
-        dev.job_running = True
+        dev.begin_job()
         try:
-            with dev.lock:
-                if dev.kind == "sim":
-                    from acquire.sim import simulate_capture
+            if dev.kind == "sim":
+                from acquire.sim import simulate_capture
 
-                    simulate_capture(kind, out, scene=dev.scene, preset=dev.preset, seed=dev.seed, overwrite=True,
-                                     progress=job.progress, on_image=image_hook, **options)
-                else:
-                    from acquire.sequences import preset_options, run_capture
+                simulate_capture(kind, out, scene=dev.scene, preset=dev.preset, seed=dev.seed, overwrite=True,
+                                 progress=job.progress, on_image=image_hook, **options)
+            else:
+                from acquire.sequences import preset_options, run_capture
 
-                    scanner = dev.open()
-                    board = dev.board
-                    if kind != "scan" and board is None:
-                        raise FabScanError("a calibration capture needs the board: give it on the Calibrate page "
-                                           "(e.g. chessboard:9x6:15mm) or start with --board")
-                    run_capture(kind, scanner, out, preset_options("full", **options), board=board,
-                                overwrite=True, progress=job.progress, on_image=image_hook)
+                scanner = dev.open()
+                board = dev.board
+                if kind != "scan" and board is None:
+                    raise FabScanError("a calibration capture needs the board: give it on the Calibrate page "
+                                       "(e.g. chessboard:9x6:15mm) or start with --board")
+                run_capture(kind, scanner, out, preset_options("full", **options), board=board,
+                            overwrite=True, progress=job.progress, on_image=image_hook)
         finally:
-            dev.job_running = False
+            dev.end_job()
             if dev.kind == "serial" and dev.scanner is not None:
                 try:  # the capture leaves laser and light off: back to what the preview had
                     dev.settings(laser=dev.laser_on, light=dev.light)
@@ -247,7 +246,12 @@ class Flows:
         if feed.reconstruction is None:
             raise FabScanError("the scan took no frame")
         job.stage("reconstructing: table, filters, normals and the mesh", None)
-        res = feed.reconstruction.finish()
+        try:
+            res = feed.reconstruction.finish()
+        except FabScanError as e:  # the capture is kept, and the points if they were written before the failure
+            work.write_scan_note(name, state="failed", error=str(e).splitlines()[0] if str(e) else None,
+                                 finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+            raise
         work.write_scan_note(name, state="done", finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
         job.note(f"{len(res.cloud):,} points; mesh: {res.report['mesh'].get('summary', 'none')}")
         truth = cap / "truth"

@@ -115,6 +115,7 @@ class WorkFolder:
         d = self.scan_dir(name)
         note = self.scan_note(name) or {"name": name}
         out: dict[str, Any] = {"name": name, "started": note.get("started"), "state": note.get("state", "unknown"),
+                               "error": note.get("error"),
                                "device": note.get("device"), "positions": note.get("positions"),
                                "points": None, "mesh": None, "partial": False, "accuracy": None, "files": {}}
         cap = d / "capture" / "capture.json"

@@ -312,7 +312,7 @@ async function showResult(name) {
   }
   $("downloads").innerHTML = dl.length ? "download: " + dl.join(" · ") : "";
   let info = `<table class="figures">${figuresTable({
-    state: s.partial ? "partial" : s.state, frames: s.frames, points: s.points != null ? s.points.toLocaleString() : "—",
+    state: (s.partial ? "partial" : s.state) + (s.error ? ": " + s.error : ""), frames: s.frames, points: s.points != null ? s.points.toLocaleString() : "—",
     mesh: s.mesh ? (s.mesh.summary || "") + (s.mesh.problems && s.mesh.problems.length ? " — " + s.mesh.problems.join("; ") : "") : "—",
     "reconstruction time": s.seconds != null ? `${s.seconds.toFixed(1)} s` : "—" })}</table>`;
   const a = s.accuracy;
