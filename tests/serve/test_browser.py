@@ -80,3 +80,17 @@ def test_quick_flow_in_the_browser(browser, tmp_path, artifacts):
           f"turntable {times['turntable']:.0f} s; scan + reconstruction {times['scan']:.0f} s; whole flow {flow_s:.0f} s; "
           f"{stats['cloudUpdates']} cloud updates, median gap {np.median(gaps) if len(gaps) else float('nan'):.2f} s")
     assert load_s < 3.0  # target 1 s on a quiet machine (bench/bench_serve.py); CI shares its cores
+
+
+def test_the_page_works_with_a_token_and_shows_nothing_without_it(browser, tmp_path, artifacts):
+    cfg = ServeConfig(workdir=tmp_path / "work", preset="small", port=0, token="browser-test-token-0123456789")
+    with BackgroundServer(cfg) as srv:
+        page = browser.new_page()
+        r = page.goto(srv.base + "/")
+        assert r.status == 401 and "token" in page.inner_text("body")
+        assert page.goto(srv.base + "/static/app.js").status == 401
+        page.goto(srv.url)  # with ?token=: the page, its scripts (by the cookie it set) and both sockets
+        page.wait_for_function("() => window.fabscan.stats.previewFrames > 1 && window.fabscan.stats.events > 0",
+                               timeout=20_000)
+        assert "fabscan-sim" in page.inner_text("#device-status")
+        page.screenshot(path=artifacts / "with-token.png")

@@ -131,6 +131,7 @@ async function refreshStatus() {
   ref.innerHTML = "";
   for (const r of s.references) ref.add(new Option(`${r.name}`, r.name));
   if (keep) ref.value = keep;
+  else if (s.references.some((r) => r.name === "cone")) ref.value = "cone";
   $("scan-hint").textContent = s.calibration.ready ? "" : "Calibrate first: the Calibrate page's three steps.";
   $("scan-go").disabled = !s.calibration.ready;
   updateJob(s.job);
