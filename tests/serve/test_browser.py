@@ -62,6 +62,9 @@ def test_quick_flow_in_the_browser(browser, tmp_path, artifacts):
         with page.expect_download() as d:
             page.click("#dl-stl")
         stl = trimesh.load(d.value.path(), file_type="stl")
+        with page.expect_download() as d:
+            page.click("#dl-obj")
+        obj = trimesh.load(d.value.path(), file_type="obj", force="mesh")
         page.check("input[name=view][value=mesh]")
         page.wait_for_function("() => window.fabscan.stats.resultFaces > 1000", timeout=30_000)
         page.screenshot(path=artifacts / "5-mesh.png")
@@ -75,6 +78,7 @@ def test_quick_flow_in_the_browser(browser, tmp_path, artifacts):
     assert len(ply.vertices) == result_points  # a small scan: every point is shown
     assert np.all(np.isfinite(ply.vertices)) and ply.vertices[:, 2].max() > 50  # the cone, 80 mm high
     assert stl.is_watertight and stl.volume > 0
+    assert len(obj.faces) == len(stl.faces) and abs(obj.volume - stl.volume) < 1e-6 * stl.volume
     gaps = np.diff(stats["cloudTimes"]) / 1000.0
     print(f"\nfirst page load {load_s:.2f} s; calibrate camera {times['camera']:.0f} s, laser {times['laser']:.0f} s, "
           f"turntable {times['turntable']:.0f} s; scan + reconstruction {times['scan']:.0f} s; whole flow {flow_s:.0f} s; "

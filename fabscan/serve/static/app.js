@@ -36,13 +36,15 @@ async function act(fn) {
   try { return await fn(); } catch (e) { say(e.message); return null; }
 }
 
-function socket(path, onMessage, onOpen) {
+function socket(path, onMessage, onOpen, wanted = () => true) {
+  // reconnects after a drop (the server restarted) while it is wanted; close() ends it for good
   const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${withToken(path)}`;
   const ws = new WebSocket(url);
   ws.binaryType = "arraybuffer";
   ws.onmessage = onMessage;
   ws.onopen = () => onOpen && onOpen(ws);
-  ws.onclose = () => setTimeout(() => socket(path, onMessage, onOpen), 1000);  // the server restarted: again
+  ws.onclose = () => { if (!ws.closedByPage && wanted()) setTimeout(() => socket(path, onMessage, onOpen, wanted), 1000); };
+  ws.closeByPage = () => { ws.closedByPage = true; ws.close(); };
   return ws;
 }
 
@@ -93,6 +95,7 @@ function showTab(name) {
   currentTab = name;
   document.querySelectorAll("nav button").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
   document.querySelectorAll(".tab").forEach((s) => { s.hidden = s.id !== `tab-${name}`; });
+  updatePreviewSocket();
   if (name === "results") refreshScans();
   if (name === "scan") viewer("scan-view");
 }
@@ -233,12 +236,14 @@ socket("/ws/events", async (ev) => {
 // ---------------------------------------------------------------- the preview
 const preview = $("preview");
 const pctx = preview.getContext("2d");
-socket("/ws/preview", async (ev) => {
+function onPreview(ev) {
+  return drawPreview(ev);
+}
+async function drawPreview(ev) {
   const buf = ev.data, dv = new DataView(buf);
   const len = dv.getUint32(0, true);
   const meta = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, len)));
   if (meta.error) { $("preview-caption").textContent = meta.error; return; }
-  if (currentTab !== "scanner") return;  // nothing to draw while the preview is not shown
   const bmp = await createImageBitmap(new Blob([new Uint8Array(buf, 4 + len)], { type: "image/jpeg" }));
   if (preview.width !== meta.width || preview.height !== meta.height) { preview.width = meta.width; preview.height = meta.height; }
   pctx.drawImage(bmp, 0, 0, meta.width, meta.height);
@@ -259,7 +264,19 @@ socket("/ws/preview", async (ev) => {
   $("preview-caption").textContent = meta.source === "job" ? meta.caption : "live";
   $("overlay-info").textContent = meta.source === "job" ? "" :
     `board: ${meta.board_found ? meta.corners.length + " corners" : "not found"} · laser line: ${meta.laser.length ? 2 * meta.laser.length + " rows" : "—"}`;
-}, (ws) => { setInterval(() => ws.readyState === 1 && ws.send("ping"), 20000); });
+}
+
+// the preview runs only while it is shown: the server grabs no frame for a page that does not look
+let previewSocket = null;
+function previewWanted() { return currentTab === "scanner" && !document.hidden; }
+function updatePreviewSocket() {
+  if (previewWanted() && !previewSocket) {
+    previewSocket = socket("/ws/preview", onPreview, null, previewWanted);
+  } else if (!previewWanted() && previewSocket) {
+    previewSocket.closeByPage(); previewSocket = null;
+  }
+}
+document.addEventListener("visibilitychange", updatePreviewSocket);
 
 function setDevice(change) {
   return act(async () => { await api("POST", "/api/device", change); refreshStatus(); });
@@ -380,3 +397,4 @@ $("delete-scan").addEventListener("click", () => act(async () => {
 }));
 
 refreshStatus();
+updatePreviewSocket();
