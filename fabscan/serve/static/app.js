@@ -138,6 +138,10 @@ async function refreshStatus() {
   $("scan-hint").textContent = s.calibration.ready ? "" : "Calibrate first: the Calibrate page's three steps.";
   $("scan-go").disabled = !s.calibration.ready;
   updateJob(s.job);
+  if (!refreshStatus.once && s.job && s.job.kind === "scan" && (s.job.state === "running" || s.job.state === "paused")) {
+    showTab("scan");  // the page was opened during a scan: its cloud
+  }
+  refreshStatus.once = true;
 }
 
 // ---------------------------------------------------------------- calibration wizard
