@@ -234,8 +234,10 @@ class ServeDevice:
                 raise FabScanError(f"the simulator's exposure is a gain of about 1 (0.05 to 20), not {value:g}")
             sc.scene.sensor.exposure = value  # the preview's scanner only: captures use the scene's own
         else:
-            sc.camera.set_exposure(value)
-            sc.camera.invalidate()
+            setter = getattr(sc.camera, "set_exposure", None)
+            if setter is None:
+                raise FabScanError("this camera cannot be given an exposure")
+            setter(value)
         self.exposure = value
 
     def close(self) -> None:

@@ -148,7 +148,8 @@ def test_no_request_reaches_a_path_outside_the_work_folder(client, tmp_path):
                  "/files/%2Ftmp%2Fsecret.txt", "/files/link/secret.txt", "/files/link%2fsecret.txt",
                  "/files/calibration%5c..%5c..%5csecret.txt", "/files/ok.txt%00.png", "/files/C:%2fwindows",
                  "/api/scans/..%2f..%2fsecret/points.bin", "/api/scans/out/download/ply", "/api/scans/..",
-                 "/api/scans/%2e%2e%2f%2e%2e/download/stl"):
+                 "/api/scans/%2e%2e%2f%2e%2e/download/stl", "/static/..%2f..%2fcalib%2ferrors.py",
+                 "/static/%2e%2e/app.py", "/static/vendor/..%2f..%2f..%2fserve%2fapp.py"):
         r = client.get(path)
         assert r.status_code in (403, 404), (path, r.status_code)
         assert "not for the web" not in r.text

@@ -79,13 +79,17 @@ def _serial_app(serial_scanner, tmp_path):
 
 
 def test_the_page_shows_the_scanner_and_asks_for_the_board(serial_scanner, tmp_path):
-    harness, _ = serial_scanner
+    import cv2
+
+    harness, source = serial_scanner
     with TestClient(_serial_app(serial_scanner, tmp_path), base_url=LOCAL) as c:
         st = c.get("/api/status").json()
         assert st["calibration"]["ready"]
         assert c.post("/api/device", json={"laser": True, "light": 50}, headers=POST).json()["connected"]
         st = c.get("/api/status").json()["device"]
         assert st["name"] == "fabscan-serial" and st["port"] == harness.pty and st["firmware"].startswith("fabscan")
+        assert c.post("/api/device", json={"exposure": 200}, headers=POST).json()["exposure"] == 200
+        assert source.props[cv2.CAP_PROP_EXPOSURE] == 200.0  # the camera got it
         # a calibration step waits for the user to place the board, and goes on when told
         job = c.post("/api/calibrate/laser", headers=POST).json()
         asked = _wait(c, lambda j: j["prompt"] is not None, timeout=30)
