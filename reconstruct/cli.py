@@ -137,7 +137,8 @@ def summary(result) -> str:
         f"points: {result.points_path} — {r['points']['count']:,} points from {c['laser_frames']} laser frames "
         f"({c['triangulated']:,} triangulated, {c['below_lower_limit']:,} below the lower limit, "
         f"{c['outside_roi']:,} outside the ROI, {c['outliers']:,} outliers, "
-        f"{c.get('dimmed_mesh_only', 0):,} in a laser shadow's penumbra (meshed only); "
+        f"{c.get('dimmed_mesh_only', 0):,} in a laser shadow's penumbra (meshed only), "
+        f"{c.get('dimmed_off_surface', 0):,} dimmed rows off the surface; "
         f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
     ]
     for note in r.get("extraction", {}).get("notes", []):

@@ -1049,6 +1049,50 @@ def check_result(out_dir: Path | str) -> dict[str, Any]:
     return report
 
 
+DIMMED_MESH_SIGMAS = 4.0
+"""A dimmed row's point is meshed only when it lies on the surface of the kept points: within this many
+of their sigma (median over its 8 nearest kept points) of their tangent planes (median distance)."""
+
+
+def _dimmed_on_surface(cloud: PointCloud, k: int = 8) -> np.ndarray:
+    """(N,) bool: the points to mesh — every kept (not dimmed) point, and each dimmed one that lies on
+    the kept points' surface (:data:`DIMMED_MESH_SIGMAS`).
+
+    A dimmed row's centre sits up to the sheet's sigma off its plane (a shadow's penumbra): close enough
+    to fill a laser shadow in the mesh. Where the sheet runs off an edge — a base above the table, a
+    cap's rim — the dimmed rows mix the object's stripe with what lies beyond, and their points lie
+    millimetres off the object (simulated tilted cone: 220 of 317 dimmed points 8-90 sigma off the
+    kept surface, 0.3-1.5 mm from the truth, all at the base and the top rim; the 97 within 4 sigma are
+    0.065 mm from it at the 95th percentile). Those are left out: they would make the rim the bottom is
+    closed at. Positions mm, normals unit (turntable frame); without normals every dimmed point is kept.
+    """
+    keep = np.ones(len(cloud), bool)
+    if cloud.dimmed is None or not cloud.dimmed.any() or cloud.normals is None:
+        return keep
+    d = cloud.dimmed
+    kept = ~d
+    if kept.sum() < k:
+        return kept
+    from scipy.spatial import cKDTree
+
+    P = cloud.positions
+    tree = cKDTree(P[kept])
+    _, j = tree.query(P[d], k=k)
+    q = P[kept][j]
+    nq = cloud.normals[kept][j]
+    off = np.median(np.abs(np.einsum("nkj,nkj->nk", P[d][:, None, :] - q, nq)), axis=1)
+    if cloud.sigma is not None:
+        s = np.median(cloud.sigma[kept][j], axis=1)
+    else:  # the kept points' own scatter about their neighbours' tangent planes
+        m = np.flatnonzero(kept)[:: max(1, int(kept.sum()) // 5000)]
+        _, jj = tree.query(P[m], k=k + 1)
+        jj = jj[:, 1:]
+        o = np.abs(np.einsum("nkj,nkj->nk", P[m][:, None, :] - P[kept][jj], cloud.normals[kept][jj]))
+        s = np.full(len(off), 1.4826 * float(np.median(o)))
+    keep[np.flatnonzero(d)] = off <= DIMMED_MESH_SIGMAS * np.maximum(s, 1e-6)
+    return keep
+
+
 def _without_dimmed(cloud: PointCloud) -> PointCloud:
     """The points that are not from dimmed stripe rows (``dimmed`` dropped). Raises FabScanError when no
     point is left."""
@@ -1107,7 +1151,10 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
 
         # Rows dimmed by a laser shadow's penumbra sit up to the sheet's sigma off the plane: not points
         # to measure with, but closer to the surface than what the mesher would guess where they are.
-        meshed, cloud = cloud, _without_dimmed(cloud)
+        on_surface = _dimmed_on_surface(cloud)
+        meshed = cloud if on_surface.all() else cloud.select(on_surface)
+        counts["dimmed_off_surface"] = int((~on_surface).sum())
+        cloud = _without_dimmed(cloud)
         counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
         counts["kept"] = len(cloud)
         scatter = None

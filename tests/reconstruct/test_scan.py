@@ -22,7 +22,8 @@ from calib.rig import read_rig, write_rig
 from reconstruct import cli
 from calib.errors import FabScanError
 from reconstruct.pointcloud import PointCloud
-from reconstruct.scan import ReconstructOptions, _without_dimmed, filter_cloud, reconstruct_capture
+from reconstruct.scan import (ReconstructOptions, _dimmed_on_surface, _without_dimmed, filter_cloud,
+                             reconstruct_capture)
 
 
 @pytest.fixture(scope="session")
@@ -151,6 +152,31 @@ def test_dimmed_rows_are_meshed_not_written():
     assert written.dimmed is None and len(written) == len(alone)
     with pytest.raises(FabScanError, match="dimmed by a laser shadow"):
         _without_dimmed(PointCloud(p[:10], dimmed=np.ones(10, bool)))
+
+
+def test_dimmed_rows_off_the_surface_are_not_meshed():
+    # A cylinder (r 30 mm, sigma 0.02 mm) whose dimmed rows are half within 2 sigma of it (a shadow's
+    # penumbra: meshed) and half 1 mm inside it (the sheet running off an edge mixes the stripe with what
+    # lies beyond): only the first half goes to the mesher; without sigma the kept points' own scatter
+    # decides the same way.
+    rng = np.random.default_rng(7)
+    n = 8000
+    a, z = rng.uniform(0.0, 2.0 * np.pi, n), rng.uniform(1.0, 40.0, n)
+    r = 30.0 + rng.normal(0.0, 0.02, n)
+    dim = rng.random(n) < 0.1
+    near = dim & (rng.random(n) < 0.5)
+    far = dim & ~near
+    r[near] += rng.uniform(-0.04, 0.04, near.sum())
+    r[far] -= 1.0
+    p = np.c_[r * np.cos(a), r * np.sin(a), z]
+    normals = np.c_[np.cos(a), np.sin(a), np.zeros(n)]
+    for sigma in (np.full(n, 0.02), None):
+        keep = _dimmed_on_surface(PointCloud(p, normals=normals, sigma=sigma, dimmed=dim))
+        assert keep[~dim].all()
+        assert keep[near].mean() > 0.97 and not keep[far].any()
+    # nothing dimmed, or no normals: everything is meshed
+    assert _dimmed_on_surface(PointCloud(p, normals=normals)).all()
+    assert _dimmed_on_surface(PointCloud(p, dimmed=dim)).all()
 
 
 @pytest.mark.parametrize("fmt", ["ply-ascii", "pcd", "pts"])
