@@ -38,6 +38,7 @@ class Case:
     expect_ok: bool = False  # a correct exit 0 is the right outcome
     check: Callable[["World", Path], str | None] | None = None  # extra judgement: a problem, or None
     signal_after: float | None = None  # SIGINT the process group after this many seconds
+    signal_on: str | None = None  # ... or as soon as this glob (in the case's folder) matches: the run is at work
     timeout: float = 60.0
 
 
@@ -77,15 +78,23 @@ class World:
         return [sys.executable, "-c", f"import sys; from {mod} import main; sys.exit(main())"]
 
 
-def run(world: World, argv: list[str], timeout: float = 600, signal_after: float | None = None
-        ) -> tuple[int | None, str, float]:
-    """(exit status, -signal, or None when still running at ``timeout``; stderr; seconds)."""
+def run(world: World, argv: list[str], timeout: float = 600, signal_after: float | None = None,
+        signal_on: tuple[Path, str] | None = None) -> tuple[int | None, str, float]:
+    """(exit status, -signal, or None when still running at ``timeout``; stderr; seconds). SIGINT after
+    ``signal_after`` s, or (``signal_on``: folder, glob) as soon as the glob matches in the folder."""
     t0 = time.monotonic()
     p = subprocess.Popen(world.cmd(argv[0]) + argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                          env=world.env, cwd=world.tree, start_new_session=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        if signal_after is not None:
+        if signal_on is not None:
+            folder, pattern = signal_on
+            while p.poll() is None and time.monotonic() - t0 < (signal_after or timeout):
+                if any(folder.glob(pattern)):
+                    os.killpg(p.pid, signal.SIGINT)
+                    break
+                time.sleep(0.02)
+        elif signal_after is not None:
             try:
                 p.wait(signal_after)
             except subprocess.TimeoutExpired:
@@ -235,11 +244,12 @@ def cases() -> list[Case]:
     recon_frame("frame not an image", lambda p: p.write_bytes(b"hello"))
     out.append(Case("reconstruct", "Ctrl-C during the run (threads)", lambda w, d: [
         "reconstruct", str(w.scan), "--rig", str(w.rig), "-o", str(d / "out"), "--quiet", "--workers", "3"],
-        signal_after=2.5, check=lambda w, d: "left " + ", ".join(p.name for p in (d / "out").iterdir())
+        signal_on="out/.reconstruct-*.part", signal_after=60,
+        check=lambda w, d: "left " + ", ".join(p.name for p in (d / "out").iterdir())
         if (d / "out").is_dir() and any((d / "out").iterdir()) else None))
     out.append(Case("reconstruct", "Ctrl-C during the run (processes)", lambda w, d: [
         "reconstruct", str(w.scan), "--rig", str(w.rig), "-o", str(d / "out"), "--quiet", "--workers", "3",
-        "--parallel", "process"], signal_after=2.5))
+        "--parallel", "process"], signal_on="out/.reconstruct-*.part", signal_after=60))
     # 3. numbers in capture.json
     recon_capture("capture steps_per_revolution 0", lambda d: d["turntable"].update(steps_per_revolution=0))
     recon_capture("capture steps_per_revolution -3200", lambda d: d["turntable"].update(steps_per_revolution=-3200))
@@ -325,12 +335,12 @@ def cases() -> list[Case]:
     def race(w, d):
         shutil.copytree(w.result, d / "out")
         first_run = subprocess.Popen(w.cmd("reconstruct") + [str(w.scan), "--rig", str(w.rig), "-o", str(d / "out"),
-                                                            "--quiet", "--no-mesh"], env=w.env, cwd=w.tree,
+                                                            "--quiet"], env=w.env, cwd=w.tree,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         (d / "first.pid").write_text(str(first_run.pid))
-        t0 = time.monotonic()  # until the first run is at work in the folder (it locks it, or makes its part)
-        while time.monotonic() - t0 < 30 and first_run.poll() is None and not (
-                (d / "out" / ".fabscan.lock").exists() or any((d / "out").glob(".reconstruct-*.part"))):
+        t0 = time.monotonic()  # until the first run is at work in the folder (its part folder is there: a lock
+        # file alone may be the copied result's, left by a run that ended)
+        while time.monotonic() - t0 < 30 and first_run.poll() is None and not any((d / "out").glob(".reconstruct-*.part")):
             time.sleep(0.05)
         return ["reconstruct", str(w.scan), "--rig", str(w.rig), "-o", str(d / "out"), "--quiet", "--no-mesh"]
     out.append(Case("reconstruct", "second run into a folder a run is writing", race))
@@ -523,7 +533,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             protected = case.protect(world, d)
             before = snapshot(protected)
-            rc, err, secs = run(world, argv, case.timeout, case.signal_after)
+            rc, err, secs = run(world, argv, case.timeout, case.signal_after,
+                                (d, case.signal_on) if case.signal_on else None)
             if (d / "first.pid").exists():
                 try:
                     os.waitpid(int((d / "first.pid").read_text()), 0)

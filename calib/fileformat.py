@@ -491,6 +491,31 @@ class FolderLock:
             os.close(held[0])
 
 
+def folder_in_use(folder: Path | str) -> str | None:
+    """The note of the run (in another process) that holds ``folder``'s :class:`FolderLock` ("pid 123,
+    reconstruct, since 10:02:03"), or None when nobody holds it. Reads the lock without taking it for more
+    than a moment; a folder this process holds is not "in use"."""
+    folder = Path(folder)
+    path = folder / LOCK_NAME
+    if not path.is_file() or str(folder.resolve()) in _HELD:
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return os.pread(fd, 200, 0).decode(errors="replace").strip() or "pid unknown"
+        except OSError:
+            return None
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
 def _command_name() -> str:
     import sys
 

@@ -36,7 +36,8 @@ import numpy as np
 from calib.capture import Capture, Frame, read_capture
 from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
-from calib.fileformat import FolderLock, OutputError, Publication, cannot_write, write_json_atomic
+from calib.fileformat import (FolderLock, OutputError, Publication, cannot_write, folder_in_use,
+                              write_json_atomic)
 from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
 from reconstruct.laser_line import BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_stripe
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
@@ -981,6 +982,9 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
 
 
 REPORT_NAME = "reconstruct-report.json"
+UNFINISHED_NAME = ".reconstruct-unfinished"
+"""Published with the points and removed with the report: the points beside it are a run's of
+``reconstruct`` that has not finished (or was killed before its report), so the next run replaces them."""
 RESULT_NAMES = sorted({n for n, _ in POINT_FORMATS.values()} | {n for n, _ in MESH_FORMATS.values()} | {REPORT_NAME})
 """The files a result consists of; a new result replaces or removes all of them."""
 
@@ -996,7 +1000,11 @@ def check_output_folder(out_dir: Path, overwrite: bool = False) -> None:
             if not parent.is_dir():
                 raise OutputError(f"cannot write {out_dir}: {parent} is a file, not a folder")
             break
-    if not out_dir.is_dir() or overwrite or (out_dir / REPORT_NAME).is_file():
+    holder = folder_in_use(out_dir) if out_dir.is_dir() else None
+    if holder is not None:  # its half-published files are not a foreign result
+        raise FabScanError(f"{out_dir}: in use by another run ({holder}); wait for it to end, or give another "
+                           "output folder")
+    if not out_dir.is_dir() or overwrite or (out_dir / REPORT_NAME).is_file() or (out_dir / UNFINISHED_NAME).is_file():
         return
     theirs = [n for n in RESULT_NAMES if (out_dir / n).exists()]
     if theirs:
@@ -1011,7 +1019,7 @@ def _publish(tmp: Path, out_dir: Path, names: list[str], keep: list[str] = ()) -
     with Publication(out_dir) as pub:
         for name in names:
             pub.add(tmp / name, out_dir / name)
-        for name in RESULT_NAMES:
+        for name in RESULT_NAMES + [UNFINISHED_NAME]:
             if name not in names and name not in keep and (out_dir / name).exists():
                 pub.remove(out_dir / name)
 
@@ -1179,7 +1187,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         write_point_cloud(tmp / fmt_name, cloud, ascii=ascii_pts)
         # the points are published before the mesh is made (a live scan's are ready at once), with the earlier
         # run's report and other result files removed, so that the report, written last, names this run's files
-        _publish(tmp, out_dir, [fmt_name])
+        (tmp / UNFINISHED_NAME).write_text("the points of a reconstruct run that has not written its report\n")
+        _publish(tmp, out_dir, [fmt_name, UNFINISHED_NAME])
         points_path = out_dir / fmt_name
         seconds["write_points"] = time.perf_counter() - t
         seconds["points_ready"] = time.perf_counter() - t_start

@@ -240,6 +240,27 @@ def test_reconstruct_second_run_is_refused_naming_the_first(world, tmp_path, cap
         holder.wait()
 
 
+def test_reconstruct_second_run_into_a_half_published_folder_names_the_first(world, tmp_path, capfd):
+    # The first run has published its points, not yet its report: the second is told the folder is in use
+    # (not that its files are someone else's, to be replaced with --overwrite).
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "points.ply").write_text("the first run's points")
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from calib.fileformat import FolderLock\n"
+        f"with FolderLock({str(out)!r}, 'reconstruct'):\n    print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, cwd=REPO)
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet"])
+        line = expect_one_line(capfd, rc, 2, "in use by another run")
+        assert f"pid {holder.pid}" in line and "--overwrite" not in line
+        assert (out / "points.ply").read_text() == "the first run's points"
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 # ---------------------------------------------------------------- full disk, read-only filesystem
 
 def _mount_tmpfs(where: Path, options: str) -> bool:
