@@ -528,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
             argv = case.setup(world, d)
             mounts += [p for p in d.iterdir() if p.is_dir() and os.path.ismount(p)]
             if not argv:
-                verdicts[case.name] = "skipped (cannot mount a tmpfs here)"
+                verdicts[f"{case.group}: {case.name}"] = "skipped (cannot mount a tmpfs here)"
                 print(f"{case.group:<12} {case.name:<50} skipped", flush=True)
                 continue
             protected = case.protect(world, d)
@@ -543,7 +543,7 @@ def main(argv: list[str] | None = None) -> int:
             after = snapshot(protected)
             extra = case.check(world, d) if case.check else None
             verdict = judge(case, rc, err, before, after, extra)
-            verdicts[case.name] = verdict
+            verdicts[f"{case.group}: {case.name}"] = verdict
             first_line = next((ln for ln in err.splitlines() if ln.strip()), "")[:110]
             print(f"{case.group:<12} {case.name:<50} {verdict:<36} | {first_line}", flush=True)
         ok = sum(v == "ok" for v in verdicts.values())
