@@ -97,11 +97,25 @@ def _main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
 
     def body() -> int:
+        _check_paths(args)  # before the modules load (a second or two): a wrong path is said at once
         load_modules("reconstruct.scan", "reconstruct.stripe_fit", "reconstruct.export",
                      *(("reconstruct.mesh", "trimesh") if args.mesh else ()))
         return _reconstruct(args)
 
     return run_user_command(PROG, body, interrupted="interrupted (nothing written)")
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """The capture folder, its capture.json and the rig file exist (the loaders check the rest)."""
+    from calib.errors import FormatError
+
+    cap = Path(args.capture)
+    if not cap.is_dir():
+        raise FormatError(f"{cap}: no such capture directory")
+    if not (cap / "capture.json").is_file():
+        raise FormatError(f"{cap / 'capture.json'}: no such file")
+    if not Path(args.rig).is_file():
+        raise FormatError(f"{args.rig}: no such rig file")
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
