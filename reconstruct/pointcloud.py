@@ -454,10 +454,39 @@ def estimate_normals(cloud: PointCloud, k: int = 16, *, axis_radius_mm: float = 
     if len(p) < 3:
         raise FabScanError("no points left after filtering — nothing to mesh")
     k = int(min(k, len(p)))
-    idx = _knn(p, k, workers)
-    n = pca_normals(p, k, workers, neighbours=idx)
+    idx, n = _knn_pca(p, k, workers)
     n = orient_normals_turntable(p, n, axis_radius_mm=axis_radius_mm, neighbours=idx)
     return cloud.with_normals(n)
+
+
+def _knn_pca(p: np.ndarray, k: int, workers: int, chunk: int = 16_384) -> tuple[np.ndarray, np.ndarray]:
+    """The k-NN index (N,k) and PCA normals (N,3) of ``p``, chunk by chunk on ``workers`` threads (-1: every
+    core), each chunk's query and PCA in one thread, so that both cores work through both (the query alone
+    uses them, the PCA would not). The same result as :func:`_knn` then :func:`pca_normals`."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    tree = cKDTree(p)
+    idx = np.empty((len(p), k), dtype=np.int64)
+    normals = np.empty_like(p)
+
+    def one(s: int) -> None:
+        e = min(s + chunk, len(p))
+        _, idx[s:e] = tree.query(p[s:e], k=k, workers=1)
+        nb = p[idx[s:e]]
+        nb = nb - nb.mean(axis=1, keepdims=True)
+        _, vecs = np.linalg.eigh(np.matmul(nb.transpose(0, 2, 1), nb))
+        normals[s:e] = vecs[:, :, 0]
+
+    threads = (os.cpu_count() or 1) if workers is None or workers < 1 else workers
+    starts = range(0, len(p), chunk)
+    if threads == 1 or len(p) <= chunk:
+        for s in starts:
+            one(s)
+    else:
+        with ThreadPoolExecutor(threads) as ex:
+            list(ex.map(one, starts))
+    return idx, normals
 
 
 # ---------------------------------------------------------------- scatter about the surface

@@ -1166,11 +1166,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
 
         # Rows dimmed by a laser shadow's penumbra sit up to the sheet's sigma off the plane: not points
         # to measure with, but closer to the surface than what the mesher would guess where they are.
-        on_surface = _dimmed_on_surface(cloud)
-        meshed = cloud if on_surface.all() else cloud.select(on_surface)
-        counts["dimmed_off_surface"] = int((~on_surface).sum())
-        cloud = _without_dimmed(cloud)
-        counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
+        # Which of them the mesher gets is decided once the points are out (a live scan's points first).
+        with_dimmed, cloud = cloud, _without_dimmed(cloud)
         counts["kept"] = len(cloud)
         scatter = None
         if options.surface_scatter and cloud.sigma is not None:
@@ -1192,6 +1189,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         points_path = out_dir / fmt_name
         seconds["write_points"] = time.perf_counter() - t
         seconds["points_ready"] = time.perf_counter() - t_start
+
+        on_surface = _dimmed_on_surface(with_dimmed)
+        meshed = with_dimmed if on_surface.all() else with_dimmed.select(on_surface)
+        del with_dimmed
+        counts["dimmed_off_surface"] = int((~on_surface).sum())
+        counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
 
         mesh = None
         mesh_info: dict[str, Any] = {"requested": options.mesh}
