@@ -1,7 +1,8 @@
 """``reconstruct``: a scan capture and a rig → points, mesh and a report (thin: parse, call, print).
 
 ``reconstruct CAPTURE --rig rig.json -o OUT/`` runs :func:`reconstruct.scan.reconstruct_capture`;
-``reconstruct accuracy ...`` hands over to :mod:`reconstruct.accuracy_cli`.
+``reconstruct accuracy ...`` hands over to :mod:`reconstruct.accuracy_cli`, ``reconstruct merge ...`` to
+:mod:`reconstruct.merge_cli`.
 """
 
 from __future__ import annotations
@@ -79,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "accuracy":
         return _accuracy(argv[1:])
+    if argv and argv[0] == "merge":  # several poses of one object: reconstruct/merge_cli.py
+        from reconstruct import merge_cli
+
+        return int(merge_cli.main(argv[1:]) or 0)
     args = _parser().parse_args(argv)
     from reconstruct.scan import ReconstructOptions, reconstruct_capture
 

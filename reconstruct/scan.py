@@ -789,6 +789,13 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
     return result
 
 
+def _rig_sha256(rig: Rig) -> str:
+    """The rig's geometry fingerprint (:func:`calib.rig_identity.rig_sha256`), for ``reconstruct merge``."""
+    from calib.rig_identity import rig_sha256
+
+    return rig_sha256(rig)
+
+
 def _without_dimmed(cloud: PointCloud) -> PointCloud:
     """The points that are not from dimmed stripe rows (``dimmed`` dropped). Raises FabScanError when no
     point is left."""
@@ -910,6 +917,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "format": REPORT_FORMAT,
         "capture": str(scan.capture.path.resolve()),
         "rig": str(scan.rig_path.resolve()),
+        "rig_sha256": _rig_sha256(scan.rig),
         "frame": "turntable frame at step 0, mm (origin on the table on the axis, z up)",
         "points": {"file": fmt_name, "format": options.point_format, "count": len(cloud),
                    "colours": cloud.colors is not None, "sigma": cloud.sigma is not None},

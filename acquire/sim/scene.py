@@ -351,10 +351,17 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
         yaw = o.number("yaw_deg", 0.0)
         tilt = o.number("tilt_deg", 0.0, lo=0.0, hi=30.0)
         tilt_az = o.number("tilt_azimuth_deg", 0.0)
+        pose_axis = o.vector("pose_axis", 3, [1.0, 0.0, 0.0])
+        if not np.linalg.norm(pose_axis) > 0:
+            raise o.fail("pose_axis", "must not be the zero vector")
+        pose_deg = o.number("pose_deg", 0.0, lo=-360.0, hi=360.0)
         albedo = o.vector("albedo", 3, ref.albedo.tolist(), lo=0.0)
         o.done()
-        R_wo, t_wo = _resting_pose(object_mesh(ref), offset, math.radians(yaw), math.radians(tilt), math.radians(tilt_az))
-        placement = {"offset_mm": offset.tolist(), "yaw_deg": yaw, "tilt_deg": tilt, "tilt_azimuth_deg": tilt_az}
+        R_pose = rotation_about_axis(pose_axis / np.linalg.norm(pose_axis), math.radians(pose_deg)) if pose_deg else None
+        R_wo, t_wo = _resting_pose(object_mesh(ref), offset, math.radians(yaw), math.radians(tilt), math.radians(tilt_az),
+                                   R_pose)
+        placement = {"offset_mm": offset.tolist(), "yaw_deg": yaw, "tilt_deg": tilt, "tilt_azimuth_deg": tilt_az,
+                     "pose_axis": pose_axis.tolist(), "pose_deg": pose_deg}
         obj = PlacedObject(ref, albedo, (R_tw @ R_wo, R_tw @ t_wo), placement)
     f.done()
 
@@ -402,11 +409,16 @@ def _table_markers(m: Fields, R_tw: np.ndarray, table_radius: float) -> TableMar
                         [marker_cells(dictionary, i) for i in ids])
 
 
-def _resting_pose(mesh, offset: np.ndarray, yaw: float, tilt: float, tilt_az: float) -> tuple[np.ndarray, np.ndarray]:
-    """World-from-object pose of an object turned by ``yaw``, tilted, resting on z = 0 at ``offset``."""
+def _resting_pose(mesh, offset: np.ndarray, yaw: float, tilt: float, tilt_az: float,
+                  R_pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World-from-object pose of an object first turned over by ``R_pose`` (the pose it is scanned in:
+    upright is the identity, on its back a 90 degree turn about a horizontal axis), then turned by ``yaw``,
+    tilted, resting on z = 0 (its lowest point on the table plane) at ``offset``."""
     R = rotation_about_axis(np.array([math.cos(tilt_az), math.sin(tilt_az), 0.0]), tilt) @ rotation_about_axis(
         np.array([0.0, 0.0, 1.0]), yaw
     )
+    if R_pose is not None:
+        R = R @ R_pose
     v = np.asarray(mesh.vertices) @ R.T
     return R, np.array([offset[0], offset[1], -v[:, 2].min()])
 
