@@ -1,0 +1,145 @@
+"""Registration of two poses of one object: accuracy against a known transform, honesty of the predicted
+error, and the refusals (ambiguous symmetric object, no overlap). Synthetic clouds: fast."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from calib.rig import rotation_about_axis
+from reconstruct.pointcloud import PointCloud
+from reconstruct.register import (RegistrationOptions, point_displacement_rms, predicted_displacement_rms,
+                                  register_clouds, rotation_angle_deg, transform_cloud)
+
+SIGMA = 0.05
+
+
+def asymmetric_object() -> trimesh.Trimesh:
+    """A 60 x 40 x 30 mm block with a sphere on one corner and a post on another (no symmetry), z >= 0."""
+    import manifold3d as m3
+
+    body = m3.Manifold.cube([60, 40, 30]).translate([-30, -20, 0])
+    ball = m3.Manifold.sphere(12, 48).translate([22, 12, 30])
+    post = m3.Manifold.cylinder(25, 6, 6, 32).translate([-20, -10, 30])
+    mesh = (body + ball + post).to_mesh()
+    return trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts), process=False)
+
+
+def cylinder_object() -> trimesh.Trimesh:
+    m = trimesh.creation.cylinder(radius=25, height=50, sections=128)
+    m.apply_translation([0, 0, 25])
+    return m
+
+
+def scan(mesh: trimesh.Trimesh, R: np.ndarray, n: int, rng: np.random.Generator, *, keep=None,
+         sigma: float = SIGMA) -> tuple[PointCloud, np.ndarray, np.ndarray]:
+    """Surface samples of ``mesh`` turned by R and set on z = 0, without the underside (a turntable never
+    sees it), noise ``sigma`` along the normal. Returns the cloud and the object-to-scan (R, t)."""
+    p, fi = trimesh.sample.sample_surface(mesh, 3 * n, seed=int(rng.integers(1 << 30)))
+    nrm = mesh.face_normals[fi] @ R.T
+    p = p @ R.T
+    t = np.array([0.0, 0.0, -p[:, 2].min()]) + np.r_[rng.normal(0, 5, 2), 0]
+    p = p + t
+    ok = nrm[:, 2] > -0.2 if keep is None else keep(p, nrm)
+    p, nrm = p[ok][:n], nrm[ok][:n]
+    p = p + rng.normal(0, sigma, (len(p), 1)) * nrm
+    s = np.full(len(p), sigma)
+    return PointCloud(p, normals=nrm, sigma=s, sigma_noise=s), R, t
+
+
+def _true(Rt, tt, Rs, ts):
+    R = Rt @ Rs.T
+    return R, tt - R @ ts
+
+
+def test_registers_a_turned_over_object_without_a_guess():
+    rng = np.random.default_rng(1)
+    obj = asymmetric_object()
+    a, Ra, ta = scan(obj, np.eye(3), 20_000, rng)
+    Rb0 = rotation_about_axis(np.array([1.0, 0.3, 0.0]), math.radians(100)) @ rotation_about_axis(
+        np.array([0, 0, 1.0]), 0.7)
+    b, Rb, tb = scan(obj, Rb0, 20_000, rng)
+    reg = register_clouds(a, b, RegistrationOptions(hypotheses=64))
+    R, t = _true(Ra, ta, Rb, tb)
+    v = np.asarray(obj.vertices) @ Rb.T + tb
+    err = point_displacement_rms(reg.R_target_source, reg.t_target_source, R, t, v)
+    assert reg.trusted, reg.problems
+    assert err < 0.02
+    assert rotation_angle_deg(reg.R_target_source @ R.T) < 0.02
+    assert 0.2 < reg.overlap < 0.95
+    assert 0.7 < reg.fit_ratio < 1.4  # the σ given are the noise's
+    pred = predicted_displacement_rms(reg.covariance, reg.centre_mm, v @ R.T + t)
+    assert 0.0 < pred < 0.02
+    json.dumps(reg.to_dict())  # JSON-ready
+
+
+@pytest.mark.slow
+def test_predicted_error_is_honest_over_seeds():
+    """Observed error against the predicted one over 10 noise draws and poses (white noise): about 1."""
+    obj = asymmetric_object()
+    obs, pred = [], []
+    for seed in range(10):
+        rng = np.random.default_rng(100 + seed)
+        a, Ra, ta = scan(obj, np.eye(3), 6_000, rng, sigma=0.1)
+        Rb0 = rotation_about_axis(rng.normal(size=3), math.radians(rng.uniform(60, 150)))
+        b, Rb, tb = scan(obj, Rb0, 6_000, rng, sigma=0.1)
+        reg = register_clouds(a, b, RegistrationOptions(hypotheses=48, seed=seed))
+        if not reg.trusted:  # the block is nearly symmetric from some views: refused as ambiguous, rightly
+            assert "ambiguous" in reg.problems[0]
+            continue
+        R, t = _true(Ra, ta, Rb, tb)
+        v = np.asarray(obj.vertices) @ Rb.T + tb
+        obs.append(point_displacement_rms(reg.R_target_source, reg.t_target_source, R, t, v))
+        pred.append(predicted_displacement_rms(reg.covariance, reg.centre_mm, v @ R.T + t))
+    assert len(obs) >= 6
+    ratio = math.sqrt(np.mean(np.square(obs)) / np.mean(np.square(pred)))
+    assert 0.6 < ratio < 1.6, (ratio, obs, pred)
+
+
+def test_wrong_transform_is_far_from_the_truth():
+    """The error measure can fail: a transform 0.1° off moves the object's points by more than 0.02 mm."""
+    v = np.asarray(asymmetric_object().vertices)
+    R = rotation_about_axis(np.array([0, 1.0, 0]), math.radians(0.1))
+    assert point_displacement_rms(R, np.zeros(3), np.eye(3), np.zeros(3), v) > 0.02
+
+
+def test_symmetric_object_is_refused_as_ambiguous():
+    rng = np.random.default_rng(2)
+    cyl = cylinder_object()
+    a, _, _ = scan(cyl, np.eye(3), 8_000, rng)
+    b, _, _ = scan(cyl, rotation_about_axis(np.array([0, 0, 1.0]), 1.0), 8_000, rng)
+    reg = register_clouds(a, b, RegistrationOptions(hypotheses=32))
+    assert not reg.trusted
+    assert "ambiguous" in reg.problems[0]
+
+
+def test_no_overlap_is_refused():
+    rng = np.random.default_rng(3)
+    obj = asymmetric_object()
+    # the ball's cap in one scan, the post in the other (each scan's own placement on the table is random)
+    ball = lambda p, n: np.linalg.norm(p - (p.min(0) + [52, 32, 30]), axis=1) < 13  # noqa: E731
+    post = lambda p, n: (np.linalg.norm(p[:, :2] - (p.min(0)[:2] + [10, 10]), axis=1) < 7) & (p[:, 2] > 31)  # noqa: E731
+    a, _, _ = scan(obj, np.eye(3), 4_000, rng, keep=ball)
+    b, _, _ = scan(obj, np.eye(3), 4_000, rng, keep=post)
+    reg = register_clouds(a, b, RegistrationOptions(hypotheses=32))
+    assert not reg.trusted
+    assert any(("does not overlap" in p) or ("does not fit" in p) or ("ambiguous" in p) for p in reg.problems)
+
+
+def test_too_few_points_is_one_line():
+    from calib.errors import FabScanError
+
+    a = PointCloud(np.random.default_rng(0).normal(size=(20, 3)))
+    with pytest.raises(FabScanError, match="too few to register"):
+        register_clouds(a, a)
+
+
+def test_transform_cloud_moves_normals_too():
+    c = PointCloud(np.array([[1.0, 0, 0]]), normals=np.array([[1.0, 0, 0]]))
+    R = rotation_about_axis(np.array([0, 0, 1.0]), math.pi / 2)
+    m = transform_cloud(c, R, np.array([0, 0, 5.0]))
+    assert np.allclose(m.positions, [[0, 1, 5]]) and np.allclose(m.normals, [[0, 1, 0]])
