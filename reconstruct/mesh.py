@@ -47,6 +47,7 @@ __all__ = [
     "weld_close_vertices",
     "scanned_top_mm",
     "mesh_turntable_scan",
+    "points_to_mesh_distance",
 ]
 
 MIN_POINTS = 100  # below this Poisson has nothing to fit
@@ -147,7 +148,7 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
         raise FabScanError("mesh faces refer to vertices that do not exist")
 
     edges = np.sort(f[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(edges[:, 0] * len(v) + edges[:, 1], return_counts=True)  # one int key per edge
     boundary = int((counts == 1).sum())
     nonmanifold = int((counts > 2).sum())
     used = np.unique(f)
@@ -169,7 +170,8 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
         manifold = _manifold(v, f).status() == manifold3d.Error.NoError
     closed = watertight and manifold
     genus = (2 * n_bodies - euler) // 2 if closed else None
-    coincident = int(len(used) - len(np.unique(v[used].astype(np.float32), axis=0)))
+    f32 = np.ascontiguousarray((v[used] + 0.0).astype(np.float32)).view(np.dtype((np.void, 12))).ravel()
+    coincident = int(len(used) - len(np.unique(f32)))  # equal float32 triples, compared as bytes
     return MeshCheck(watertight=watertight, winding_consistent=winding, manifold=manifold,
                      nonmanifold_edges=nonmanifold, boundary_edges=boundary, euler_number=euler,
                      genus=genus, expected_genus=expected_genus, volume_mm3=_signed_volume(v, f),
@@ -177,6 +179,23 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, expected_genus: int = 0)
 
 
 # ---------------------------------------------------------------- building blocks
+
+
+def points_to_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) exact distance (mm) from each point (N,3) to a triangle mesh (vertices (V,3), faces (F,3)),
+    through libigl's AABB tree (gpytoolbox ``squared_distance``)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    if len(p) == 0:
+        return np.zeros(0)
+    d2, _, _ = gpytoolbox.squared_distance(p, np.asarray(vertices, dtype=np.float64),
+                                           np.asarray(faces, dtype=np.int32), use_cpp=True)
+    return np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64).reshape(-1), 0.0))
 
 
 def poisson_depth_for(positions: np.ndarray, sigma_mm: float | None = None, *, cells_per_spacing: float = 0.75,
