@@ -15,7 +15,8 @@ How (chosen by measurement, see docs/multipose.md and bench/bench_multipose.py):
 2. **fine step** for the best few: small_gicp's GICP on a fine grid (about twice the point spacing),
    then a point-to-plane Gauss-Newton over all points (nearest target point, its normal) weighted by
    each pair's σ along the normal (``1 / (σ_source² + σ_target²)`` of the points' ``sigma_noise``, or
-   their ``sigma``), with pairs farther than 3 point spacings, normals more than 45° apart, or residuals
+   their ``sigma``), with pairs farther than the coarse voxel (at least 3 point spacings: a sparse scan's
+   stripes lie several mm apart), normals more than 45° apart, or residuals
    beyond 4 robust σ left out. small_gicp has no per-point weights, hence this last step here (it is also
    where the covariance comes from).
 3. **covariance** of the transform: the Gauss-Newton normal matrix's inverse with the residuals
@@ -23,7 +24,8 @@ How (chosen by measurement, see docs/multipose.md and bench/bench_multipose.py):
    samples, a stripe's error — counts once per cube, not once per point), at least the white-noise one
    scaled by the residuals' reduced χ². Parameters: a small rotation vector (rad, target frame) about the
    source points' centroid ``centre_mm`` (target frame), then a translation there (mm).
-4. **checks**: the overlap (share of source points with an accepted partner), the fit ratio (RMS of the
+4. **checks**: the overlap (share of source points with a partner within ``OVERLAP_SIGMAS`` of their
+   σ: an absolute gate, so that a loose wrong fit scores low), the fit ratio (RMS of the
    residuals over their σ), the second-best distinct orientation's overlap against the best's
    (``ambiguity_ratio``: a symmetric object fits in several), the rotation's σ (a surface of revolution
    leaves one rotation free). Any failed check is a ``problem``: the registration is not to be trusted.
@@ -41,6 +43,8 @@ from scipy.spatial import cKDTree
 
 from calib.errors import FabScanError
 from reconstruct.pointcloud import PointCloud, median_spacing
+
+OVERLAP_SIGMAS = 3.0  # a source point is on the target's surface when its residual is within this many σ
 
 __all__ = [
     "RegistrationOptions",
@@ -80,7 +84,7 @@ class RegistrationOptions:
     max_rotation_sigma_deg: float = 0.5
     max_translation_sigma_mm: float = 0.5
     max_fit_ratio: float = 4.0
-    cluster_mm: float = 4.0
+    cluster_mm: float = 10.0
     threads: int = 1
 
     def check(self) -> None:
@@ -300,14 +304,16 @@ class _Fit:
 
 
 def _point_to_plane(target: PointCloud, tree: cKDTree, source: PointCloud, R: np.ndarray, t: np.ndarray,
-                    spacing: float, cluster_mm: float, iterations: int = 6) -> _Fit:
-    """σ-weighted point-to-plane Gauss-Newton from (R, t), with the normal matrix and the clustered meat."""
+                    max_d: float, spacing: float, cluster_mm: float, iterations: int = 6) -> _Fit:
+    """σ-weighted point-to-plane Gauss-Newton from (R, t), with the normal matrix and the clustered meat;
+    pairs up to ``max_d`` mm apart (a turntable scan's stripes lie a stripe gap apart: the nearest target
+    point of a source point between two stripes is that far, its tangent plane still the surface)."""
     s_t, _ = _sigmas(target)
     s_s, _ = _sigmas(source)
+    no_sigma_mm = 0.25 * spacing  # without σ: a quarter of the point spacing for every pair
     nt_all = target.normals
     ps0 = source.positions
     ns0 = source.normals
-    max_d = 3.0 * spacing
     scale = None  # robust σ of the residuals in units of the pairs' σ
     for it in range(iterations + 1):
         p = ps0 @ R.T + t
@@ -325,12 +331,13 @@ def _point_to_plane(target: PointCloud, tree: cKDTree, source: PointCloud, R: np
         if s_t is not None and s_s is not None:
             sig = np.sqrt(s_t[j] ** 2 + s_s[idx] ** 2)
         else:
-            sig = np.full(len(r), max(1e-3, 1.4826 * float(np.median(np.abs(r))) if len(r) else 1.0))
+            sig = np.full(len(r), no_sigma_mm)
         z = r / sig
         med = float(np.median(np.abs(z))) if len(z) else 0.0
         scale = max(1.4826 * med, 1e-9)
         keep = np.abs(z) <= 4.0 * max(scale, 1.0)
-        idx, q, n, x, r, sig = idx[keep], q[keep], n[keep], x[keep], r[keep], sig[keep]
+        on_surface = int(np.count_nonzero(np.abs(z) <= OVERLAP_SIGMAS))  # overlap: an absolute gate, so that
+        idx, q, n, x, r, sig = idx[keep], q[keep], n[keep], x[keep], r[keep], sig[keep]  # a loose fit scores low
         if len(r) < 10:
             raise FabScanError("the scans have fewer than 10 point pairs after alignment — no overlap")
         c = x.mean(axis=0)
@@ -355,9 +362,10 @@ def _point_to_plane(target: PointCloud, tree: cKDTree, source: PointCloud, R: np
     contrib = J * (w * r)[:, None]
     gc = np.zeros((inv.max() + 1, 6))
     np.add.at(gc, inv, contrib)
-    meat = gc.T @ gc
+    G = len(gc)
+    meat = gc.T @ gc * (G / max(G - 1, 1))  # the usual small-sample factor of a clustered sandwich
     chi2 = float(np.sum(w * r**2))
-    return _Fit(R, t, H, meat, chi2, len(r), len(idx) / len(ps0), float(np.sqrt(np.mean(r**2))),
+    return _Fit(R, t, H, meat, chi2, len(r), on_surface / len(ps0), float(np.sqrt(np.mean(r**2))),
                 float(np.sqrt(np.mean(sig**2))), c)
 
 
@@ -371,7 +379,8 @@ def _fine(target: PointCloud, tree: cKDTree, source: PointCloud, T: np.ndarray, 
     r = small_gicp.align(tgt_sg, src_sg, tgt_tree, r.T_target_source, registration_type="GICP",
                          max_correspondence_distance=2 * voxel_fine, max_iterations=30, num_threads=options.threads)
     T = np.array(r.T_target_source)
-    return _point_to_plane(target, tree, source, T[:3, :3], T[:3, 3], spacing, options.cluster_mm)
+    return _point_to_plane(target, tree, source, T[:3, :3], T[:3, 3], max(3.0 * spacing, voxel_coarse),
+                           spacing, options.cluster_mm)
 
 
 def _normals_or_estimate(cloud: PointCloud) -> PointCloud:
@@ -387,7 +396,7 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     """Register ``source`` onto ``target`` (each in its own turntable frame, mm) with no initial guess.
 
     Both clouds should carry normals (their sign is not used) and per-point σ (``sigma_noise`` or
-    ``sigma``, mm along the normal; without them the residuals' own robust spread is every pair's σ).
+    ``sigma``, mm along the normal; without them every pair's σ is a quarter of the point spacing).
     Returns a :class:`Registration` whose ``problems`` list why it cannot be trusted (empty when it can);
     it raises FabScanError (one line) only for clouds it cannot work on (too few points, not finite).
     See the module's docstring for the method.
@@ -470,7 +479,7 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     if not problems and fit_ratio > 2.0:
         warnings.append(f"the residuals are {fit_ratio:.1f} times the points' σ: the covariance is scaled by them")
     if sid is None or tid is None:
-        warnings.append("the points carry no σ: every pair weighed alike, σ taken from the residuals' spread")
+        warnings.append("the points carry no σ: every pair weighed alike, σ a quarter of the point spacing")
     seconds["total"] = time.perf_counter() - t0
     return Registration(best.R, best.t, cov, kind, best.centre, best.overlap, best.n, best.rms, best.sigma_rms,
                         fit_ratio, s_rot, s_tr, pred, candidates, problems, warnings, seconds, sigma_kind)
