@@ -217,7 +217,10 @@ def test_board_model_drops_the_centres_an_edge_pulls(captures):
 
 
 def run_cli(args, capsys):
-    rc = calibrate_main(args)
+    try:
+        rc = calibrate_main(args)
+    except SystemExit as e:  # a usage error, from the argument parser
+        rc = e.code
     err = capsys.readouterr().err
     lines = [ln for ln in err.splitlines() if ln.strip()]
     return rc, lines
@@ -228,7 +231,7 @@ def test_bad_input(captures, tmp_path, capsys):
     cam = str(src / "truth" / "camera.cameramodel")
     out = tmp_path / "rig.json"
     rc, lines = run_cli(["laser", str(src), "--camera", cam, "-o", str(out), "--board-margin-mm", "-3"], capsys)
-    assert rc == 2 and len(lines) == 1 and "board margin must be 0 mm or more" in lines[0]
+    assert rc == 2 and len(lines) == 1 and "--board-margin-mm: must be at least 0, got -3" in lines[0]
     rc, lines = run_cli(["laser", str(src), "--camera", cam, "-o", str(out), "--laser-colour", "blue"], capsys)
     # no stripe at all, or the red laser's leak into blue on too few poses: either way the line names the colour
     assert rc == 2 and len(lines) == 1 and ("(looked for blue)" in lines[0] or "looked for a blue stripe" in lines[0])

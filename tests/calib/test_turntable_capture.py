@@ -118,7 +118,7 @@ def test_bad_marker_layouts(marker_capture, tmp_path, capsys):
                        "is a 'fabscan.rig/1' file, expected fabscan.marker-layout/1"),
         "size.json": (json.dumps({**truth, "marker_mm": 25.0}), "its markers are 25.0 mm, the target's 30 mm"),
         "entry.json": (json.dumps({"format": "fabscan.marker-layout/1", "markers": [{"id": 1}]}),
-                       "markers[0] needs 'id'"),
+                       "markers[0] = {'id': 1}: needs 'id'"),
         "twice.json": (json.dumps({"format": "fabscan.marker-layout/1", "markers": [
             {"id": 1, "centre_mm": [0, 0]}, {"id": 1, "centre_mm": [50, 0]}]}), "marker id 1 is listed twice"),
         "small.toml": ('format = "fabscan.marker-layout/1"\n[[markers]]\nid = 0\ncorners_mm = '
