@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 
 from calib.errors import FabScanError, FormatError
-from calib.fileformat import read_json, write_json_atomic
+from calib.fileformat import (FolderLock, OutputError, Publication, cannot_write, check_format, make_folder,
+                              read_json, write_json_atomic)
 from reconstruct.pointcloud import PointCloud, merge_clouds
 from reconstruct.register import Registration, RegistrationOptions, register_clouds, transform_cloud
 
@@ -51,12 +52,14 @@ REPORT_NAME = "reconstruct-report.json"
 class MergeOptions:
     """What :func:`merge_scans` does. registration: :class:`RegistrationOptions`; mesh: mesh the union;
     mesh_format: ``ply`` (binary, vertex colours), ``stl`` or ``obj``; mesh_depth: Poisson depth (None:
-    from the point spacing, then one and two coarser until the mesh passes its check)."""
+    from the point spacing, then one and two coarser until the mesh passes its check); overwrite: replace
+    result files in the output folder that no earlier merge wrote."""
 
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
     mesh: bool = True
     mesh_format: str = "ply"
     mesh_depth: int | None = None
+    overwrite: bool = False
 
     def check(self) -> None:
         """Refuse options that make no sense, in one line."""
@@ -139,11 +142,25 @@ def read_pose(path: Path | str, name: str | None = None) -> PoseScan:
         if not report_path.is_file():
             raise FormatError(f"{path}: no {REPORT_NAME} beside it, so which rig made it is unknown")
     report = read_json(report_path)
-    if not isinstance(report, dict) or not str(report.get("format", "")).startswith("fabscan.reconstruct-report/"):
-        raise FormatError(f"{report_path}: is not a reconstruct report")
-    points_path = path if path.is_file() else path / str((report.get("points") or {}).get("file", "points.ply"))
+    check_format(report, report_path, "fabscan.reconstruct-report", 1)
+    listed = (report.get("points") or {}).get("file", "points.ply") if isinstance(report.get("points"), dict) \
+        else "points.ply"
+    if not isinstance(listed, str) or not listed or Path(listed).name != listed:
+        raise FormatError(f"{report_path}: points.file = {listed!r}: must be a file name in its folder")
+    points_path = path if path.is_file() else path / listed
+    if not points_path.is_file():
+        raise FormatError(f"{points_path}: no such points file")
+    if points_path.stat().st_size == 0:
+        raise FormatError(f"{points_path}: is empty")
+    if "files" in report:  # the report is its result's manifest (reconstruct since the reliable work)
+        from reconstruct.scan import check_result
+
+        check_result(report_path.parent)
     cloud = read_points(points_path)
     sha = report.get("rig_sha256")
+    if sha is not None and not (isinstance(sha, str) and len(sha) == 64
+                                and all(c in "0123456789abcdef" for c in sha)):
+        raise FormatError(f"{report_path}: rig_sha256 = {str(sha)[:70]!r}: must be 64 hexadecimal digits")
     if not sha:
         rig_file = Path(str(report.get("rig", "")))
         if not rig_file.is_file():
@@ -271,12 +288,17 @@ def merge_scans(inputs: list[Path | str], out_dir: Path | str, options: MergeOpt
     inputs: ``reconstruct`` output folders (or their points files), or scan captures when ``rig`` is given
     (each is reconstructed first, without a mesh; its result is kept in ``out_dir/poses/NAME``).
     Writes ``points.ply`` (the union, first pose's turntable frame, mm), the mesh (``mesh.ply`` with
-    vertex colours by default) and ``merge-report.json`` (:data:`MERGE_REPORT_FORMAT`). Raises
-    FabScanError (one line) on bad input or a registration that cannot be trusted, writing nothing.
-    """
-    from reconstruct.export import write_ply_points
-    from reconstruct.mesh import check_mesh
+    vertex colours by default) and ``merge-report.json`` (:data:`MERGE_REPORT_FORMAT`, the result's
+    manifest: its files with their sizes and SHA-256). Raises FabScanError (one line) on bad input or a
+    registration that cannot be trusted, writing nothing.
 
+    As ``reconstruct`` does (:func:`reconstruct.scan.reconstruct_capture`): ``out_dir`` is locked for the run
+    (:class:`calib.fileformat.FolderLock`; a second run into it is refused naming this one), result files in
+    it that no earlier merge wrote are not replaced without ``options.overwrite``, a folder holding a
+    ``reconstruct`` result is refused (its report would no longer name its files), and the files are made in
+    a hidden ``.fabscan-merge-*.part`` folder in it and published as one (:class:`calib.fileformat.Publication`):
+    a run killed at any moment leaves the earlier result or the new one, never a mix.
+    """
     options = options or MergeOptions()
     options.check()
     t0 = time.perf_counter()
@@ -289,73 +311,127 @@ def merge_scans(inputs: list[Path | str], out_dir: Path | str, options: MergeOpt
             raise FormatError(f"{p}: no such file or folder")
     names = names or _names(inputs)
     out_dir = Path(out_dir)
-    staging = Path(tempfile.mkdtemp(prefix=".merge-", suffix=".part", dir=_existing_parent(out_dir)))
+    for p in inputs:
+        if out_dir.resolve() in (p.resolve(), *p.resolve().parents):
+            raise FabScanError(f"{out_dir}: is (or holds) the pose {p}: give another output folder")
+    check_merge_output_folder(out_dir, options.overwrite)
+    captures = [p.is_dir() and (p / "capture.json").is_file() for p in inputs]
+    if any(captures) and rig is None:
+        p = inputs[captures.index(True)]
+        raise FabScanError(f"{p}: is a scan capture: give --rig to reconstruct it, or merge its reconstruct output")
+    # the poses that are already reconstructed are read (and refused) before anything is made
+    poses: list[PoseScan | None] = [None if c else read_pose(p, n) for p, n, c in zip(inputs, names, captures)]
+    if not any(captures):
+        check_same_rig([p for p in poses if p is not None])
+    created = not out_dir.exists()
     try:
-        poses = []
-        for i, (p, name) in enumerate(zip(inputs, names)):
-            if p.is_dir() and (p / "capture.json").is_file():
-                if rig is None:
-                    raise FabScanError(f"{p}: is a scan capture: give --rig to reconstruct it, or merge its "
-                                       "reconstruct output")
-                poses.append(_reconstruct_pose(p, Path(rig), staging / "poses" / name, name))
-            else:
-                poses.append(read_pose(p, name))
-        seconds["read"] = time.perf_counter() - t0
-        check_same_rig(poses)
+        with FolderLock(out_dir, "reconstruct merge"):
+            check_merge_output_folder(out_dir, options.overwrite)  # again: under the lock
+            staging = Path(tempfile.mkdtemp(prefix=".fabscan-merge-", suffix=".part", dir=out_dir))
+            try:
+                return _merge(inputs, names, poses, out_dir, staging, options, rig, seconds, t0)
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
+    except OSError as e:
+        raise cannot_write(out_dir, e) from None
+    except BaseException:
+        if created and out_dir.is_dir() and not (out_dir / MERGE_REPORT_NAME).exists():
+            shutil.rmtree(out_dir, ignore_errors=True)  # the folder this run made, with nothing in it
+        raise
+
+
+MERGE_REPORT_NAME = "merge-report.json"
+MERGE_RESULT_NAMES = sorted({"points.ply", MERGE_REPORT_NAME, *MERGE_MESH_FORMATS.values()})
+"""The files a merge result consists of (and its ``poses/`` folder); a new result replaces or removes them."""
+
+
+def check_merge_output_folder(out_dir: Path, overwrite: bool = False) -> None:
+    """Refuse, in one line, an output folder that is a file or lies under one, one that holds a
+    ``reconstruct`` result, or one whose merge result files no earlier merge wrote (no merge report) unless
+    ``overwrite``. Other files in the folder are left alone."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"cannot write {out_dir}: is a file, not a folder")
+    for parent in out_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(f"cannot write {out_dir}: {parent} is a file, not a folder")
+            break
+    if not out_dir.is_dir():
+        return
+    if (out_dir / REPORT_NAME).is_file():
+        raise FabScanError(f"{out_dir}: holds a reconstruct result ({REPORT_NAME}), which the merged points would "
+                           "replace: give another output folder")
+    if overwrite or (out_dir / MERGE_REPORT_NAME).is_file():
+        return
+    theirs = [n for n in MERGE_RESULT_NAMES if (out_dir / n).exists()] + (["poses/"] if (out_dir / "poses").exists()
+                                                                         else [])
+    if theirs:
+        raise FabScanError(f"{out_dir}: holds {', '.join(theirs)} but no {MERGE_REPORT_NAME}: not a result of "
+                           "reconstruct merge, so not replaced; give another folder, or --overwrite to replace them")
+
+
+def _merge(inputs: list[Path], names: list[str], poses: list[PoseScan | None], out_dir: Path, staging: Path,
+           options: MergeOptions, rig: Path | str | None, seconds: dict[str, float], t0: float) -> MergeResult:
+    from reconstruct.export import write_ply_points
+    from reconstruct.mesh import check_mesh
+    from reconstruct.scan import file_digests
+
+    for i, (p, name) in enumerate(zip(inputs, names)):
+        if poses[i] is None:
+            poses[i] = _reconstruct_pose(p, Path(rig), staging / "poses" / name, name)  # type: ignore[arg-type]
+    done: list[PoseScan] = [p for p in poses if p is not None]
+    seconds["read"] = time.perf_counter() - t0
+    check_same_rig(done)
+    t = time.perf_counter()
+    regs = register_poses(done, options.registration)
+    seconds["register"] = time.perf_counter() - t
+    t = time.perf_counter()
+    merged = merge_poses(done, regs)
+    seconds["merge"] = time.perf_counter() - t
+    mesh, attempts, mesh_info = None, [], {"requested": options.mesh}
+    if options.mesh:
         t = time.perf_counter()
-        regs = register_poses(poses, options.registration)
-        seconds["register"] = time.perf_counter() - t
-        t = time.perf_counter()
-        merged = merge_poses(poses, regs)
-        seconds["merge"] = time.perf_counter() - t
-        mesh, attempts, mesh_info = None, [], {"requested": options.mesh}
-        if options.mesh:
-            t = time.perf_counter()
-            mesh, attempts = _mesh(merged, options)
-            seconds["mesh"] = time.perf_counter() - t
-            if not mesh.check.ok:
-                raise FabScanError("the merged mesh failed its check: " + "; ".join(mesh.check.problems())
-                                   + " — nothing written (try --mesh-depth)")
-        write_ply_points(staging / "points.ply", merged)
-        mesh_name = None
-        if mesh is not None:
-            mesh_name = MERGE_MESH_FORMATS[options.mesh_format]
-            check = check_mesh(mesh.vertices, mesh.faces)
-            coloured = _write_mesh(staging / mesh_name, options.mesh_format, mesh.vertices, mesh.faces, merged)
-            mesh_info.update({"file": mesh_name, "format": options.mesh_format, "summary": check.summary(),
-                              "ok": check.ok, "depth": mesh.depth, "attempts": attempts, "coloured": coloured,
-                              "z_bottom_mm": mesh.z_bottom_mm, "z_top_mm": mesh.z_top_mm,
-                              "mesher": "screened Poisson (a union of poses is not one range grid)"})
-        seconds["total"] = time.perf_counter() - t0
-        report = _report(poses, regs, merged, mesh_info, seconds, inputs)
-        write_json_atomic(staging / "merge-report.json", report)
-        # publish: only now does out_dir get anything
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for old in ("merge-report.json", "points.ply", *MERGE_MESH_FORMATS.values()):
-            (out_dir / old).unlink(missing_ok=True)
-        if (staging / "poses").is_dir():
-            dest = out_dir / "poses"
-            dest.mkdir(exist_ok=True)
-            for d in (staging / "poses").iterdir():
-                shutil.rmtree(dest / d.name, ignore_errors=True)
-                os.replace(d, dest / d.name)
-        os.replace(staging / "points.ply", out_dir / "points.ply")
-        if mesh_name:
-            os.replace(staging / mesh_name, out_dir / mesh_name)
-        os.replace(staging / "merge-report.json", out_dir / "merge-report.json")
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        mesh, attempts = _mesh(merged, options)
+        seconds["mesh"] = time.perf_counter() - t
+        if not mesh.check.ok:
+            raise FabScanError("the merged mesh failed its check: " + "; ".join(mesh.check.problems())
+                               + " — nothing written (try --mesh-depth)")
+    write_ply_points(staging / "points.ply", merged)
+    mesh_name = None
+    if mesh is not None:
+        mesh_name = MERGE_MESH_FORMATS[options.mesh_format]
+        check = check_mesh(mesh.vertices, mesh.faces)
+        coloured = _write_mesh(staging / mesh_name, options.mesh_format, mesh.vertices, mesh.faces, merged)
+        mesh_info.update({"file": mesh_name, "format": options.mesh_format, "summary": check.summary(),
+                          "ok": check.ok, "depth": mesh.depth, "attempts": attempts, "coloured": coloured,
+                          "z_bottom_mm": mesh.z_bottom_mm, "z_top_mm": mesh.z_top_mm,
+                          "mesher": "screened Poisson (a union of poses is not one range grid)"})
+    seconds["total"] = time.perf_counter() - t0
+    report = _report(done, regs, merged, mesh_info, seconds, inputs)
+    files = ["points.ply"] + ([mesh_name] if mesh_name else [])
+    pose_files = sorted(str(f.relative_to(staging)) for f in (staging / "poses").rglob("*")
+                        if f.is_file() and not f.name.startswith(".")) if (staging / "poses").is_dir() else []
+    report["files"] = file_digests(staging, files + pose_files)  # the report is the result's manifest
+    write_json_atomic(staging / MERGE_REPORT_NAME, report)
+    # publish: every file at once, the report among them; an earlier result's other files removed
+    old_poses = sorted(str(f.relative_to(out_dir)) for f in (out_dir / "poses").rglob("*")
+                       if f.is_file()) if (out_dir / "poses").is_dir() else []
+    for rel in pose_files:
+        make_folder((out_dir / rel).parent)
+    with Publication(out_dir) as pub:
+        for rel in files + pose_files + [MERGE_REPORT_NAME]:
+            pub.add(staging / rel, out_dir / rel)
+        for name in MERGE_RESULT_NAMES:
+            if name not in files and name != MERGE_REPORT_NAME and (out_dir / name).exists():
+                pub.remove(out_dir / name)
+        for rel in old_poses:
+            if rel not in pose_files:
+                pub.remove(out_dir / rel)
+    for d in sorted((out_dir / "poses").rglob("*"), reverse=True) if (out_dir / "poses").is_dir() else []:
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()  # a pose folder of an earlier result that this one has not
     return MergeResult(out_dir / "points.ply", out_dir / mesh_name if mesh_name else None,
-                       out_dir / "merge-report.json", merged, regs, mesh, report)
-
-
-def _existing_parent(p: Path) -> Path:
-    p = p.resolve()
-    while not p.exists():
-        p = p.parent
-    if not p.is_dir():
-        raise FabScanError(f"cannot write into {p}: not a folder")
-    return p
+                       out_dir / MERGE_REPORT_NAME, merged, regs, mesh, report)
 
 
 def _names(inputs: list[Path]) -> list[str]:

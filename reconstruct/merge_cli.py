@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from calib.errors import run_user_command
+from calib.cli_args import ArgumentParser, integer, number
+from calib.errors import load_modules, run_user_command
 
 PROG = "reconstruct merge"
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog=PROG,
         description="Register scans of one object in several poses (upright, on its side, upside down...) into "
                     "the first pose's turntable frame with no clicks, merge and mesh them. Each POSE is a "
@@ -22,12 +23,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", action=argparse.BooleanOptionalAction, default=True, help="mesh the union (default on)")
     p.add_argument("--mesh-format", choices=("ply", "stl", "obj"), default="ply",
                    help="mesh format (default binary PLY with vertex colours)")
-    p.add_argument("--mesh-depth", type=int, default=None, help="Poisson octree depth (default: from the spacing)")
-    p.add_argument("--hypotheses", type=int, default=128,
+    p.add_argument("--mesh-depth", type=integer(4, 12), default=None,
+                   help="Poisson octree depth (default: from the spacing)")
+    p.add_argument("--hypotheses", type=integer(1, 100_000), default=128,
                    help="starting orientations of the global search (default 128)")
-    p.add_argument("--min-overlap", type=float, default=0.15, metavar="FRACTION",
+    p.add_argument("--min-overlap", type=number(0.0, 0.99), default=0.15, metavar="FRACTION",
                    help="least share of a pose's points on the others' surface (default 0.15)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the search's orientations")
+    p.add_argument("--seed", type=integer(0, 2**32 - 1), default=0, help="seed of the search's orientations")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace result files (points.ply, mesh.ply, ...) in -o that no earlier merge wrote")
     return p
 
 
@@ -35,12 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
 
     def body() -> int:
+        load_modules("reconstruct.merge", "reconstruct.register", "reconstruct.mesh", "small_gicp", "trimesh")
         from reconstruct.merge import MergeOptions, merge_scans
         from reconstruct.register import RegistrationOptions
 
         options = MergeOptions(RegistrationOptions(hypotheses=args.hypotheses, min_overlap=args.min_overlap,
                                                    seed=args.seed),
-                               mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth)
+                               mesh=args.mesh, mesh_format=args.mesh_format, mesh_depth=args.mesh_depth,
+                               overwrite=args.overwrite)
         result = merge_scans(args.poses, args.output, options, rig=args.rig)
         print(summary(result))
         return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -142,6 +143,128 @@ def test_no_overlap_is_refused(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+def _digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_report_is_the_manifest_and_a_new_result_replaces_the_old(two_poses, tmp_path):
+    out = tmp_path / "out"
+    merge_scans(list(two_poses), out, FAST)
+    rep = json.loads((out / "merge-report.json").read_text())
+    assert set(rep["files"]) == {"points.ply", "mesh.ply"}
+    for name, f in rep["files"].items():
+        assert f["sha256"] == _digest(out / name) and f["bytes"] == (out / name).stat().st_size
+    # a second run into the same folder (an earlier merge: no --overwrite needed) with an STL mesh
+    merge_scans(list(two_poses), out, MergeOptions(FAST.registration, mesh_format="stl", mesh_depth=7))
+    assert (out / "mesh.stl").is_file() and not (out / "mesh.ply").exists()  # no file of the old result left
+    rep = json.loads((out / "merge-report.json").read_text())
+    assert set(rep["files"]) == {"points.ply", "mesh.stl"}
+    assert sorted(p.name for p in out.iterdir()) == ["merge-report.json", "mesh.stl", "points.ply"]  # no lock, no temp
+
+
+def test_foreign_result_files_are_kept_without_overwrite(two_poses, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "points.ply").write_text("someone else's")
+    rc = cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(out), "--hypotheses", "32", "--no-mesh"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--overwrite" in err, err
+    assert (out / "points.ply").read_text() == "someone else's" and sorted(os.listdir(out)) == ["points.ply"]
+    rc = cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(out), "--hypotheses", "32", "--no-mesh",
+                   "--overwrite"])
+    assert rc == 0 and len(read_points(out / "points.ply")) > 1000
+
+
+def test_a_reconstruct_result_or_a_pose_as_output_is_refused(two_poses, tmp_path, capsys):
+    before = {p.name: _digest(p) for p in two_poses[1].iterdir()}
+    for out, words in ((two_poses[1], "give another output folder"),  # a pose as output
+                       (two_poses[1].parent, "holds) the pose")):  # the folder that holds the poses
+        rc = cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(out), "--hypotheses", "32"])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1 and words in err, err
+    assert {p.name: _digest(p) for p in two_poses[1].iterdir()} == before
+    assert sorted(p.name for p in two_poses[1].parent.iterdir()) == sorted(p.name for p in two_poses)
+
+
+def test_output_that_is_a_file_is_refused(two_poses, tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("mine")
+    for out, words in ((f, "is a file"), (f / "sub", "is a file, not a folder")):
+        rc = cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(out), "--hypotheses", "32"])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1 and words in err, err
+    assert f.read_text() == "mine"
+
+
+def test_second_run_is_refused_naming_the_first(two_poses, tmp_path, capsys):
+    import subprocess
+
+    out = tmp_path / "out"
+    merge_scans(list(two_poses), out, MergeOptions(FAST.registration, mesh=False))
+    before = {p.name: _digest(p) for p in out.iterdir()}
+    repo = Path(__file__).resolve().parents[2]
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time; from calib.fileformat import FolderLock\n"
+        f"with FolderLock({str(out)!r}, 'reconstruct merge'):\n    print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, cwd=repo)
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        rc = cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(out), "--hypotheses", "32"])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1 and "in use by another run" in err, err
+        assert f"pid {holder.pid}" in err
+        assert {p.name: _digest(p) for p in out.iterdir() if p.name != ".fabscan.lock"} == before
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_pose_whose_points_changed_after_reconstruct_is_refused(two_poses, tmp_path, capsys):
+    """A report with a manifest (reconstruct's since the reliable work): a points file that is not the one it
+    lists is refused by reconstruct's own check."""
+    bad = tmp_path / "changed"
+    shutil.copytree(two_poses[1], bad)
+    rep = json.loads((bad / "reconstruct-report.json").read_text())
+    rep["files"] = {"points.ply": {"bytes": (bad / "points.ply").stat().st_size, "sha256": _digest(bad / "points.ply")}}
+    (bad / "reconstruct-report.json").write_text(json.dumps(rep))
+    merge_scans([two_poses[0], bad], tmp_path / "fine", MergeOptions(FAST.registration, mesh=False))  # as listed
+    with open(bad / "points.ply", "r+b") as f:  # one byte of a coordinate changed
+        f.seek(-5, 2)
+        b = f.read(1)
+        f.seek(-5, 2)
+        f.write(bytes([b[0] ^ 1]))
+    _refused(capsys, [two_poses[0], bad], "is not the file reconstruct-report.json lists", tmp_path / "out")
+
+
+def test_bad_report_values_are_one_line(two_poses, tmp_path, capsys):
+    for key, value, words in (("format", "fabscan.reconstruct-report/9", "version 9"),
+                              ("format", "fabscan.rig/1", "expected fabscan.reconstruct-report/1"),
+                              ("rig_sha256", "xyz", "must be 64 hexadecimal digits"),
+                              ("points", {"file": "../upright/points.ply"}, "must be a file name in its folder")):
+        bad = tmp_path / f"bad-{key}-{len(words)}"
+        shutil.copytree(two_poses[1], bad)
+        rep = json.loads((bad / "reconstruct-report.json").read_text())
+        rep[key] = value
+        (bad / "reconstruct-report.json").write_text(json.dumps(rep))
+        _refused(capsys, [two_poses[0], bad], words, tmp_path / "out")
+    (tmp_path / "torn").mkdir()
+    shutil.copy(two_poses[1] / "points.ply", tmp_path / "torn" / "points.ply")
+    (tmp_path / "torn" / "reconstruct-report.json").write_text('{"format": ')
+    _refused(capsys, [two_poses[0], tmp_path / "torn"], "not valid JSON", tmp_path / "out")
+
+
+@pytest.mark.parametrize("opt,value", [("--hypotheses", "0"), ("--min-overlap", "nan"), ("--min-overlap", "1"),
+                                       ("--mesh-depth", "30"), ("--seed", "-1")])
+def test_bad_numbers_are_one_line_before_anything(two_poses, tmp_path, capsys, opt, value):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(tmp_path / "out"), opt, value])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and len(err.splitlines()) == 1 and opt in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_rig_fingerprint_ignores_paths_and_uncertainty_not_geometry(tmp_path):
     from calib.camera_model import pinhole_model
     from calib.rig import Laser, Rig, Turntable
@@ -184,6 +307,32 @@ def test_scene_pose_turns_the_object_over_and_rests_it_on_the_table(tmp_path):
     (tmp_path / "z.toml").write_text(head + f'[object]\nfile = "{obj_file}"\npose_axis = [0, 0, 0]\npose_deg = 9\n')
     with pytest.raises(FabScanError, match="pose_axis"):
         load_scene(tmp_path / "z.toml")
+
+
+def test_captures_with_a_rig_are_reconstructed_and_a_refusal_leaves_nothing(tmp_path, capsys):
+    """Two simulated scan captures of the cylinder (upright, on its side) given with --rig: each is
+    reconstructed in the run's hidden folder; a cylinder fits itself turned about its axis, so the merge is
+    refused as ambiguous, and neither the merge nor the poses' reconstructions are left behind."""
+    from acquire.sim import simulate_capture
+
+    repo = Path(__file__).resolve().parents[2]
+    text = (repo / "datasets" / "scenes" / "cylinder.toml").read_text()
+    head = text[: text.index("[object]")]
+    obj_file = (repo / "datasets" / "objects" / "cylinder.toml").resolve()
+    caps = []
+    for name, deg in (("upright", 0), ("side", 90)):
+        (tmp_path / f"{name}.toml").write_text(head + f'[object]\nfile = "{obj_file}"\npose_axis = [1, 0, 0]\n'
+                                               f"pose_deg = {deg}\n")
+        simulate_capture("scan", tmp_path / name, scene=tmp_path / f"{name}.toml", preset="small", seed=3,
+                         scan_positions=24)
+        caps.append(tmp_path / name)
+    out = tmp_path / "out"
+    rc = cli.main(["merge", str(caps[0]), str(caps[1]), "--rig", str(caps[0] / "truth" / "rig.json"), "-o", str(out),
+                   "--hypotheses", "32"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "ambiguous" in err, err
+    assert not out.exists()
+    assert sorted(p.name for p in caps[1].iterdir()) == ["capture.json", "frames", "truth"]  # the capture untouched
 
 
 @pytest.mark.slow
