@@ -12,13 +12,14 @@ How (chosen by measurement, see docs/multipose.md and bench/bench_multipose.py):
    No turntable angle or pose hint is used: the object may have been turned over any way. The distinct
    end points (two are the same when the source points move less than two voxels RMS between them) are
    ranked by the share of source points that found a partner.
-2. **fine step** for the best few: small_gicp's GICP on a fine grid (about twice the point spacing),
-   then a point-to-plane Gauss-Newton over all points (nearest target point, its normal) weighted by
-   each pair's σ along the normal (``1 / (σ_source² + σ_target²)`` of the points' ``sigma_noise``, or
-   their ``sigma``), with pairs farther than the coarse voxel (at least 3 point spacings: a sparse scan's
-   stripes lie several mm apart), normals more than 45° apart, or residuals
-   beyond 4 robust σ left out. small_gicp has no per-point weights, hence this last step here (it is also
-   where the covariance comes from).
+2. **fine step** for the best few: small_gicp's GICP on a fine grid (``fine_voxel_mm``: twice the point
+   spacing, at least a third of the coarse voxel), then a point-to-plane Gauss-Newton (nearest target
+   point, its normal) over at most ``rank_points`` of the source points, which ranks them; the best one's
+   Gauss-Newton is then finished over all points. Each pair is weighted by its σ along the normal
+   (``1 / (σ_source² + σ_target²)`` of the points' ``sigma_noise``, or their ``sigma``), with pairs farther than the coarse voxel (at least 3 point spacings: a sparse
+   scan's stripes lie several mm apart), normals more than 45° apart, or residuals beyond 4 robust σ left
+   out. small_gicp has no per-point weights, hence this last step here (it is also where the covariance
+   comes from).
 3. **covariance** of the transform: the Gauss-Newton normal matrix's inverse with the residuals
    clustered in cubes of ``cluster_mm`` (a sandwich: what neighbouring points share — the surface between
    samples, a stripe's error — counts once per cube, not once per point), at least the white-noise one
@@ -63,8 +64,11 @@ class RegistrationOptions:
 
     coarse_voxel_mm: the global search's grid (None: the larger cloud's bounding-box diagonal / 35).
     hypotheses: starting rotations of the search (uniform over SO(3), ``seed``).
-    fine_voxel_mm: small_gicp's fine grid (None: twice the target's median point spacing, at least 0.3 mm).
+    fine_voxel_mm: small_gicp's fine grid (None: twice the target's median point spacing, at least 0.3 mm and
+    a third of the coarse voxel).
     refine_candidates: how many of the best distinct search results get the fine step.
+    rank_points: the fine step ranks the candidates on at most this many source points (a fixed subsample);
+    the chosen one is finished on all.
     min_overlap: the least share of source points that must lie on the target's surface.
     ambiguity_ratio: a second distinct orientation whose overlap is at least this share of the best's
     makes the registration ambiguous.
@@ -79,6 +83,7 @@ class RegistrationOptions:
     seed: int = 0
     fine_voxel_mm: float | None = None
     refine_candidates: int = 3
+    rank_points: int = 20_000
     min_overlap: float = 0.15
     ambiguity_ratio: float = 0.9
     max_rotation_sigma_deg: float = 0.5
@@ -99,6 +104,8 @@ class RegistrationOptions:
             raise FabScanError(f"min_overlap must be in [0, 1), got {self.min_overlap}")
         if not 0 < self.ambiguity_ratio <= 1:
             raise FabScanError(f"ambiguity_ratio must be in (0, 1], got {self.ambiguity_ratio}")
+        if self.rank_points < 100:
+            raise FabScanError(f"rank_points must be at least 100, got {self.rank_points}")
         if not self.cluster_mm > 0:
             raise FabScanError(f"cluster_mm must be positive, got {self.cluster_mm}")
 
@@ -371,6 +378,8 @@ def _point_to_plane(target: PointCloud, tree: cKDTree, source: PointCloud, R: np
 
 def _fine(target: PointCloud, tree: cKDTree, source: PointCloud, T: np.ndarray, spacing: float,
           voxel_fine: float, voxel_coarse: float, options: RegistrationOptions, tgt_sg, tgt_tree, src_sg) -> _Fit:
+    """GICP on the fine grid from a search result, then the point-to-plane step over ``source`` (the
+    ranking subsample)."""
     import small_gicp
 
     r = small_gicp.align(tgt_sg, src_sg, tgt_tree, T, registration_type="GICP",
@@ -414,7 +423,7 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     diag = max(float(np.linalg.norm(np.ptp(c.positions, axis=0))) for c in (target, source))
     voxel = options.coarse_voxel_mm or max(diag / 35.0, 0.5)
     spacing = median_spacing(target.positions)
-    fine = options.fine_voxel_mm or max(2.0 * spacing, 0.3)
+    fine = options.fine_voxel_mm or max(2.0 * spacing, 0.3, voxel / 3.0)
     distinct = _search(target.positions, source.positions, voxel, options)
     seconds["search"] = time.perf_counter() - t0
 
@@ -422,19 +431,31 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     tree = cKDTree(target.positions)
     tgt_sg, tgt_tree = small_gicp.preprocess_points(target.positions, fine, num_neighbors=10, num_threads=options.threads)
     src_sg, _ = small_gicp.preprocess_points(source.positions, fine, num_neighbors=10, num_threads=options.threads)
+    ranking = source
+    if len(source) > options.rank_points:  # a fixed subsample ranks the candidates; the chosen is finished on all
+        keep = np.sort(np.random.default_rng(options.seed).choice(len(source), options.rank_points, replace=False))
+        ranking = source.select(keep)
     fits: list[_Fit] = []
     for _, T in distinct[: max(1, options.refine_candidates)]:
         try:
-            fits.append(_fine(target, tree, source, T, spacing, fine, voxel, options, tgt_sg, tgt_tree, src_sg))
+            fits.append(_fine(target, tree, ranking, T, spacing, fine, voxel, options, tgt_sg, tgt_tree, src_sg))
         except FabScanError:
             continue
     seconds["fine"] = time.perf_counter() - t1
     if not fits:
         return _no_overlap(source_name, target_name, distinct, seconds)
     fits.sort(key=lambda f: -f.overlap)
-    best = fits[0]
     # distinct fine results (the fine step may bring two search results together)
-    others = [f for f in fits[1:] if point_displacement_rms(f.R, f.t, best.R, best.t, source.positions) > 2 * fine]
+    others = [f for f in fits[1:] if point_displacement_rms(f.R, f.t, fits[0].R, fits[0].t, ranking.positions) > 2 * fine]
+    best = fits[0]
+    if ranking is not source:
+        t2 = time.perf_counter()
+        try:
+            best = _point_to_plane(target, tree, source, best.R, best.t, max(3.0 * spacing, voxel), spacing,
+                                   options.cluster_mm, iterations=3)
+        except FabScanError:
+            return _no_overlap(source_name, target_name, distinct, seconds)
+        seconds["finish"] = time.perf_counter() - t2
     sid, s_kind = _sigmas(source)
     tid, t_kind = _sigmas(target)
     sigma_kind = s_kind if s_kind == t_kind else f"{t_kind} / {s_kind}"
@@ -451,7 +472,7 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     moved = source.positions @ best.R.T + best.t
     pred = predicted_displacement_rms(cov, best.centre, moved)
     fit_ratio = float(math.sqrt(best.chi2 / max(best.n, 1)))
-    candidates = [{"overlap": round(best.overlap, 4), "rotation_from_chosen_deg": 0.0}]
+    candidates = [{"overlap": round(fits[0].overlap, 4), "rotation_from_chosen_deg": 0.0}]  # on the ranking points
     for f in others:
         candidates.append({"overlap": round(f.overlap, 4),
                            "rotation_from_chosen_deg": round(rotation_angle_deg(f.R @ best.R.T), 3)})
@@ -461,11 +482,11 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     if best.overlap < options.min_overlap:
         problems.append(f"{source_name} does not overlap {target_name}: at the best alignment found only {pct} of its "
                         f"points lie on {target_name}'s surface (at least {100 * options.min_overlap:.0f} % needed)")
-    rivals = [f for f in others if f.overlap >= options.ambiguity_ratio * best.overlap]
+    rivals = [f for f in others if f.overlap >= options.ambiguity_ratio * fits[0].overlap]  # on the same points
     if rivals and not problems:
         f = rivals[0]
         problems.append(f"{source_name} fits {target_name} ambiguously: {len(rivals) + 1} different orientations fit "
-                        f"about equally ({pct} and {100 * f.overlap:.0f} % overlap, "
+                        f"about equally ({100 * fits[0].overlap:.0f} % and {100 * f.overlap:.0f} % overlap, "
                         f"{rotation_angle_deg(f.R @ best.R.T):.0f}° apart) — a symmetric object? scan it in a pose "
                         "or with a mark that breaks the symmetry")
     if not problems and (s_rot > options.max_rotation_sigma_deg or s_tr > options.max_translation_sigma_mm):

@@ -77,6 +77,40 @@ def test_registers_a_turned_over_object_without_a_guess():
     json.dumps(reg.to_dict())  # JSON-ready
 
 
+def test_ranking_on_a_subsample_then_finishing_on_all_points():
+    """The candidates ranked on 3000 of 20000 points; the chosen finished on all: as accurate, and its pairs
+    are all the points' (not the subsample's)."""
+    rng = np.random.default_rng(4)
+    obj = asymmetric_object()
+    a, Ra, ta = scan(obj, np.eye(3), 20_000, rng)
+    b, Rb, tb = scan(obj, rotation_about_axis(np.array([0.2, 1.0, 0.0]), math.radians(80)), 20_000, rng)
+    reg = register_clouds(a, b, RegistrationOptions(hypotheses=48, rank_points=3000))
+    R, t = _true(Ra, ta, Rb, tb)
+    v = np.asarray(obj.vertices) @ Rb.T + tb
+    assert reg.trusted, reg.problems
+    assert point_displacement_rms(reg.R_target_source, reg.t_target_source, R, t, v) < 0.02
+    assert reg.pairs > 5000 and "finish" in reg.seconds
+
+
+def test_points_with_a_near_zero_sigma_do_not_take_over():
+    """5 % of the points claim σ 1e-9 mm (``sigma_noise`` is the noise along the normal: 0 where the stripe
+    noise runs along the surface): a pair of two such points would weigh 1e15 times the others, but its
+    residual is then thousands of σ and the robust cut leaves it out; the fit stays within 0.02 mm and
+    its fit ratio about 1."""
+    rng = np.random.default_rng(5)
+    obj = asymmetric_object()
+    a, Ra, ta = scan(obj, np.eye(3), 15_000, rng)
+    b, Rb, tb = scan(obj, rotation_about_axis(np.array([1.0, 0.0, 0.0]), math.radians(100)), 15_000, rng)
+    for c in (a, b):
+        c.sigma_noise[rng.random(len(c)) < 0.05] = 1e-9
+    R, t = _true(Ra, ta, Rb, tb)
+    v = np.asarray(obj.vertices) @ Rb.T + tb
+    reg = register_clouds(a, b, RegistrationOptions(hypotheses=48))
+    assert reg.trusted, reg.problems
+    assert point_displacement_rms(reg.R_target_source, reg.t_target_source, R, t, v) < 0.02
+    assert 0.7 < reg.fit_ratio < 1.6
+
+
 @pytest.mark.slow
 def test_predicted_error_is_honest_over_seeds():
     """Observed error against the predicted one over 10 noise draws and poses (white noise): about 1."""
