@@ -36,7 +36,8 @@ import numpy as np
 from calib.capture import Capture, Frame, read_capture
 from calib.camera_model import check_image_size, project
 from calib.errors import FabScanError, FormatError
-from calib.fileformat import FolderLock, OutputError, Publication, cannot_write, write_json_atomic
+from calib.fileformat import (FolderLock, OutputError, Publication, cannot_write, folder_in_use,
+                              write_json_atomic)
 from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
 from reconstruct.laser_line import BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_stripe
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
@@ -981,6 +982,9 @@ def reconstruct_capture(capture_dir: Path | str, rig_path: Path | str, out_dir: 
 
 
 REPORT_NAME = "reconstruct-report.json"
+UNFINISHED_NAME = ".reconstruct-unfinished"
+"""Published with the points and removed with the report: the points beside it are a run's of
+``reconstruct`` that has not finished (or was killed before its report), so the next run replaces them."""
 RESULT_NAMES = sorted({n for n, _ in POINT_FORMATS.values()} | {n for n, _ in MESH_FORMATS.values()} | {REPORT_NAME})
 """The files a result consists of; a new result replaces or removes all of them."""
 
@@ -996,7 +1000,11 @@ def check_output_folder(out_dir: Path, overwrite: bool = False) -> None:
             if not parent.is_dir():
                 raise OutputError(f"cannot write {out_dir}: {parent} is a file, not a folder")
             break
-    if not out_dir.is_dir() or overwrite or (out_dir / REPORT_NAME).is_file():
+    holder = folder_in_use(out_dir) if out_dir.is_dir() else None
+    if holder is not None:  # its half-published files are not a foreign result
+        raise FabScanError(f"{out_dir}: in use by another run ({holder}); wait for it to end, or give another "
+                           "output folder")
+    if not out_dir.is_dir() or overwrite or (out_dir / REPORT_NAME).is_file() or (out_dir / UNFINISHED_NAME).is_file():
         return
     theirs = [n for n in RESULT_NAMES if (out_dir / n).exists()]
     if theirs:
@@ -1011,7 +1019,7 @@ def _publish(tmp: Path, out_dir: Path, names: list[str], keep: list[str] = ()) -
     with Publication(out_dir) as pub:
         for name in names:
             pub.add(tmp / name, out_dir / name)
-        for name in RESULT_NAMES:
+        for name in RESULT_NAMES + [UNFINISHED_NAME]:
             if name not in names and name not in keep and (out_dir / name).exists():
                 pub.remove(out_dir / name)
 
@@ -1054,6 +1062,57 @@ def _rig_sha256(rig: Rig) -> str:
     from calib.rig_identity import rig_sha256
 
     return rig_sha256(rig)
+
+
+DIMMED_MESH_SIGMAS = 4.0
+"""A dimmed row's point is meshed only when it lies on the surface of the kept points: within this many
+of their sigma (median over its 8 nearest kept points) of their tangent planes (median distance), plus
+:data:`DIMMED_MESH_SLOPE` times its distance from them."""
+DIMMED_MESH_SLOPE = 0.1
+"""The surface may bend away from the kept points' tangent planes by this slope (5.7 degrees) between them
+and a dimmed point (a shadow's penumbra on a curved surface lies millimetres from the nearest kept point)."""
+
+
+def _dimmed_on_surface(cloud: PointCloud, k: int = 8) -> np.ndarray:
+    """(N,) bool: the points to mesh — every kept (not dimmed) point, and each dimmed one that lies on
+    the kept points' surface (:data:`DIMMED_MESH_SIGMAS`).
+
+    A dimmed row's centre sits up to the sheet's sigma off its plane (a shadow's penumbra): close enough
+    to fill a laser shadow in the mesh. Where the sheet runs off an edge — a base above the table, a
+    cap's rim — the dimmed rows mix the object's stripe with what lies beyond, and their points lie
+    millimetres off the object (the demo's tilted cone: 200 of its 317 dimmed points are 0.3-1.5 mm
+    from the truth, at the base and the top rim, 8-90 sigma off the kept surface; they made the rim the
+    bottom was closed at, the mesh 0.21 mm RMS from the truth). Those are left out; the gate keeps 6,009
+    of the simulated bunny's 7,177 (those it leaves out: 0.09 mm median from the truth, its seen part's
+    mesh the same), and the cone's mesh comes to 0.036 mm RMS (points 0.029). Positions mm, normals
+    unit (turntable frame); without normals every dimmed point is kept.
+    """
+    keep = np.ones(len(cloud), bool)
+    if cloud.dimmed is None or not cloud.dimmed.any() or cloud.normals is None:
+        return keep
+    d = cloud.dimmed
+    kept = ~d
+    if kept.sum() < k:
+        return kept
+    from scipy.spatial import cKDTree
+
+    P = cloud.positions
+    tree = cKDTree(P[kept])
+    _, j = tree.query(P[d], k=k)
+    q = P[kept][j]
+    nq = cloud.normals[kept][j]
+    off = np.median(np.abs(np.einsum("nkj,nkj->nk", P[d][:, None, :] - q, nq)), axis=1)
+    if cloud.sigma is not None:
+        s = np.median(cloud.sigma[kept][j], axis=1)
+    else:  # the kept points' own scatter about their neighbours' tangent planes
+        m = np.flatnonzero(kept)[:: max(1, int(kept.sum()) // 5000)]
+        _, jj = tree.query(P[m], k=k + 1)
+        jj = jj[:, 1:]
+        o = np.abs(np.einsum("nkj,nkj->nk", P[m][:, None, :] - P[kept][jj], cloud.normals[kept][jj]))
+        s = np.full(len(off), 1.4826 * float(np.median(o)))
+    dist = np.median(np.linalg.norm(P[d][:, None, :] - q, axis=2), axis=1)
+    keep[np.flatnonzero(d)] = off <= DIMMED_MESH_SIGMAS * np.maximum(s, 1e-6) + DIMMED_MESH_SLOPE * dist
+    return keep
 
 
 def _without_dimmed(cloud: PointCloud) -> PointCloud:
@@ -1114,8 +1173,8 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
 
         # Rows dimmed by a laser shadow's penumbra sit up to the sheet's sigma off the plane: not points
         # to measure with, but closer to the surface than what the mesher would guess where they are.
-        meshed, cloud = cloud, _without_dimmed(cloud)
-        counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
+        # Which of them the mesher gets is decided once the points are out (a live scan's points first).
+        with_dimmed, cloud = cloud, _without_dimmed(cloud)
         counts["kept"] = len(cloud)
         scatter = None
         if options.surface_scatter and cloud.sigma is not None:
@@ -1132,10 +1191,17 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         write_point_cloud(tmp / fmt_name, cloud, ascii=ascii_pts)
         # the points are published before the mesh is made (a live scan's are ready at once), with the earlier
         # run's report and other result files removed, so that the report, written last, names this run's files
-        _publish(tmp, out_dir, [fmt_name])
+        (tmp / UNFINISHED_NAME).write_text("the points of a reconstruct run that has not written its report\n")
+        _publish(tmp, out_dir, [fmt_name, UNFINISHED_NAME])
         points_path = out_dir / fmt_name
         seconds["write_points"] = time.perf_counter() - t
         seconds["points_ready"] = time.perf_counter() - t_start
+
+        on_surface = _dimmed_on_surface(with_dimmed)
+        meshed = with_dimmed if on_surface.all() else with_dimmed.select(on_surface)
+        del with_dimmed
+        counts["dimmed_off_surface"] = int((~on_surface).sum())
+        counts["dimmed_mesh_only"] = len(meshed) - len(cloud)
 
         mesh = None
         mesh_info: dict[str, Any] = {"requested": options.mesh}
