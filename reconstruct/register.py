@@ -7,7 +7,7 @@ result is the rigid transform from the source scan's frame to the target's, ``x_
 How (chosen by measurement, see docs/multipose.md and bench/bench_multipose.py):
 
 1. **global step, a search over orientations**: both clouds are thinned on a coarse voxel grid (the
-   object's size / 20); from each of ``hypotheses`` rotations (uniform over SO(3), fixed seed) with the
+   bounding-box diagonal / 35); from each of ``hypotheses`` rotations (uniform over SO(3), fixed seed) with the
    centroids laid on each other, small_gicp's GICP runs twice (correspondences within 3, then 1.5 voxels).
    No turntable angle or pose hint is used: the object may have been turned over any way. The distinct
    end points (two are the same when the source points move less than two voxels RMS between them) are
