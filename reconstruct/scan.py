@@ -1057,6 +1057,13 @@ def check_result(out_dir: Path | str) -> dict[str, Any]:
     return report
 
 
+def _rig_sha256(rig: Rig) -> str:
+    """The rig's geometry fingerprint (:func:`calib.rig_identity.rig_sha256`), for ``reconstruct merge``."""
+    from calib.rig_identity import rig_sha256
+
+    return rig_sha256(rig)
+
+
 DIMMED_MESH_SIGMAS = 4.0
 """A dimmed row's point is meshed only when it lies on the surface of the kept points: within this many
 of their sigma (median over its 8 nearest kept points) of their tangent planes (median distance), plus
@@ -1223,6 +1230,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         "format": REPORT_FORMAT,
         "capture": str(scan.capture.path.resolve()),
         "rig": str(scan.rig_path.resolve()),
+        "rig_sha256": _rig_sha256(scan.rig),
         "frame": "turntable frame at step 0, mm (origin on the table on the axis, z up)",
         "points": {"file": fmt_name, "format": options.point_format, "count": len(cloud),
                    "colours": cloud.colors is not None, "sigma": cloud.sigma is not None},
