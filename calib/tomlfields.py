@@ -111,6 +111,16 @@ class Fields:
             raise self.fail(key, f"must be a list of integers, got {v!r}")
         return [int(i) for i in v]
 
+    def integer_rows(self, key: str, n: int, default: Any = _MISSING) -> list[list[int]]:
+        """A list (possibly empty) of lists of ``n`` integers each."""
+        v = self._get(key, default)
+        ok = isinstance(v, list) and all(
+            isinstance(r, list) and len(r) == n and all(isinstance(x, int) and not isinstance(x, bool) for x in r)
+            for r in v)
+        if not ok:
+            raise self.fail(key, f"must be a list of lists of {n} integers, got {v!r}")
+        return [[int(x) for x in r] for r in v]
+
     def vectors(self, key: str, n: int, count: int, default: Any = _MISSING) -> np.ndarray:
         """``count`` lists of ``n`` finite numbers each, as an array (count, n)."""
         v = self._get(key, default)

@@ -17,7 +17,7 @@ from acquire.capture import Frame
 from acquire.sequences import CaptureSummary, Shot, preset_options, run_capture
 from acquire.sim.device import SimScanner
 from acquire.sim.scene import DEFAULT_SCENE, Scene, load_scene
-from acquire.sim.truth import BoardPoseLog, write_static_truth
+from acquire.sim.truth import BoardPoseLog, TurntableLog, write_static_truth
 
 __all__ = ["SimScanner", "Scene", "load_scene", "simulate_capture", "DEFAULT_SCENE"]
 
@@ -52,18 +52,19 @@ def simulate_capture(
         preset = dev.get("preset", preset)
         seed = int(dev.get("seed", seed))
     device = SimScanner(scene, seed=seed, preset=preset)
-    stale = out / "truth" / "board_poses.json"
     if not resume and (overwrite or not (out / "capture.json").exists()):
-        stale.unlink(missing_ok=True)  # left by an earlier capture in this directory
+        for name in ("board_poses.json", "turntable.json"):  # left by an earlier capture in this directory
+            (out / "truth" / name).unlink(missing_ok=True)
     opts = preset_options(preset, **options)
-    started: list[BoardPoseLog] = []
+    started: list[tuple[BoardPoseLog, TurntableLog]] = []
 
     def on_frame(frame: Frame, shot: Shot) -> None:
         if not started:  # the capture directory exists once the first frame is in
             write_static_truth(out, device.scene)
-            started.append(BoardPoseLog(out, device.scene))
+            started.append((BoardPoseLog(out, device.scene), TurntableLog(out, device.scene)))
         where = "hand" if isinstance(shot.board, int) else ("turntable" if shot.board else "none")
-        started[0].record(frame, device.board_pose(), where)
+        started[0][0].record(frame, device.board_pose(), where)
+        started[0][1].record(frame.turntable_step)
 
     # a turntable with markers printed on it is its own turntable-calibration target
     board = device.marker_spec if kind == "turntable-calibration" and device.marker_spec is not None else device.board_spec

@@ -94,8 +94,9 @@ class SimScanner:
                 self._hand_poses[board[1]] = hand_board_pose(self.scene, board[1], self.seed)
             R, t = self._hand_poses[board[1]]
             board = ("hand", R, t)
-        return SimState(self.turntable_step, tuple(self.laser_steps), tuple(self.lasers_on), self.light,
-                        board, self.object_visible, self.table_visible)
+        # the table is where the stepper really went (it may have missed steps), not where it was told to go
+        return SimState(self.scene.true_turntable_step(self.turntable_step), tuple(self.laser_steps),
+                        tuple(self.lasers_on), self.light, board, self.object_visible, self.table_visible)
 
     def _board_index(self) -> int:
         if self.board is None:
@@ -164,4 +165,4 @@ class SimScanner:
             return None
         if isinstance(st.board, tuple):
             return st.board[1], st.board[2]
-        return self.scene.T_cam_board_on_table(self.turntable_step)
+        return self.scene.T_cam_board_on_table(st.turntable_step)

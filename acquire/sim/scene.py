@@ -146,6 +146,12 @@ class Scene:
     T_cam_world: tuple[np.ndarray, np.ndarray]
     hand_poses: dict[str, float] = field(default_factory=dict)
     markers: TableMarkers | None = None
+    missed_steps: list[tuple[int, int]] = field(default_factory=list)  # (commanded step, microsteps lost)
+
+    def true_turntable_step(self, commanded: int) -> int:
+        """Where the table really is (microsteps) when it was commanded to ``commanded``: a stepper that
+        missed steps (``turntable.missed_steps``) lags by every loss at or below the commanded step."""
+        return int(commanded) - sum(count for at, count in self.missed_steps if commanded >= at)
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -266,6 +272,14 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
     table_radius = t.number("radius_mm", 100.0, positive=True)
     table_albedo = t.vector("albedo", 3, [0.35, 0.35, 0.35], lo=0.0)
     marker_fields = t.table("markers") if t.has("markers") else None
+    missed = t.integer_rows("missed_steps", 2, [])
+    for at, count in missed:
+        if at < 1:
+            raise t.fail("missed_steps", f"must each start at a commanded step of at least 1, got {at}")
+        if not 1 <= count < spr:
+            raise t.fail("missed_steps", f"must each lose 1 to {spr - 1} microsteps, got {count}")
+    if len({at for at, _ in missed}) != len(missed):
+        raise t.fail("missed_steps", f"repeat a step: {missed}")
     t.done()
     turntable = Turntable(point=to_cam(np.zeros(3)), axis=R_cw @ [0.0, 0.0, 1.0],
                           steps_per_revolution=spr, direction=direction)
@@ -375,6 +389,7 @@ def load_scene(path: Path | str | None = None, preset: str = "full") -> Scene:
         table_radius_mm=table_radius, table_albedo=table_albedo, lasers=lasers,
         light_cam=to_cam(light_world), light_power=light_power, sensor=sensor, board=board,
         object=obj, T_cam_world=(R_cw, t_cw), hand_poses=hand_poses, markers=markers,
+        missed_steps=sorted((int(a), int(c)) for a, c in missed),
     )
     if preset == "small":
         scene.camera = scale_camera(model, 0.5)

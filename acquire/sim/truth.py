@@ -8,6 +8,8 @@
   ``x_cam = R x_board + t`` (mm, board frame of :mod:`calib.boards`).
 - ``markers.json`` (``fabscan.marker-layout/1``, scenes with markers on the turntable only): each
   marker's corners (mm) in the turntable frame at step 0, on the table surface (z = 0).
+- ``turntable.json`` (``fabscan.truth-turntable/1``): per commanded turntable step a frame was taken at, the
+  step and angle the table really stood at (they differ after a missed step, ``turntable.missed_steps``).
 - ``scene.toml``: a verbatim copy of the scene file the capture was made from, for the record: its
   object ``file`` is relative to the original's folder, which ``capture.json``'s ``device.scene``
   names (load that one; the object itself is in ``object.json`` / ``object.ply``).
@@ -32,6 +34,7 @@ from calib.rig import write_rig
 TRUTH_DIR = "truth"
 OBJECT_FORMAT = "fabscan.truth-object/1"
 BOARD_POSES_FORMAT = "fabscan.board-poses/1"
+TURNTABLE_FORMAT = "fabscan.truth-turntable/1"
 
 
 def write_static_truth(capture_dir: Path | str, scene: Scene) -> Path:
@@ -108,3 +111,42 @@ def read_board_poses(capture_dir: Path | str) -> dict[str, tuple[np.ndarray, np.
     doc = read_json(path)
     check_format(doc, path, "fabscan.board-poses", 1)
     return {k: (np.array(v["R"]), np.array(v["t"])) for k, v in doc["frames"].items()}
+
+
+class TurntableLog:
+    """``truth/turntable.json``: per commanded turntable step, where the table really was (kept across a
+    resume). Written when a frame is taken at a step not yet in it."""
+
+    def __init__(self, capture_dir: Path | str, scene: Scene) -> None:
+        self.path = Path(capture_dir) / TRUTH_DIR / "turntable.json"
+        self.scene = scene
+        self.doc: dict[str, Any] = {
+            "format": TURNTABLE_FORMAT,
+            "steps_per_revolution": scene.turntable.steps_per_revolution,
+            "missed_steps": [list(m) for m in scene.missed_steps],
+            "angle": "table angle, degrees, right-handed about the rig's turntable axis, from the start (step 0); "
+                     "error_deg = true - commanded",
+            "steps": {},
+        }
+        if self.path.is_file():
+            old = read_json(self.path)
+            check_format(old, self.path, "fabscan.truth-turntable", 1)
+            self.doc["steps"] = dict(old.get("steps", {}))
+
+    def record(self, commanded_step: int) -> None:
+        key = str(int(commanded_step))
+        if key in self.doc["steps"]:
+            return
+        tt = self.scene.turntable
+        true = self.scene.true_turntable_step(commanded_step)
+        self.doc["steps"][key] = {"true_step": true, "angle_deg": float(np.degrees(tt.angle(true))),
+                                  "error_deg": float(np.degrees(tt.angle(true) - tt.angle(commanded_step)))}
+        write_json_atomic(self.path, self.doc)
+
+
+def read_turntable_truth(capture_dir: Path | str) -> dict[int, int]:
+    """``{commanded turntable step: true step}`` (microsteps) from a simulated capture's truth."""
+    path = Path(capture_dir) / TRUTH_DIR / "turntable.json"
+    doc = read_json(path)
+    check_format(doc, path, "fabscan.truth-turntable", 1)
+    return {int(k): int(v["true_step"]) for k, v in doc["steps"].items()}

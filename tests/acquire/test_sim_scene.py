@@ -70,6 +70,14 @@ def _edited(tmp_path: Path, old: str, new: str) -> Path:
         (r"^roll_deg = 0.6$", "roll_deg = 0.6\nrol_deg = 1", "camera.rol_deg is not a known field"),
         (r'^file = .*$', 'file = "nowhere.toml"', "nowhere.toml: no such file"),
         (r'^format = .*$', 'format = "fabscan.scene/2"', "version 2 is not supported"),
+        (r"^radius_mm = 100.0$", "radius_mm = 100.0\nmissed_steps = [[0, 2]]",
+         "turntable.missed_steps must each start at a commanded step of at least 1, got 0"),
+        (r"^radius_mm = 100.0$", "radius_mm = 100.0\nmissed_steps = [[10, 0]]",
+         "turntable.missed_steps must each lose 1 to 3199 microsteps, got 0"),
+        (r"^radius_mm = 100.0$", "radius_mm = 100.0\nmissed_steps = [10, 2]",
+         "turntable.missed_steps must be a list of lists of 2 integers"),
+        (r"^radius_mm = 100.0$", "radius_mm = 100.0\nmissed_steps = [[10, 2], [10, 1]]",
+         "turntable.missed_steps repeat a step"),
     ],
 )
 def test_bad_scene_field_is_named(tmp_path, old, new, message):
@@ -114,3 +122,42 @@ def test_mesh_distance_is_exact_on_a_box():
     want = [3.0, 3.0, np.sqrt(3**2 + 3**2 + 3**2), 2.0, 1.0]  # above, beside, off a corner, inside, inside
     np.testing.assert_allclose(mesh_distance(box, pts), want, atol=1e-9)
     assert mesh_distance(box, np.zeros((0, 3))).shape == (0,)
+
+
+def test_missed_steps_render_the_true_angle(tmp_path):
+    """A stepper that loses 5 microsteps at commanded step 100 shows, from then on, the table 5 microsteps
+    short: the same frame, byte for byte, as a faultless scanner there (the noise follows the true state)."""
+    from acquire.sim.device import SimScanner
+
+    path = _edited(tmp_path, r"^radius_mm = 100.0$", "radius_mm = 100.0\nmissed_steps = [[100, 5], [300, 2]]")
+    faulty, clean = SimScanner(load_scene(path, "small"), seed=4), SimScanner(load_scene(CONE, "small"), seed=4)
+    assert faulty.scene.missed_steps == [(100, 5), (300, 2)]
+    for commanded, true in ((99, 99), (100, 95), (299, 294), (400, 393)):
+        faulty.restore_state(commanded, {})
+        clean.restore_state(true, {})
+        for dev in (faulty, clean):
+            dev.set_laser(True)
+        assert faulty.state().turntable_step == true
+        assert faulty.grab().tobytes() == clean.grab().tobytes()
+        if commanded != true:  # and not the commanded angle's frame
+            clean.restore_state(commanded, {})
+            assert faulty.grab().tobytes() != clean.grab().tobytes()
+
+
+def test_missed_steps_in_the_capture_truth(tmp_path):
+    """The capture records the commanded steps, truth/turntable.json the true ones and their angles."""
+    import json
+
+    from acquire.capture import read_capture
+    from acquire.sim import simulate_capture
+    from acquire.sim.truth import read_turntable_truth
+
+    path = _edited(tmp_path, r"^radius_mm = 100.0$", "radius_mm = 100.0\nmissed_steps = [[1000, 3]]")
+    out = tmp_path / "cap"
+    simulate_capture("scan", out, scene=path, preset="small", scan_positions=4, texture=False)
+    steps = sorted({f.turntable_step for f in read_capture(out).frames})
+    assert steps == [0, 800, 1600, 2400]
+    assert read_turntable_truth(out) == {0: 0, 800: 800, 1600: 1597, 2400: 2397}
+    doc = json.loads((out / "truth" / "turntable.json").read_text())
+    assert doc["missed_steps"] == [[1000, 3]]
+    assert doc["steps"]["1600"]["error_deg"] == pytest.approx(-3 * 360 / 3200)
