@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
                         "capture says, else the rig, else red)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace result files (points.ply, mesh.stl, ...) in -o that no earlier reconstruct run wrote")
+    p.add_argument("--refine-angles", action="store_true",
+                   help="estimate per-step turntable angle corrections (a stepper that lost steps) from the overlap "
+                        "of two lasers' clouds and apply them before the points are written (docs/refine-angles.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -135,7 +138,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
         outlier_rule="statistical" if args.outlier_std is not None else "support",
         colour=not args.no_colour, sigma=not args.no_sigma, surface_scatter=not args.no_surface_scatter,
         workers=args.workers, parallel=args.parallel, laser_colour=args.laser_colour,
-        progress=False if args.quiet else None, overwrite=args.overwrite,
+        progress=False if args.quiet else None, overwrite=args.overwrite, refine_angles=args.refine_angles,
     )
 
     result = reconstruct_capture(args.capture, args.rig, args.output, options)
@@ -160,6 +163,8 @@ def summary(result) -> str:
         f"{c.get('dimmed_off_surface', 0):,} dimmed rows off the surface; "
         f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
     ]
+    if r.get("refine_angles"):
+        lines.append(r["refine_angles"]["summary"])
     for note in r.get("extraction", {}).get("notes", []):
         lines.append(f"note: {note}")
     tb = r.get("table") or {}

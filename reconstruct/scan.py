@@ -95,6 +95,9 @@ class ReconstructOptions:
     table_from: where the table surface (z = 0) comes from: ``auto`` (the rig's, unless it is a guess:
     then the scan's own table stripe, :mod:`reconstruct.table`), ``scan`` or ``rig``.
     overwrite: write into an output folder that holds other files than an earlier result.
+    refine_angles: estimate per-step turntable angle corrections from the overlap of the laser sheets'
+    clouds (a stepper that lost steps, :mod:`reconstruct.refine_angles`) and turn the points by them before
+    they are written; the report's ``refine_angles`` block holds them. Needs two laser sheets.
     laser_colour: the lasers' colour (``red``, ``green``, ``blue`` or ``white``) for every laser, over what
     the capture says (``lasers[].colour``), else the rig, else red. It picks the signal colour frames are
     extracted on; grey frames are their own signal.
@@ -128,6 +131,7 @@ class ReconstructOptions:
     laser_colour: str | None = None
     table_from: str = "auto"
     overwrite: bool = False
+    refine_angles: bool = False
 
     def check(self) -> None:
         """Refuse options that make no sense, in one line."""
@@ -1127,6 +1131,32 @@ def _without_dimmed(cloud: PointCloud) -> PointCloud:
     return out
 
 
+def refine_cloud_angles(cloud: PointCloud, scan: ScanInput) -> tuple[PointCloud, dict[str, Any]]:
+    """The cloud turned, step by step, by the turntable angle corrections its laser sheets' overlap shows
+    (:func:`reconstruct.refine_angles.estimate_angle_corrections`, on the points not from dimmed rows), and
+    the report's ``refine_angles`` block. A sheet is one laser at one laser step. Raises FabScanError (one
+    line) with a single sheet."""
+    from reconstruct.refine_angles import apply_angle_corrections, estimate_angle_corrections
+
+    frames = scan.capture.frames
+    frame_step = np.array([f.turntable_step for f in frames], dtype=np.int64)
+    frame_sheet = np.array([[f.laser if f.laser is not None else -1, f.laser_step or 0] for f in frames],
+                           dtype=np.int64)
+    sheets, sheet_of_frame = np.unique(frame_sheet, axis=0, return_inverse=True)
+    sheet_of_frame = sheet_of_frame.reshape(-1)
+    steps = frame_step[cloud.frame]
+    sheet = sheet_of_frame[cloud.frame]
+    use = np.ones(len(cloud), bool) if cloud.dimmed is None else ~cloud.dimmed
+    ref = estimate_angle_corrections(cloud.positions[use], steps[use], sheet[use],
+                                     scan.rig.turntable.steps_per_revolution)
+    info = ref.to_dict()
+    info["sheets"] = {str(i): f"laser {int(lid)} at laser step {int(ls)}" for i, (lid, ls) in enumerate(sheets)
+                      if i in set(np.unique(sheet[use]).tolist())}
+    info["summary"] = ref.summary()
+    positions = apply_angle_corrections(cloud.positions, ref.correction_rad_at(steps))
+    return replace(cloud, positions=positions), info
+
+
 def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions, seconds: dict[str, float],
          t_start: float, triangulated: tuple[PointCloud, dict[str, Any]] | None = None) -> ReconstructResult:
     from reconstruct.export import write_mesh, write_point_cloud
@@ -1152,6 +1182,13 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         if len(cloud) < 3:
             raise FabScanError(f"{scan.capture.path}: only {len(cloud)} points left after filtering "
                                f"({_colour_hint(scan)}nothing on the table?)")
+        refine_info = None
+        if options.refine_angles:
+            t = time.perf_counter()
+            task = progress.task("refine angles", None, f"{len(cloud):,} points")
+            cloud, refine_info = refine_cloud_angles(cloud, scan)
+            seconds["refine_angles"] = time.perf_counter() - t
+            progress.update(task, total=1, completed=1)
         t = time.perf_counter()
         task = progress.task("normals", None, f"{len(cloud):,} points")
         k_normals = normal_neighbours(cloud, scan)
@@ -1262,6 +1299,7 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
                        "estimated_background_frames": counts.get("estimated_background", 0),
                        "notes": scan.notes},
         "mesh": mesh_info,
+        "refine_angles": refine_info,
         "workers": options.workers or os.cpu_count() or 1,
         "parallel": options.parallel,
         "seconds": seconds,
