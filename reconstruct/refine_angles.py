@@ -11,8 +11,9 @@ could be measured, not where the steps were lost, so :func:`estimate_angle_corre
 
 Model (``δ_k``, rad, the true minus the commanded table angle at the scan's k-th turntable step,
 right-handed about the turntable axis, ``δ_0 = 0``): piecewise constant with jumps, since a lost step
-shifts every later frame by the same angle; plus one rotation per sheet but the first (``sheet_offset``,
-what a laser plane's calibration error looks like, so it does not pass for a jump). Solve:
+shifts every later frame by the same angle; plus, per sheet but the first, a turn (``sheet_offset``, what a
+laser plane's calibration error looks like) and a standoff along the normal (mm), so that neither passes for
+a jump. Solve:
 
 1. per sheet, PCA normals of its own cloud; each point of sheet a is paired with the nearest point of
    every other sheet b (within a few point spacings and stripe gaps, normals within 45°);
