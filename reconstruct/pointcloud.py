@@ -12,6 +12,7 @@ Typical use, after triangulation::
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -494,6 +495,8 @@ def _knn_pca(p: np.ndarray, k: int, workers: int, chunk: int = 16_384) -> tuple[
 CHI2_1_MEDIAN = 0.45493642311957283
 """Median of a chi-square variable with one degree of freedom."""
 
+_SCATTER_CHUNK = 2048  # sample points per work unit of surface_scatter
+
 
 @dataclass(frozen=True)
 class SurfaceScatter:
@@ -556,27 +559,37 @@ def surface_scatter(positions: np.ndarray, sigma: np.ndarray, frame: np.ndarray,
     tree = cKDTree(p)
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(cand, size=min(sample, len(cand)), replace=False))
-    res, lev, s_nb, count = [], [], [], []
-    for s in range(0, len(pick), 4096):
-        i = pick[s:s + 4096]
-        dist, idx = tree.query(p[i], k=k + 1, workers=-1)
+    chunks = [pick[s:s + _SCATTER_CHUNK] for s in range(0, len(pick), _SCATTER_CHUNK)]
+
+    def one(i: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        # one chunk's query and fits in one thread (batched matmuls release the GIL): both cores work
+        dist, idx = tree.query(p[i], k=k + 1, workers=1)
         dist, idx = dist[:, 1:], idx[:, 1:]
         w = ((fr[idx] != fr[i][:, None]) & (dist <= rad[i][:, None])).astype(np.float64)
         n_w = w.sum(axis=1)
         q = p[idx] - p[i][:, None, :]
         m = np.einsum("nk,nki->ni", w, q) / np.maximum(n_w, 1.0)[:, None]
         c = q - m[:, None, :]
-        _, vec = np.linalg.eigh(np.einsum("nk,nki,nkj->nij", w, c, c))
+        _, vec = np.linalg.eigh(np.matmul((c * w[:, :, None]).transpose(0, 2, 1), c))
         x, y, z = (np.einsum("nki,ni->nk", q, vec[:, :, j]) for j in (1, 2, 0))
         X = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
-        A = np.einsum("nk,nki,nkj->nij", w, X, X) + 1e-12 * np.eye(6)
-        b = np.einsum("nk,nki,nk->ni", w, X, z)
+        Xw = (X * w[:, :, None]).transpose(0, 2, 1)
+        A = np.matmul(Xw, X) + 1e-12 * np.eye(6)
+        b = np.matmul(Xw, z[:, :, None])[:, :, 0]
         with np.errstate(all="ignore"):
             A_inv = np.linalg.inv(A)
-        res.append(-np.einsum("nj,nj->n", A_inv[:, 0, :], b))  # the point (at 0) minus the fit there
-        lev.append(A_inv[:, 0, 0])
-        s_nb.append(np.einsum("nk,nk->n", w, s_pt[idx] ** 2) / np.maximum(n_w, 1.0))
-        count.append(n_w)
+        return (-np.einsum("nj,nj->n", A_inv[:, 0, :], b),  # the point (at 0) minus the fit there
+                A_inv[:, 0, 0], np.einsum("nk,nk->n", w, s_pt[idx] ** 2) / np.maximum(n_w, 1.0), n_w)
+
+    threads = min(os.cpu_count() or 1, len(chunks))
+    if threads <= 1:
+        parts = [one(i) for i in chunks]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            parts = list(ex.map(one, chunks))
+    res, lev, s_nb, count = zip(*parts)
     r, h, v_nb, n_w = (np.concatenate(a) for a in (res, lev, s_nb, count))
     v_pt = s_pt[pick] ** 2
     ok = (n_w >= min_neighbours) & np.isfinite(r) & np.isfinite(h) & (h > 0) & (h < 1.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import trimesh
 
 from fabscan.cli import main as fabscan_main
@@ -46,8 +47,12 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
 
 def test_quick_demo_of_a_mesh_object_measures_against_the_truth(tmp_path, capsys):
     # The bunny has no dimensions to fit: the accuracy stages measure against the simulator's truth.
+    repo = Path(__file__).resolve().parents[2]
+    mesh = repo.parent / "shared" / "data" / "meshes" / "stanford-bunny.obj"  # datasets/objects/bunny.toml's path
+    if not mesh.is_file():
+        pytest.skip(f"real reference data not present: {mesh} (see ../shared/data/README.md)")
     out = tmp_path / "bunny"
-    scene = Path(__file__).resolve().parents[2] / "datasets" / "scenes" / "bunny.toml"
+    scene = repo / "datasets" / "scenes" / "bunny.toml"
     rc = fabscan_main(["demo", "--quick", "--scene", str(scene), "-o", str(out)])
     printed = capsys.readouterr().out
     assert rc == 0 and "== acquire scan (simulated stanford bunny)" in printed
