@@ -73,6 +73,9 @@ class LiveReconstruction:
         import reconstruct.mesh  # noqa: F401
         import reconstruct.stripe_fit  # noqa: F401  the compiled fit, loaded before the threads need it
         import reconstruct.table  # noqa: F401
+        from reconstruct.normals_kernel import pca_normals_from_neighbours
+
+        pca_normals_from_neighbours(np.zeros((1, 3)), np.zeros((1, 1), np.int64))  # its compiled code loaded now
 
         workers = self.options.workers or os.cpu_count() or 1
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="live-reconstruct")

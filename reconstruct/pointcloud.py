@@ -374,12 +374,13 @@ def filter_scan(cloud: PointCloud, *, lower_limit_mm: float = 0.5, roi_radius_mm
 # ---------------------------------------------------------------- normals
 
 
-def median_spacing(positions: np.ndarray, sample: int = 20_000, seed: int = 0) -> float:
-    """Median distance (mm) from a point to its nearest neighbour, estimated on a random subset."""
+def median_spacing(positions: np.ndarray, sample: int = 20_000, seed: int = 0, tree: cKDTree | None = None) -> float:
+    """Median distance (mm) from a point to its nearest neighbour, estimated on a random subset. ``tree``: a
+    cKDTree of ``positions`` already built (reused, not built again)."""
     p = np.asarray(positions, dtype=np.float64)
     if len(p) < 2:
         raise FabScanError("need at least two points to measure the point spacing")
-    tree = cKDTree(p)
+    tree = cKDTree(p) if tree is None else tree
     idx = np.random.default_rng(seed).choice(len(p), size=min(sample, len(p)), replace=False)
     d, _ = tree.query(p[idx], k=2)
     return float(np.median(d[:, 1]))
@@ -404,15 +405,10 @@ def pca_normals(positions: np.ndarray, k: int = 16, workers: int = -1,
     if len(p) < 3:
         raise FabScanError("need at least three points to estimate normals")
     k = int(min(k, len(p)))
+    from reconstruct.normals_kernel import pca_normals_from_neighbours
+
     idx = _knn(p, k, workers) if neighbours is None else neighbours
-    normals = np.empty_like(p)
-    for s in range(0, len(p), _CHUNK):
-        nb = p[idx[s:s + _CHUNK]]                       # (c, k, 3)
-        nb = nb - nb.mean(axis=1, keepdims=True)
-        cov = np.matmul(nb.transpose(0, 2, 1), nb)     # (c, 3, 3); matmul is ~20x faster than einsum here
-        _, vecs = np.linalg.eigh(cov)                   # ascending eigenvalues
-        normals[s:s + _CHUNK] = vecs[:, :, 0]
-    return normals
+    return pca_normals_from_neighbours(p, idx)  # compiled: no (N,k,3) gather, no batched eigh
 
 
 def orient_normals_turntable(positions: np.ndarray, normals: np.ndarray, *, axis_radius_mm: float = 2.0,
@@ -448,36 +444,37 @@ def orient_normals_turntable(positions: np.ndarray, normals: np.ndarray, *, axis
 
 
 def estimate_normals(cloud: PointCloud, k: int = 16, *, axis_radius_mm: float = 2.0,
-                     workers: int = -1) -> PointCloud:
+                     workers: int = -1, tree: cKDTree | None = None) -> PointCloud:
     """The cloud with normals from local PCA over k neighbours, oriented outward for a turntable scan
-    (away from the z axis; see :func:`orient_normals_turntable`). Positions in the turntable frame, mm."""
+    (away from the z axis; see :func:`orient_normals_turntable`). Positions in the turntable frame, mm.
+    ``tree``: a cKDTree of the cloud's positions already built (reused)."""
     p = cloud.positions
     if len(p) < 3:
         raise FabScanError("no points left after filtering — nothing to mesh")
     k = int(min(k, len(p)))
-    idx, n = _knn_pca(p, k, workers)
+    idx, n = _knn_pca(p, k, workers, tree=tree)
     n = orient_normals_turntable(p, n, axis_radius_mm=axis_radius_mm, neighbours=idx)
     return cloud.with_normals(n)
 
 
-def _knn_pca(p: np.ndarray, k: int, workers: int, chunk: int = 16_384) -> tuple[np.ndarray, np.ndarray]:
+def _knn_pca(p: np.ndarray, k: int, workers: int, chunk: int = 16_384,
+             tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The k-NN index (N,k) and PCA normals (N,3) of ``p``, chunk by chunk on ``workers`` threads (-1: every
-    core), each chunk's query and PCA in one thread, so that both cores work through both (the query alone
-    uses them, the PCA would not). The same result as :func:`_knn` then :func:`pca_normals`."""
-    import os
+    core), each chunk's query and compiled PCA in one thread (both release the GIL), so that both cores work
+    through both. The same result as :func:`_knn` then :func:`pca_normals`."""
     from concurrent.futures import ThreadPoolExecutor
 
-    tree = cKDTree(p)
+    from reconstruct.normals_kernel import pca_normals_from_neighbours
+
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    tree = cKDTree(p) if tree is None else tree
     idx = np.empty((len(p), k), dtype=np.int64)
     normals = np.empty_like(p)
 
     def one(s: int) -> None:
         e = min(s + chunk, len(p))
         _, idx[s:e] = tree.query(p[s:e], k=k, workers=1)
-        nb = p[idx[s:e]]
-        nb = nb - nb.mean(axis=1, keepdims=True)
-        _, vecs = np.linalg.eigh(np.matmul(nb.transpose(0, 2, 1), nb))
-        normals[s:e] = vecs[:, :, 0]
+        normals[s:e] = pca_normals_from_neighbours(p, idx[s:e])
 
     threads = (os.cpu_count() or 1) if workers is None or workers < 1 else workers
     starts = range(0, len(p), chunk)

@@ -813,7 +813,7 @@ def scatter_about_surface(cloud: PointCloud, scan: ScanInput) -> SurfaceScatter 
     return surface_scatter(cloud.positions, cloud.sigma_noise, cloud.frame, radius_mm=radius, where=where)
 
 
-def normal_neighbours(cloud: PointCloud, scan: ScanInput) -> int:
+def normal_neighbours(cloud: PointCloud, scan: ScanInput, tree=None) -> int:
     """Neighbours for PCA normals on a stripe scan: enough to reach the stripes on both sides.
 
     A turntable scan is dense along each stripe and sparse across (one stripe per step); 16 nearest
@@ -823,7 +823,7 @@ def normal_neighbours(cloud: PointCloud, scan: ScanInput) -> int:
     gap = stripe_gap_mm(cloud, scan)
     if gap is None or len(cloud) < 3:
         return 16
-    along = median_spacing(cloud.positions)
+    along = median_spacing(cloud.positions, tree=tree)
     return int(np.clip(np.ceil(6.0 * gap / max(along, 1e-6)) + 4, 16, 64))
 
 
@@ -1191,8 +1191,12 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             progress.update(task, total=1, completed=1)
         t = time.perf_counter()
         task = progress.task("normals", None, f"{len(cloud):,} points")
-        k_normals = normal_neighbours(cloud, scan)
-        cloud = estimate_normals(cloud, k=k_normals)
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(np.ascontiguousarray(cloud.positions, dtype=np.float64))  # one tree for both
+        k_normals = normal_neighbours(cloud, scan, tree)
+        cloud = estimate_normals(cloud, k=k_normals, tree=tree)
+        del tree
         viewpoints = None if cloud.frame is None else camera_viewpoints(  # the camera that saw each point
             scan.rig.turntable, np.array([f.turntable_step for f in scan.capture.frames])[cloud.frame])
         flipped = 0
