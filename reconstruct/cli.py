@@ -152,7 +152,8 @@ def summary(result) -> str:
         f"({c['triangulated']:,} triangulated, {c['below_lower_limit']:,} below the lower limit, "
         f"{c['outside_roi']:,} outside the ROI, {c['outliers']:,} outliers, "
         f"{c.get('dimmed_mesh_only', 0):,} in a laser shadow's penumbra (meshed only), "
-        f"{c.get('dimmed_off_surface', 0):,} dimmed rows off the surface; "
+        f"{c.get('dimmed_off_surface', 0):,} dimmed rows off the surface, "
+        f"{c.get('stripe_ends_meshed', 0):,} stripe ends (meshed only); "
         f"colours {'yes' if r['points']['colours'] else 'no'}, sigma {'yes' if r['points']['sigma'] else 'no'})",
     ]
     for note in r.get("extraction", {}).get("notes", []):

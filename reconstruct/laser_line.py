@@ -1221,16 +1221,178 @@ FLUX_HALF_PX = 2
 
 
 def _row_flux(laser: np.ndarray, background: np.ndarray, channel: int | None, rows: np.ndarray,
-              cols: np.ndarray) -> np.ndarray:
-    """(N,) the stripe's light in each row: the sum of laser - background over the FLUX_HALF_PX pixels on
+              cols: np.ndarray, half: int = FLUX_HALF_PX) -> np.ndarray:
+    """(N,) the stripe's light in each row: the sum of laser - background over the ``half`` pixels on
     either side of its centre (DN px). Unlike the fitted peak of a stripe narrower than a pixel, which swings
     by 1.6x with where the centre falls in the pixel, it is what a shadow takes away."""
     lc, bc = laser_channel_pair(laser, background, channel)
     h, w = lc.shape
-    off = np.arange(-FLUX_HALF_PX, FLUX_HALF_PX + 1)
+    off = np.arange(-int(half), int(half) + 1)
     c = np.clip(np.rint(np.nan_to_num(cols)).astype(np.intp)[:, None] + off[None, :], 0, w - 1)
     r = np.asarray(rows, dtype=np.intp)[:, None]
     return (lc[r, c].astype(np.float64) - bc[r, c]).sum(axis=1)
+
+
+END_ROWS = 6
+""":func:`stripe_ends` takes the surface's light (and the stripe's line) from this many rows inward of a run's end."""
+
+END_SHARP = 0.75
+"""... and estimates an end only where the row inside the last more-than-half-lit row holds at least this share of
+the surface's light: the light falls from the surface's to below half within two rows (an edge of the lit
+surface seen through the optics' blur; a blur of 1 row sigma still passes) rather than fading over many rows (a
+surface turning away from the camera or the laser, where a point extrapolated along the image would leave it)."""
+
+END_HALF_ROWS = 1
+"""Rows past a run's last undimmed row that may still hold half the surface's light or more (a dimmed row that
+is on the surface for the most part: at an edge blurred by up to 0.7 row, only the row within a quarter row of
+it lies between half and the dimming rule's 0.65); more is light that fades, or goes on: no end there."""
+
+END_CENTRE_WIDTHS = 1.0
+"""The light of the row where it falls below half must be the stripe's own: its centroid within this many stripe
+widths (sigma, px; at least 1 px) of the stripe's line. Light of another surface's stripe there (a depth step the
+stripe jumps at, an occluding surface's own stripe) makes no end estimate."""
+
+
+END_CENTRE_LIGHT = 0.1
+"""... where that row holds at least this share of the surface's light (below it, noise has no centre, and the
+light it adds moves the end by no more than a tenth of a row)."""
+
+
+@dataclass(frozen=True)
+class StripeEnds:
+    """Sub-row ends of the row pass's runs of stripe (:func:`stripe_ends`). All arrays (M,).
+
+    u, v:      float64, px, pixel-centre convention: the end on the stripe's line, ``v`` the (fractional) row where
+               the stripe's light falls to half the surface's (the edge of the lit surface in the image).
+    anchor_v:  int64, the run's outermost undimmed row at that end (the point the end continues).
+    segment:   int64, the piece of stripe (as :attr:`StripePoints.segment`).
+    outward:   int64, +1: the end lies past the run's last (highest) row, -1: before its first.
+    light:     float64, the surface's light near the end (DN px, :func:`_row_flux` over ``half`` px each side).
+    centre_sigma: float64, px, the anchor row's column sigma (the end's column is the line through the run's
+               last rows, about as uncertain).
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    anchor_v: np.ndarray
+    segment: np.ndarray
+    outward: np.ndarray
+    light: np.ndarray
+    centre_sigma: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.u.size)
+
+    @property
+    def pixels(self) -> np.ndarray:
+        """(M,2) float64 ``(u, v)``."""
+        return np.column_stack([self.u, self.v])
+
+
+def stripe_ends(laser: np.ndarray, background: np.ndarray | None, stripe: StripePoints, *,
+                colour: str | None = None, channel: int | None = None, half_window: int = 12) -> StripeEnds:
+    """Where the stripe's runs of rows end, to a fraction of a row: the row where its light falls to half
+    the surface's.
+
+    A run of the row pass ends where the sheet runs off its surface (an object's base, a cap's rim) or the
+    surface leaves the camera's view. Its last lit row's centre lies anywhere within the last row spacing
+    before the edge (on average half a row inside it), so a mesh closed at the last rows is short by as
+    much. The image says more: the stripe's light in each row (:func:`_row_flux`, at the line fitted through
+    the run's last :data:`END_ROWS` undimmed rows, over 2.5 stripe sigmas each side and at least
+    FLUX_HALF_PX) is the surface's, ``A`` (their median), times the share of the row the lit surface covers,
+    blurred. For any blur symmetric about the edge the share is one half at the edge, so the edge is where
+    the light crosses ``A/2``, linearly between the last row at or above it (``r_a``, its light taken at most
+    ``A``) and the first below (``r_b``)::
+
+        v_end = r_a + outward * (min(f_a, A) - A/2) / (min(f_a, A) - f_b)
+
+    (exact for a sharp edge and pixels that integrate the light; for a Gaussian blur of sigma 0.7 row it is
+    within 0.03 row of the edge). An end is estimated only where the light does fall: no more than
+    :data:`END_HALF_ROWS` row past the last undimmed row holds half of it or more, the row inside ``r_a``
+    holds at least :data:`END_SHARP` of it, the row past ``r_b`` stays below half, and the light in ``r_b``
+    is centred on the stripe's line (:data:`END_CENTRE_WIDTHS`). A run whose light fades (a surface seen or
+    lit at a grazing angle) or whose end row holds another surface's stripe gets none, and so does one where
+    the stripe goes on within a jump of its line in the two rows past the fall (light over ``half`` plus
+    3 + 2 stripe sigmas each side above half the surface's: a stripe that bends or steps aside at a fold).
+
+    The image cannot tell an edge of the object from the edge of a laser shadow or the contour where the
+    surface leaves the camera's view: there the last rows' light comes from one flank of the sheet, and the
+    rows and the end lie off the surface by up to the sheet's thickness. `reconstruct` uses the ends only at
+    the rims its first mesh takes for the object's edges (:func:`reconstruct.range_mesh.edge_rim_points`).
+
+    laser, background, colour, channel, half_window: as in :func:`extract_laser_line`; stripe: what
+    :func:`extract_stripe` found in those frames. Only pieces measured per row, of at least END_ROWS undimmed
+    rows, are looked at. Returns a :class:`StripeEnds` (image coordinates, px, pixel-centre convention).
+    """
+    pair = prepare_pair(laser, background, colour, channel, half_window)
+    lc, bc = laser_channel_pair(pair.laser, pair.background, pair.channel)
+    h, w = lc.shape
+    out: list[tuple[float, ...]] = []
+    rowp = ~stripe.along_column
+    for seg in np.unique(stripe.segment[rowp]):
+        idx = np.flatnonzero(rowp & (stripe.segment == seg))
+        v_all = np.rint(stripe.v[idx]).astype(np.int64)
+        # runs of consecutive rows (a gap is no part of the surface)
+        cut = np.flatnonzero(np.diff(v_all) != 1) + 1
+        for run in np.split(np.arange(idx.size), cut):
+            lit = run[~stripe.dimmed[idx[run]]]
+            if lit.size < END_ROWS:
+                continue
+            for outward in (1, -1):
+                inner = lit[-END_ROWS:] if outward == 1 else lit[:END_ROWS]
+                j = int(inner[-1] if outward == 1 else inner[0])
+                ii = idx[inner]
+                a, b = np.polyfit(stripe.v[ii], stripe.u[ii], 1)
+                width = float(np.median(stripe.width[ii]))
+                half = max(FLUX_HALF_PX, int(np.ceil(2.5 * width)))
+                r_j = int(v_all[j])
+                rows = r_j + outward * np.arange(-END_ROWS, END_HALF_ROWS + 4)
+                if rows.min() < 0 or rows.max() >= h:
+                    continue
+                line = a * rows + b
+                if line.min() < half or line.max() > w - 1 - half:
+                    continue
+                f = _row_flux(lc, bc, None, rows, line, half)
+                at = {int(r): k for k, r in enumerate(rows)}
+                surface = [f[at[int(r)]] for r in v_all[inner] if int(r) != r_j and int(r) in at]
+                if len(surface) < 3:
+                    continue
+                A = _median(np.array(surface))
+                if not A > 0:
+                    continue
+                k = at[r_j]
+                while f[k] < 0.5 * A and k > at[r_j] - END_HALF_ROWS:  # the last undimmed row is less than half lit
+                    k -= 1
+                steps = 0
+                while f[k + 1] >= 0.5 * A and steps < END_HALF_ROWS:
+                    k += 1
+                    steps += 1
+                if f[k + 1] >= 0.5 * A or f[k + 2] >= 0.5 * A or f[k - 1] < END_SHARP * A:
+                    continue
+                # past the fall no stripe goes on within a jump of the line (a stripe that bends or steps aside
+                # at a fold or a small depth step leaves the line's window too, but it is no end)
+                wide = half + int(np.ceil(3.0 + 2.0 * width))
+                if line.min() < wide or line.max() > w - 1 - wide:
+                    continue
+                if (_row_flux(lc, bc, None, rows[k + 2:k + 4], line[k + 2:k + 4], wide) >= 0.5 * A).any():
+                    continue
+                # the light where it falls is the stripe's own (centroid near the line), not another stripe's
+                # (judged where there is light to judge: END_CENTRE_LIGHT of the surface's or more)
+                r_b = int(rows[k + 1])
+                c0 = int(np.rint(line[k + 1]))
+                prof = lc[r_b, c0 - half:c0 + half + 1].astype(np.float64) - bc[r_b, c0 - half:c0 + half + 1]
+                prof = np.maximum(prof, 0.0)
+                if f[k + 1] >= END_CENTRE_LIGHT * A and prof.sum() > 0:
+                    centroid = float((prof * np.arange(c0 - half, c0 + half + 1)).sum() / prof.sum())
+                    if abs(centroid - line[k + 1]) > max(1.0, END_CENTRE_WIDTHS * width):
+                        continue
+                fa, fb = min(float(f[k]), A), float(f[k + 1])
+                v_end = float(rows[k]) + outward * (fa - 0.5 * A) / (fa - fb)
+                out.append((a * v_end + b, v_end, float(r_j), float(stripe.segment[idx[j]]), float(outward), A,
+                            float(stripe.centre_sigma[idx[j]])))
+    arr = np.array(out, dtype=np.float64).reshape(-1, 7)
+    return StripeEnds(arr[:, 0], arr[:, 1], arr[:, 2].astype(np.int64), arr[:, 3].astype(np.int64),
+                      arr[:, 4].astype(np.int64), arr[:, 5], arr[:, 6])
 
 
 def _track_reference(cols: np.ndarray, detected: np.ndarray, half: int) -> np.ndarray:

@@ -36,7 +36,11 @@ where the scan saw nothing (``--mesher poisson`` for the whole surface).
    the membrane (harmonic) over the rim, faired (thin plate holding the ring of mesh around the rim)
    where the rim clearly curves; a rim no plane sees simply is laid out on a circle (``disk``); never
    below the table. The bottom is one such hole: closed at the object's measured lowest rim, on the table
-   plane only where that rim lies on it, never by extruding the side down to the table;
+   plane only where that rim lies on it, never by extruding the side down to the table (``reconstruct``
+   ends the profiles on the rims this takes for the object's edges, :func:`edge_rim_points`, at the row
+   where their stripe's light falls to half, a point fractional in both image coordinates:
+   :func:`reconstruct.laser_line.stripe_ends`, and meshes again, so those rims lie on the edge of the lit
+   surface);
 7. ``smooth``: optionally, each measured vertex moves along its normal towards its neighbours by at most
    its own sigma (off by default: it shrinks curved surfaces more than it removes noise);
 8. the result is checked (:func:`reconstruct.mesh.check_mesh`) and returned with its measured and filled
@@ -66,6 +70,7 @@ __all__ = [
     "mesh_range_grid",
     "close_holes",
     "boundary_loops",
+    "edge_rim_points",
 ]
 
 MIN_POINTS = 100
@@ -760,6 +765,10 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     d_uv = np.abs(uv[1:] - uv[:-1])
     whole = np.abs(d_uv - np.round(d_uv)) < 1e-6
     samp = np.maximum(np.max(np.where(whole, np.round(d_uv), 0.0), axis=1), 1.0)
+    # a stripe's sub-row end (reconstruct.laser_line.stripe_ends: fractional in both coordinates) is as many
+    # samples from its neighbour as the larger coordinate step, rounded up
+    neither = ~whole.any(axis=1)
+    samp[neither] = np.maximum(np.ceil(d_uv[neither].max(axis=1) - 1e-6), 1.0)
     per_sample = d_along[same] / samp[same]
     row_spacing = float(np.median(per_sample)) if per_sample.size else 0.1
     # each point's spacing along its profile: the median over a few neighbouring samples (a surface seen
@@ -1209,6 +1218,38 @@ def _cyclic_run(sel: np.ndarray, start: int) -> np.ndarray:
         out.append(k % n)
         k += 1
     return np.array(out, np.int64)
+
+
+EDGE_RIM_VERTICES = 16
+"""A rim of fewer measured vertices than this is a gap between a few samples, not an edge of the object
+(:func:`edge_rim_points`)."""
+
+
+def edge_rim_points(mesh: RangeMesh) -> np.ndarray:
+    """(K,) int, the cloud's points (``point_index``) on the rims of ``mesh``'s measured surface that the mesher
+    takes for edges of the object: the bottom's rim (:func:`_bottom_loop`), and every rim of at least
+    :data:`EDGE_RIM_VERTICES` vertices that is nearly flat (RMS from its plane within :data:`FAIR_SHARE` of its
+    size: the edge of a cap or a base, which :func:`close_holes` closes unfaired). A hole in a surface that goes
+    on — a laser shadow, a part the camera did not see — has a rim that curves with the surface (faired): not
+    an edge. ``reconstruct`` continues the stripe to its end (:func:`reconstruct.laser_line.stripe_ends`) at
+    these rims only."""
+    F = mesh.faces[~mesh.filled]
+    V = mesh.vertices
+    loops = boundary_loops(F, len(V))
+    bottom = _bottom_loop(loops, V)
+    out = []
+    for i, loop in enumerate(loops):
+        X = V[loop]
+        if i != bottom:
+            if len(loop) < EDGE_RIM_VERTICES:
+                continue
+            c, n, _ = _plane(X)
+            rms = float(np.sqrt(np.mean(((X - c) @ n) ** 2)))
+            if rms > FAIR_SHARE * float(np.linalg.norm(X - X.mean(axis=0), axis=1).max()):
+                continue
+        out.append(mesh.point_index[loop])
+    idx = np.concatenate(out) if out else np.zeros(0, np.int64)
+    return np.unique(idx[idx >= 0]).astype(np.int64)
 
 
 def _bottom_loop(loops: list[np.ndarray], V: np.ndarray) -> int | None:

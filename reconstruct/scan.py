@@ -39,7 +39,8 @@ from calib.errors import FabScanError, FormatError
 from calib.fileformat import (FolderLock, OutputError, Publication, cannot_write, folder_in_use,
                               write_json_atomic)
 from calib.rig import DEFAULT_LASER_COLOUR, Rig, laser_colour_name, read_rig
-from reconstruct.laser_line import BACKGROUND_ESTIMATED, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO, extract_stripe
+from reconstruct.laser_line import (BACKGROUND_ESTIMATED, END_HALF_ROWS, RECONSTRUCT_DIM_EXTEND, RECONSTRUCT_DIM_RATIO,
+                                   extract_stripe, stripe_ends)
 from reconstruct.pointcloud import (PointCloud, SurfaceScatter, cylinder_roi_mask, estimate_normals,
                                     lower_limit_mask, median_spacing, merge_clouds, statistical_outlier_mask,
                                     surface_scatter, table_points_mask, unsupported_mask)
@@ -91,6 +92,11 @@ class ReconstructOptions:
     dimmed by a laser shadow, ``dim_ratio`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_RATIO`, and
     their dim neighbours, ``dim_extend`` :data:`reconstruct.laser_line.RECONSTRUCT_DIM_EXTEND`, from the
     points file; ``flag_dimmed`` keeps them for the mesh, which they help close).
+    stripe_ends: the range-grid mesh continues the runs of stripe rows that end on the rims it takes for the
+    object's edges (its bottom, a cap's edge: :func:`reconstruct.range_mesh.edge_rim_points`) to where their
+    light falls to half the surface's (:func:`reconstruct.laser_line.stripe_ends`, :func:`_with_stripe_ends`),
+    and is made again with them: the bottom is closed on the edge, not on the last lit rows' centres half a
+    row inside it. The points file is the same either way.
     progress: a rich progress bar on stderr (None: only when stderr is a terminal).
     table_from: where the table surface (z = 0) comes from: ``auto`` (the rig's, unless it is a guess:
     then the scan's own table stripe, :mod:`reconstruct.table`), ``scan`` or ``rig``.
@@ -124,6 +130,7 @@ class ReconstructOptions:
             "dim_ratio": RECONSTRUCT_DIM_RATIO, "dim_extend": RECONSTRUCT_DIM_EXTEND, "flag_dimmed": True
         }
     )
+    stripe_ends: bool = True
     progress: bool | None = None
     laser_colour: str | None = None
     table_from: str = "auto"
@@ -172,8 +179,9 @@ class ReconstructOptions:
 class ReconstructResult:
     """What :func:`reconstruct_capture` produced: the files (final paths), the clouds and the report.
 
-    ``cloud`` is what the points file holds; ``meshed_cloud`` what the mesher got (the same points and
-    those of stripe rows dimmed by a laser shadow, flagged in its ``dimmed``)."""
+    ``cloud`` is what the points file holds; ``meshed_cloud`` what the mesher got (the same points, those of
+    stripe rows dimmed by a laser shadow and the stripe's sub-row ends on the edges' rims, both flagged in its
+    ``dimmed``)."""
 
     points_path: Path
     mesh_path: Path | None
@@ -313,6 +321,7 @@ class _UnitResult:
     dimmed: np.ndarray | None = None
     estimated_background: int = 0  # laser frames extracted against an estimated background
     segment: np.ndarray | None = None
+    ends: dict[str, np.ndarray] | None = None  # the stripe's sub-row ends (:func:`_end_points`), mesh only
 
 
 def _units(scan: ScanInput, colour: bool) -> list[_Unit]:
@@ -365,12 +374,14 @@ class _Worker:
         self.frame_index = frame_index
         self.extract = dict(options.extract)
         self.colours = colours or {}
+        self.ends = options.stripe_ends and options.mesh and options.mesher == "range"
 
     def __call__(self, unit: _Unit) -> _UnitResult:
         sec = {"decode": 0.0, "extract": 0.0, "triangulate": 0.0, "colour": 0.0}
         tri = self.triangulator
         backgrounds: dict[str, np.ndarray] = {}
         pos, pix, frm, las, covs, noi, dim, seg = [], [], [], [], [], [], [], []
+        ends: list[dict[str, np.ndarray]] = []
         pixels_in = dropped = estimated = 0
         def image(f: Frame) -> np.ndarray:
             held = None if unit.images is None else unit.images.get(f.file)
@@ -386,6 +397,8 @@ class _Worker:
             line = extract_stripe(laser_img, None if bf is None else backgrounds[bf.file], colour=colour,
                                   **self.extract)
             estimated += bf is None
+            se = stripe_ends(laser_img, None if bf is None else backgrounds[bf.file], line, colour=colour) \
+                if self.ends and len(line) else None
             del laser_img
             t2 = time.perf_counter()
             px = line.pixels
@@ -393,6 +406,10 @@ class _Worker:
             # noisier than the calibration's average, stripe_sigma_px), in the direction it was fitted
             tp = tri.triangulate(px, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=line.centre_sigma,
                                  error_directions=line.error_directions if line.along_column.any() else None)
+            if se is not None and len(se):
+                end = _end_points(tri, se, line, tp, lf, self.frame_index[lf.file])
+                if end is not None:
+                    ends.append(end)
             t3 = time.perf_counter()
             sec["decode"] += t1 - t0
             sec["extract"] += t2 - t1
@@ -427,7 +444,8 @@ class _Worker:
                            np.concatenate(frm) if frm else np.empty(0, np.int64),
                            np.concatenate(las) if las else np.empty(0, np.int64), colors, sec, covariance, noise,
                            np.concatenate(dim) if dim else np.empty(0, bool), estimated,
-                           np.concatenate(seg) if seg else np.empty(0, np.int64))
+                           np.concatenate(seg) if seg else np.empty(0, np.int64),
+                           {k: np.concatenate([e[k] for e in ends]) for k in ends[0]} if ends else None)
 
 
 _PROCESS_WORKER: _Worker | None = None
@@ -602,9 +620,13 @@ def collect_units(scan: ScanInput, chunks: list[_UnitResult], n_units: int, wall
                                      noise=c.noise, dimmed=c.dimmed, segment=c.segment)
                           for c in chunks])
     per_laser = {str(int(i)): int(n) for i, n in zip(*np.unique(cloud.laser, return_counts=True))}
+    ends = [c.ends for c in chunks if c.ends is not None]
+    counts["stripe_ends"] = sum(len(e["positions"]) for e in ends)
     stats = {"counts": {**counts, "per_laser": per_laser, "with_colour": len(cloud) if colours else 0,
                         "texture_frames": len(scan.textures)},
-             "seconds": {"triangulate_wall": wall, **{f"{k}_cpu": v for k, v in seconds.items()}}}
+             "seconds": {"triangulate_wall": wall, **{f"{k}_cpu": v for k, v in seconds.items()}},
+             # in memory only (popped by `reconstruct` before its report): the stripe's ends, for the mesh
+             "stripe_ends": {k: np.concatenate([e[k] for e in ends]) for k in ends[0]} if ends else None}
     return cloud, stats
 
 
@@ -1057,6 +1079,133 @@ def check_result(out_dir: Path | str) -> dict[str, Any]:
     return report
 
 
+END_STEP_RATIO = 2.0
+"""A stripe end (:func:`reconstruct.laser_line.stripe_ends`) is kept only when its step from the run's last
+undimmed row's point is at most this many times that row fraction of the run's own spacing per row (the median
+over its last rows, mm): where the surface turns away from the camera the same fraction of a row reaches far
+along the plane, off the surface."""
+
+
+def _end_points(tri: Triangulator, se: Any, line: Any, tp: Any, lf: Frame, frame_index: int
+                ) -> dict[str, np.ndarray] | None:
+    """The stripe ends ``se`` (:class:`reconstruct.laser_line.StripeEnds` of ``line``, a
+    :class:`reconstruct.laser_line.StripePoints`) as points: the end pixel's ray meets the frame's laser
+    plane (turntable frame, mm); kept where the step from the anchor row's point is within
+    :data:`END_STEP_RATIO` of the run's spacing per row (``tp``: ``line``'s triangulated points). Returns
+    arrays positions (M,3), pixel (M,2), frame, laser, segment, anchor_v, outward (M,), or None."""
+    te = tri.triangulate(se.pixels, lf.laser, lf.laser_step, lf.turntable_step, column_sigma_px=se.centre_sigma)
+    if not len(te):
+        return None
+    k = np.flatnonzero(te.kept)
+    kept_idx = np.flatnonzero(tp.kept)  # line index of each triangulated point
+    rowp = ~line.along_column[kept_idx]
+    v = np.rint(line.v[kept_idx]).astype(np.int64)
+    sg = line.segment[kept_idx]
+    ok = np.zeros(len(k), bool)
+    for n, i in enumerate(k):
+        m = rowp & (sg == se.segment[i])
+        rows, P = v[m], tp.positions[m]
+        a = np.flatnonzero(rows == se.anchor_v[i])
+        near = np.flatnonzero((se.outward[i] * (se.anchor_v[i] - rows) >= 0)
+                              & (se.outward[i] * (se.anchor_v[i] - rows) <= 6))
+        if a.size != 1 or near.size < 3:
+            continue
+        o = np.argsort(rows[near])
+        rr, pp = rows[near][o], P[near][o]
+        per_row = np.linalg.norm(np.diff(pp, axis=0), axis=1) / np.maximum(np.diff(rr), 1)
+        step = np.linalg.norm(te.positions[n] - P[a[0]])
+        ok[n] = step <= END_STEP_RATIO * abs(se.v[i] - se.anchor_v[i]) * float(np.median(per_row))
+    if not ok.any():
+        return None
+    k = k[ok]
+    return {"positions": te.positions[ok], "pixel": se.pixels[k], "frame": np.full(len(k), frame_index, np.int64),
+            "laser": np.full(len(k), int(lf.laser), np.int64), "segment": se.segment[k].astype(np.int64),
+            "anchor_v": se.anchor_v[k].astype(np.int64), "outward": se.outward[k].astype(np.int64)}
+
+
+def _with_stripe_ends(cloud: PointCloud, ends: dict[str, np.ndarray], anchors: np.ndarray | None = None
+                      ) -> tuple[PointCloud, dict[str, int]]:
+    """The mesh's points with runs of stripe rows continued to their ends (:func:`_end_points`), so that the
+    range grid's rims (the bottom, a cap's rim) lie at the edges of the lit surface instead of up to a row
+    spacing inside them.
+
+    An end joins its piece right past the outermost of its points inside the end (in the piece's stored order),
+    when its anchor (the run's last undimmed row) is among ``cloud``'s points (and, when ``anchors``, (N,) bool over
+    them, is given, the run ends on such a point: the anchor, or a dimmed row of its piece past it; `reconstruct`
+    passes the points on the rims the first mesh takes for the object's edges,
+    :func:`reconstruct.range_mesh.edge_rim_points`; where a surface goes on past a laser shadow's edge or out of
+    the camera's view, the stripe's last rows and its end lie off the surface by up to the sheet's thickness) and
+    it lies on the anchor's tangent plane (within :data:`DIMMED_MESH_SIGMAS` of its sigma plus
+    :data:`DIMMED_MESH_SLOPE` times the step); it takes the anchor's normal, sigma and colour and is mesh only
+    (``dimmed``). The dimmed rows of its piece past the end (less than half lit: light of the surface and of
+    what lies beyond) go. ``cloud``: the points the mesher gets, with frame, segment, pixel and normals (else it
+    is returned unchanged). Positions mm, turntable frame. Returns the cloud and counts
+    (``stripe_ends_meshed``, ``stripe_end_rows_replaced``).
+    """
+    counts = {"stripe_ends_meshed": 0, "stripe_end_rows_replaced": 0}
+    if cloud.frame is None or cloud.segment is None or cloud.pixel is None or cloud.normals is None \
+            or not len(ends["positions"]):
+        return cloud, counts
+    v = cloud.pixel[:, 1]
+    row_point = np.abs(v - np.rint(v)) < 1e-6
+
+    def key(frame: np.ndarray, segment: np.ndarray, row: np.ndarray) -> np.ndarray:
+        return (np.asarray(frame, np.int64) << 40) | (np.asarray(segment, np.int64) << 20) | (np.asarray(row, np.int64) + 1024)
+
+    idx = np.flatnonzero(row_point)
+    keys = key(cloud.frame[idx], cloud.segment[idx], np.rint(v[idx]).astype(np.int64))
+    o = np.argsort(keys)
+    keys, idx = keys[o], idx[o]
+
+    def find(k: np.ndarray) -> np.ndarray:
+        at = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
+        return np.where(keys[at] == k, idx[at], -1)
+
+    fr, sg, out_, ve = ends["frame"], ends["segment"], ends["outward"], ends["pixel"][:, 1]
+    a = find(key(fr, sg, ends["anchor_v"]))
+    good = a >= 0
+    d = ends["positions"] - cloud.positions[np.maximum(a, 0)]
+    s = cloud.sigma[np.maximum(a, 0)] if cloud.sigma is not None else np.zeros(len(a))
+    off = np.abs(np.einsum("ij,ij->i", d, cloud.normals[np.maximum(a, 0)]))
+    good &= off <= DIMMED_MESH_SIGMAS * s + DIMMED_MESH_SLOPE * np.linalg.norm(d, axis=1)
+    drop = np.zeros(len(cloud), bool)
+    place = np.full(len(a), -1.0)
+    rim = None if anchors is None else np.asarray(anchors, bool)
+    for i in np.flatnonzero(good):
+        o = int(out_[i])
+        inside, past = int(a[i]), []
+        # the piece's rows from its anchor out to the fall zone past the end: inside the end, or past it
+        for r in range(int(ends["anchor_v"][i]) + o, int(ve[i]) + o * (END_HALF_ROWS + 3), o):
+            j = int(find(key(fr[i:i + 1], sg[i:i + 1], np.array([r])))[0])
+            if j < 0:
+                continue
+            if o * (r - ve[i]) < 0:
+                inside = j
+            elif cloud.dimmed is not None and cloud.dimmed[j]:
+                past.append(j)
+        if rim is not None and not (rim[a[i]] or rim[inside] or rim[past].any()):
+            continue  # the run does not end on an edge's rim
+        drop[past] = True
+        place[i] = inside + 0.5 * o
+    good &= place >= 0
+    if not good.any():
+        return cloud, counts
+    g = np.flatnonzero(good)
+    anchor = a[g]
+    extra: dict[str, np.ndarray] = {}
+    for name, value in cloud.attributes().items():
+        extra[name] = value[anchor]
+    extra["positions"] = ends["positions"][g]
+    extra["pixel"] = ends["pixel"][g]
+    if "dimmed" in extra:
+        extra["dimmed"] = np.ones(len(g), bool)
+    merged = merge_clouds([cloud, PointCloud(**extra)])
+    order = np.argsort(np.r_[np.arange(len(cloud), dtype=float), place[g]], kind="stable")
+    keep = np.r_[~drop, np.ones(len(g), bool)][order]
+    counts.update(stripe_ends_meshed=len(g), stripe_end_rows_replaced=int(drop.sum()))
+    return merged.select(order[keep]), counts
+
+
 DIMMED_MESH_SIGMAS = 4.0
 """A dimmed row's point is meshed only when it lies on the surface of the kept points: within this many
 of their sigma (median over its 8 nearest kept points) of their tangent planes (median distance), plus
@@ -1127,10 +1276,13 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
 
     with _Progress(options.progress) as progress:
         raw, stats = triangulated if triangulated is not None else _triangulate_all(scan, options, progress)
+        ends = stats.pop("stripe_ends", None)
         seconds.update(stats["seconds"])
         counts = dict(stats["counts"])
         t = time.perf_counter()
         raw, table_info = _place_table(raw, scan, options)
+        if ends is not None and table_info.get("shift_mm"):
+            ends["positions"] = ends["positions"] + np.array([0.0, 0.0, table_info["shift_mm"]])
         seconds["table"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -1203,6 +1355,23 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
             t = time.perf_counter()
             task = progress.task("mesh", None, "range grid" if options.mesher == "range" else "screened Poisson")
             mesh, mesh_info = _mesh(scan, meshed, options)
+            if ends is not None and mesh_info.get("used") == "range" and mesh.check.ok:
+                # the rims the mesh takes for the object's edges (its bottom, a cap's edge) continued to where
+                # the stripe's light ends, and the mesh made again with them
+                from reconstruct.range_mesh import edge_rim_points
+
+                rim = np.zeros(len(meshed), bool)
+                rim[edge_rim_points(mesh)] = True
+                with_ends, end_counts = _with_stripe_ends(meshed, ends, rim)
+                counts.update(end_counts)
+                if end_counts["stripe_ends_meshed"]:
+                    mesh2, info2 = _mesh(scan, with_ends, options)
+                    if info2.get("used") == "range" and mesh2.check.ok:
+                        mesh, mesh_info, meshed = mesh2, info2, with_ends
+                    else:
+                        counts["stripe_ends_meshed"] = 0
+                        mesh_info["stripe_ends_undone"] = "the mesh with the stripe's ends " + (
+                            "failed its check" if not mesh2.check.ok else f"was not the range grid's ({info2.get('used')})")
             mesh_info.update({"requested": True, "normals_flipped_to_camera": flipped, "written": False})
             seconds["mesh"] = time.perf_counter() - t
             progress.update(task, total=1, completed=1)

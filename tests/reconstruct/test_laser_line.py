@@ -618,3 +618,85 @@ def test_runs_are_cut_where_the_stripe_turns() -> None:
     assert np.array_equal(np.unique(piece), [0, 1]) and piece[19] == 0 and piece[21] == 1
     smooth = 100 + 0.002 * (rows - 20) ** 2 * 10  # a curving stripe (slope changes by 0.04 px/row each row)
     assert np.unique(_split_at_kinks(np.zeros(40, np.intp), rows, smooth)).size == 1
+
+
+def _ending_stripe(rng: np.random.Generator, top: float, bottom: float, blur: float, colour: bool = False,
+                   fade_rows: int = 0, peak: float = 150.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frame pair whose stripe lights the image from row ``top`` to row ``bottom`` (fractional rows, pixel-centre
+    convention): each row's light is the share of the row the lit surface covers, blurred along the stripe by a
+    Gaussian of ``blur`` rows (0: sharp); ``fade_rows`` > 0 makes the bottom end a linear fade over that many
+    rows instead. Returns the pair and the true centre column of each row."""
+    h = 240
+    y = np.arange(h)[:, None] + (np.arange(64)[None, :] + 0.5) / 64 - 0.5  # 64 sub-rows per pixel row
+    if blur > 0:
+        from scipy.special import ndtr
+
+        cover = (ndtr((y - top) / blur) * ndtr((bottom - y) / blur)).mean(axis=1)
+    else:
+        cover = ((y > top) & (y < bottom)).mean(axis=1)
+    if fade_rows:
+        cover = cover * np.clip((bottom - np.arange(h)) / fade_rows, 0.0, 1.0)
+    x0 = 150.0 + 0.3 * np.arange(h) + rng.uniform(-0.5, 0.5)
+    x0[cover < 1e-4] = np.nan
+    laser, background = synthetic_stripe_pair(x0, 320, sigma=1.2, peak=peak * cover, rng=rng, colour=colour,
+                                              **REALISTIC)
+    return laser, background, x0
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.7, 1.0])
+def test_stripe_ends_at_the_half_light_row(blur: float) -> None:
+    """A stripe whose lit surface ends at known sub-row positions at both ends: the end is estimated within a
+    fifth of a row (RMS under 0.1 row over 40 frames), where the last lit row's centre is on average half a row
+    inside the edge."""
+    from reconstruct.laser_line import stripe_ends
+
+    rng = np.random.default_rng(21)
+    err, last = [], []
+    for _ in range(40):
+        top, bottom = 40.0 + rng.uniform(0.0, 1.0), 190.0 + rng.uniform(0.0, 1.0)
+        laser, background, x0 = _ending_stripe(rng, top, bottom, blur)
+        line = extract_stripe(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND,
+                              flag_dimmed=True)
+        ends = stripe_ends(laser, background, line)
+        assert len(ends) == 2 and sorted(ends.outward.tolist()) == [-1, 1]
+        for o, edge in ((1, bottom), (-1, top)):
+            k = int(np.flatnonzero(ends.outward == o)[0])
+            err.append(o * (ends.v[k] - edge))
+            last.append(o * (ends.anchor_v[k] - edge))
+            # on the stripe's line
+            assert abs(ends.u[k] - (150.0 + 0.3 * ends.v[k] + (x0[100] - 150.0 - 30.0))) < 0.3
+    err, last = np.array(err), np.array(last)
+    assert np.abs(err).max() < 0.2, np.abs(err).max()
+    assert rms(err) < 0.1 and abs(err.mean()) < 0.05, (rms(err), err.mean())
+    assert last.mean() < -0.3 and rms(last) > 3 * rms(err)  # the last lit row: short by half a row
+
+
+def test_stripe_ends_on_a_colour_frame_and_an_estimated_background() -> None:
+    from reconstruct.laser_line import stripe_ends
+
+    rng = np.random.default_rng(22)
+    laser, background, x0 = _ending_stripe(rng, 40.3, 190.6, 0.7, colour=True)
+    for bg in (background, None):
+        line = extract_stripe(laser, bg, colour="red", dim_ratio=RECONSTRUCT_DIM_RATIO,
+                              dim_extend=RECONSTRUCT_DIM_EXTEND, flag_dimmed=True)
+        ends = stripe_ends(laser, bg, line, colour="red")
+        # the stripe's two ends (without a laser-off frame a speck of the scene's texture may come out too)
+        on = np.abs(ends.u - (x0[100] + 0.3 * (ends.v - 100))) < 1.0
+        assert on.sum() == 2
+        assert np.abs(np.sort(ends.v[on]) - [40.3, 190.6]).max() < 0.2
+
+
+def test_no_stripe_end_where_the_light_fades_or_the_image_ends() -> None:
+    """A stripe fading over 12 rows (a surface turning away from the camera: a point past the last row would
+    leave it) gets no end there, nor does one cut by the image's border; its sharp end does."""
+    from reconstruct.laser_line import stripe_ends
+
+    rng = np.random.default_rng(23)
+    laser, background, _ = _ending_stripe(rng, 40.4, 200.0, 0.7, fade_rows=12)
+    line = extract_stripe(laser, background, dim_ratio=RECONSTRUCT_DIM_RATIO, dim_extend=RECONSTRUCT_DIM_EXTEND,
+                          flag_dimmed=True)
+    ends = stripe_ends(laser, background, line)
+    assert ends.outward.tolist() == [-1] and abs(ends.v[0] - 40.4) < 0.2
+    laser, background, _ = _ending_stripe(rng, -5.0, 400.0, 0.7)  # through the whole frame
+    line = extract_stripe(laser, background)
+    assert len(stripe_ends(laser, background, line)) == 0

@@ -91,8 +91,10 @@ def test_points_on_the_true_cone(cone_capture, cone_result):
     assert rep["format"] == "fabscan.reconstruct-report/1"
     assert rep["points"]["count"] == len(p) and rep["counts"]["below_lower_limit"] > 0
     assert rep["counts"]["kept"] == len(p) and rep["counts"]["dimmed_mesh_only"] >= 0
-    meshed = cone_result.meshed_cloud  # the points file's points and the dimmed rows' ones
-    assert len(meshed) == len(p) + rep["counts"]["dimmed_mesh_only"] == len(p) + int(meshed.dimmed.sum())
+    meshed = cone_result.meshed_cloud  # the points file's points, the dimmed rows' ones and the stripe's ends
+    c = rep["counts"]
+    mesh_only = c["dimmed_mesh_only"] + c["stripe_ends_meshed"] - c["stripe_end_rows_replaced"]
+    assert len(meshed) == len(p) + mesh_only == len(p) + int(meshed.dimmed.sum())
     assert cone_result.cloud.dimmed is None
     assert {"triangulate_wall", "filter", "normals", "mesh", "total"} <= set(rep["seconds"])
     # 60 steps: stripes ~3 mm apart, too far for the surface scatter; said so, nothing added
@@ -428,3 +430,69 @@ def test_table_from_the_scan_when_the_rig_guessed_it(cone_capture, tmp_path):
     true = reconstruct_capture(cone_capture, cone_capture / "truth" / "rig.json", tmp_path / "out3",
                                ReconstructOptions(workers=2, mesh=False))
     assert abs(true.report["table"]["scan"]["height_mm"]) < 0.1 and not true.report["table"]["warnings"]
+
+
+def test_stripe_ends_join_their_pieces_for_the_mesh_only():
+    # Two frames' profiles down a wall x = 10 mm (rows 10..20, z = 30 - row), the last two rows dimmed (the
+    # sheet running off the wall's foot); each frame's end at row 20.4. The end goes right after row 20 of its
+    # piece (past the dimmed row 20 when it is there), the dimmed rows past it go, the end takes its anchor's
+    # normal and sigma and is mesh only; an end off the anchor's tangent plane, or whose anchor is gone, does not.
+    from reconstruct.scan import _with_stripe_ends
+
+    rows = np.arange(10, 23)
+    p, frame, seg, pix, dim = [], [], [], [], []
+    for f in (0, 1):
+        y = 5.0 * f
+        p.append(np.c_[np.full(rows.size, 10.0), np.full(rows.size, y), 30.0 - rows])
+        frame.append(np.full(rows.size, f))
+        seg.append(np.zeros(rows.size, int))
+        pix.append(np.c_[100.0 + 0.1 * rows, rows])
+        dim.append(rows >= 21)
+    cloud = PointCloud(np.concatenate(p), normals=np.tile([1.0, 0.0, 0.0], (26, 1)), sigma=np.full(26, 0.02),
+                       frame=np.concatenate(frame), laser=np.zeros(26, int), pixel=np.concatenate(pix).astype(float),
+                       dimmed=np.concatenate(dim), segment=np.concatenate(seg))
+    ends = {"positions": np.array([[10.0, 0.0, 9.6], [10.0, 5.0, 9.6], [11.0, 5.0, 9.6]]),
+            "pixel": np.array([[102.04, 20.4], [102.04, 20.4], [102.04, 20.4]]), "frame": np.array([0, 1, 1]),
+            "laser": np.zeros(3, int), "segment": np.zeros(3, int), "anchor_v": np.array([20, 20, 20]),
+            "outward": np.array([1, 1, 1])}
+    out, counts = _with_stripe_ends(cloud, ends)
+    assert counts == {"stripe_ends_meshed": 2, "stripe_end_rows_replaced": 4}
+    assert len(out) == 26 - 4 + 2
+    for f in (0, 1):
+        m = out.frame == f
+        np.testing.assert_allclose(out.pixel[m, 1], [*range(10, 21), 20.4])  # in order along the piece
+        assert out.dimmed[m].tolist() == [False] * 11 + [True]
+        np.testing.assert_allclose(out.positions[m][-1], [10.0, 5.0 * f, 9.6])
+        np.testing.assert_allclose(out.normals[m][-1], [1.0, 0.0, 0.0])
+    # without the anchor (filtered out), nothing is added
+    gone = cloud.select(~((cloud.frame == 0) & (cloud.pixel[:, 1] == 20)))
+    out, counts = _with_stripe_ends(gone, {k: v[:1] for k, v in ends.items()})
+    assert counts["stripe_ends_meshed"] == 0 and len(out) == len(gone)
+
+
+def test_stripe_ends_bring_the_mesh_bottom_to_the_true_base(cone_capture, cone_result, rig_with_uncertainty, tmp_path):
+    # The range mesh's bottom rim (its measured vertices on the rim of the measured surface, near the base)
+    # lies on the true base with the stripe's sub-row ends; without them it lies up to a row spacing (0.44 mm
+    # at 640x480) above it where it is the last lit rows, and 0.2-0.7 mm below and inside it where dimmed rows
+    # mixing the base's stripe with the table's passed the dimmed-row gate (the ends replace those).
+    # The points are the same either way.
+    obj, R, t = _truth(cone_capture)
+    without = reconstruct_capture(cone_capture, rig_with_uncertainty, tmp_path / "without",
+                                  ReconstructOptions(workers=2, stripe_ends=False))
+    np.testing.assert_array_equal(without.cloud.positions, cone_result.cloud.positions)
+    assert (tmp_path / "without" / "points.ply").read_bytes() == cone_result.points_path.read_bytes()
+    assert cone_result.report["counts"]["stripe_ends_meshed"] > 40  # most of the 60 profiles at the base
+    assert "stripe_ends_meshed" not in without.report["counts"]
+
+    def rim_height(mesh) -> tuple[float, float]:
+        F = mesh.faces[~mesh.filled]
+        e = np.sort(np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1)
+        u, n = np.unique(e, axis=0, return_counts=True)
+        rim = np.unique(u[n == 1])
+        z = ((mesh.vertices[rim] - t) @ R)[:, 2]  # height above the true base, object frame
+        z = z[z < 4.0]
+        return float(np.sqrt(np.mean(z**2))), float(np.median(np.abs(z)))  # RMS, median |height|
+
+    before, after = rim_height(without.mesh), rim_height(cone_result.mesh)
+    assert before[0] > 0.3 and after[0] < 0.5 * before[0], (before, after)
+    assert before[1] > 0.2 and after[1] < 0.08, (before, after)
