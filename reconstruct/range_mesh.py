@@ -251,7 +251,7 @@ class RangeMesh:
     """A meshed range grid: vertices (V,3) float64 mm and faces (F,3) int64 (turntable frame), wound
     outward, and what is known about them.
 
-    check:       :class:`reconstruct.mesh.MeshCheck` of the closed mesh.
+    check:       :class:`reconstruct.mesh.MeshCheck` of the closed mesh (None: ``measured_only``).
     point_index: (V,) int, the cloud point each vertex is (-1 for a vertex a hole patch added).
     filled:      (F,) bool, the face belongs to a hole patch (not measured).
     colors:      (V,3) uint8 RGB per vertex, or None (the cloud had no colours).
@@ -264,7 +264,7 @@ class RangeMesh:
 
     vertices: np.ndarray
     faces: np.ndarray
-    check: MeshCheck
+    check: MeshCheck | None
     point_index: np.ndarray
     filled: np.ndarray
     colors: np.ndarray | None
@@ -715,7 +715,7 @@ def _profile_order(cloud: PointCloud, cols: GridColumns, segment: np.ndarray | N
 def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_per_revolution: int, *,
                     frame_laser_step: np.ndarray | None = None, camera_centres: np.ndarray | None = None,
                     table_z_mm: float | None = 0.0, expected_genus: int = 0, merge_overlap: bool = True,
-                    zip_pieces: bool = True, smooth: bool = False) -> RangeMesh:
+                    zip_pieces: bool = True, smooth: bool = False, measured_only: bool = False) -> RangeMesh:
     """A closed, manifold, outward-wound mesh of a turntable scan, meshed on its own range grid.
 
     cloud: the scan's points in the turntable frame, mm, with ``frame``, ``laser``, ``pixel`` and
@@ -729,7 +729,8 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
     they are skipped); table_z_mm: the table plane's height (patches never go below it; None: no table).
     Steps are described in the module docstring. Returns a :class:`RangeMesh`; its ``check`` says
     whether the mesh is fit to write. Raises FabScanError when the cloud lacks the grid's attributes or
-    is too small.
+    is too small. ``measured_only``: stop once the measured surface is meshed — no hole closed, no check
+    (``check`` None, ``filled`` all False): its rims, e.g. for :func:`edge_rim_points`, at about half the cost.
     """
     t_all = time.perf_counter()
     seconds: dict[str, float] = {}
@@ -912,6 +913,11 @@ def mesh_range_grid(cloud: PointCloud, frame_turntable_step: np.ndarray, steps_p
         t = time.perf_counter()
         V = _smooth_along_normal(V, faces, Nrm[used], sigma[used])
         seconds["smooth"] = time.perf_counter() - t
+
+    if measured_only:
+        seconds["total"] = time.perf_counter() - t_all
+        return RangeMesh(V, faces, None, used.astype(np.int64), np.zeros(len(faces), bool), None, measured_area,
+                         0.0, dropped_area, [], counts, seconds)
 
     # ---- close the holes
     t = time.perf_counter()

@@ -877,6 +877,29 @@ def _poisson(cloud: PointCloud, options: ReconstructOptions) -> tuple[Any, list[
     return mesh, attempts
 
 
+def _with_edge_ends(scan: ScanInput, meshed: PointCloud, ends: dict[str, np.ndarray]
+                    ) -> tuple[PointCloud | None, dict[str, int]]:
+    """The meshed cloud with the stripe's ends at the rims its measured surface takes for the object's edges
+    (:func:`reconstruct.range_mesh.edge_rim_points` of the range grid's measured surface, holes not closed:
+    :func:`_with_stripe_ends`), and the counts; None when no end joins it or the grid cannot be meshed."""
+    from reconstruct.mesh import camera_viewpoints
+    from reconstruct.range_mesh import edge_rim_points, mesh_range_grid
+
+    frames = scan.capture.frames
+    steps = np.array([f.turntable_step for f in frames], dtype=np.int64)
+    laser_steps = np.array([f.laser_step or 0 for f in frames], dtype=np.int64)
+    cams = camera_viewpoints(scan.rig.turntable, steps)
+    try:
+        measured = mesh_range_grid(meshed, steps, scan.rig.turntable.steps_per_revolution, frame_laser_step=laser_steps,
+                                   camera_centres=cams, table_z_mm=0.0, measured_only=True)
+    except FabScanError:
+        return None, {"stripe_ends_meshed": 0, "stripe_end_rows_replaced": 0}
+    rim = np.zeros(len(meshed), bool)
+    rim[edge_rim_points(measured)] = True
+    with_ends, counts = _with_stripe_ends(meshed, ends, rim)
+    return (with_ends if counts["stripe_ends_meshed"] else None), counts
+
+
 def _mesh(scan: ScanInput, cloud: PointCloud, options: ReconstructOptions) -> tuple[Any, dict[str, Any]]:
     """The mesh of the meshed cloud by ``options.mesher`` (the range grid falls back to Poisson when its
     mesh fails the check), and its part of the report."""
@@ -1407,24 +1430,24 @@ def _run(scan: ScanInput, out_dir: Path, tmp: Path, options: ReconstructOptions,
         if options.mesh:
             t = time.perf_counter()
             task = progress.task("mesh", None, "range grid" if options.mesher == "range" else "screened Poisson")
-            mesh, mesh_info = _mesh(scan, meshed, options)
-            if ends is not None and mesh_info.get("used") == "range" and mesh.check.ok:
-                # the rims the mesh takes for the object's edges (its bottom, a cap's edge) continued to where
-                # the stripe's light ends, and the mesh made again with them
-                from reconstruct.range_mesh import edge_rim_points
-
-                rim = np.zeros(len(meshed), bool)
-                rim[edge_rim_points(mesh)] = True
-                with_ends, end_counts = _with_stripe_ends(meshed, ends, rim)
+            with_ends = None
+            if ends is not None and options.mesher == "range":
+                # the rims the measured surface's mesh takes for the object's edges (its bottom, a cap's edge)
+                # continued to where the stripe's light ends, then the mesh made with them
+                with_ends, end_counts = _with_edge_ends(scan, meshed, ends)
                 counts.update(end_counts)
-                if end_counts["stripe_ends_meshed"]:
-                    mesh2, info2 = _mesh(scan, with_ends, options)
-                    if info2.get("used") == "range" and mesh2.check.ok:
-                        mesh, mesh_info, meshed = mesh2, info2, with_ends
-                    else:
-                        counts["stripe_ends_meshed"] = 0
-                        mesh_info["stripe_ends_undone"] = "the mesh with the stripe's ends " + (
-                            "failed its check" if not mesh2.check.ok else f"was not the range grid's ({info2.get('used')})")
+            if with_ends is not None:
+                mesh, mesh_info = _mesh(scan, with_ends, options)
+                if mesh_info.get("used") == "range" and mesh.check.ok:
+                    meshed = with_ends
+                else:
+                    counts["stripe_ends_meshed"] = 0
+                    why = "the mesh with the stripe's ends " + ("failed its check" if not mesh.check.ok else
+                                                                    f"was not the range grid's ({mesh_info.get('used')})")
+                    mesh, mesh_info = _mesh(scan, meshed, options)
+                    mesh_info["stripe_ends_undone"] = why
+            else:
+                mesh, mesh_info = _mesh(scan, meshed, options)
             mesh_info.update({"requested": True, "normals_flipped_to_camera": flipped, "written": False})
             seconds["mesh"] = time.perf_counter() - t
             progress.update(task, total=1, completed=1)

@@ -305,3 +305,20 @@ def test_profiles_of_several_segments_mesh_a_top_cap():
     cap_area = float(np.sum(0.5 * np.linalg.norm(np.cross(*(m.vertices[f[on_cap]][:, 1:] - m.vertices[f[on_cap]][:, :1]).transpose(1, 0, 2)), axis=1)))
     assert cap_area > 0.95 * math.pi * (29.0**2 - 0.5**2)  # the cap's measured ring, as measured
     assert m.filled_area_mm2 < math.pi * 30.0**2 + 0.1 * math.pi * 30.0**2  # the bottom, and the rim gaps
+
+
+def test_measured_only_is_the_full_mesh_before_its_holes_are_closed():
+    from reconstruct.range_mesh import edge_rim_points
+
+    cloud, steps, cams = grid_scan(cone(), 160, noise=0.02)
+    full = mesh_range_grid(cloud, steps, SPR, camera_centres=cams)
+    part = mesh_range_grid(cloud, steps, SPR, camera_centres=cams, measured_only=True)
+    assert part.check is None and not part.filled.any() and not part.holes
+    assert part.measured_area_mm2 == pytest.approx(full.measured_area_mm2, rel=1e-12)
+    # the same measured triangles, on the same cloud points
+    got = np.sort(part.point_index[part.faces], axis=1)
+    want = np.sort(full.point_index[measured_faces(full)], axis=1)
+    assert sorted(map(tuple, got.tolist())) == sorted(map(tuple, want.tolist()))
+    # and the same edge rims (the cone's base and top rims)
+    np.testing.assert_array_equal(edge_rim_points(part), edge_rim_points(full))
+    assert len(edge_rim_points(part)) >= 2 * 64
