@@ -6,8 +6,8 @@ handed over at its time, as ``acquire scan --rig`` does while it writes the capt
 last frame to the points file (and to the whole result, mesh included), whether the workers kept up (the
 largest lag of the feed behind its schedule), and the process's peak memory.
 
-Run: ``uv run python bench/bench_live.py [--fps 30] [--capture DIR] [--mesh]`` (default capture: the 400-step
-1280x960 cone of bench/bench_reconstruct.py, cached under $FABSCAN_BENCH_CACHE).
+Run: ``uv run python bench/bench_live.py [--fps 30] [--capture DIR] [--rig RIG] [--mesh]`` (default capture: the
+400-step 1280x960 cone of bench/bench_reconstruct.py, cached under $FABSCAN_BENCH_CACHE; default rig its true one).
 """
 
 from __future__ import annotations
@@ -29,6 +29,9 @@ def main() -> int:
     ap.add_argument("--capture", type=Path, default=None)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--mesh", action="store_true", help="also mesh (the points are published first)")
+    ap.add_argument("--rig", type=Path, default=None,
+                    help="rig file (default: the capture's truth/rig.json, which has no uncertainty block: no "
+                         "per-point sigma and no surface-scatter stage; a calibrated rig of the same scene has both)")
     a = ap.parse_args()
     from acquire.capture import read_capture, read_image
     from reconstruct.live import LiveReconstruction
@@ -39,7 +42,7 @@ def main() -> int:
 
         a.capture = capture("cone-full-400")
     cap = read_capture(a.capture)
-    rig = a.capture / "truth" / "rig.json"
+    rig = a.rig or a.capture / "truth" / "rig.json"
     out = Path(os.environ.get("FABSCAN_BENCH_CACHE", "/tmp/fabscan-bench")) / "out" / "live"
     opts = ReconstructOptions(workers=a.workers, mesh=a.mesh, progress=False)
     live = LiveReconstruction(a.capture, rig, out, opts)
