@@ -46,6 +46,7 @@ from calib.errors import FabScanError
 from reconstruct.pointcloud import PointCloud, median_spacing
 
 OVERLAP_SIGMAS = 3.0  # a source point is on the target's surface when its residual is within this many σ
+ESCALATE_CANDIDATES = 9  # more search results refined when the first ones' best fit is weak
 
 __all__ = [
     "RegistrationOptions",
@@ -436,11 +437,24 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
         keep = np.sort(np.random.default_rng(options.seed).choice(len(source), options.rank_points, replace=False))
         ranking = source.select(keep)
     fits: list[_Fit] = []
-    for _, T in distinct[: max(1, options.refine_candidates)]:
-        try:
-            fits.append(_fine(target, tree, ranking, T, spacing, fine, voxel, options, tgt_sg, tgt_tree, src_sg))
-        except FabScanError:
-            continue
+
+    def refine(candidates: list[tuple[float, np.ndarray]]) -> None:
+        for _, T in candidates:
+            try:
+                fits.append(_fine(target, tree, ranking, T, spacing, fine, voxel, options, tgt_sg, tgt_tree, src_sg))
+            except FabScanError:
+                continue
+
+    n0 = max(1, options.refine_candidates)
+    refine(distinct[:n0])
+    # Where the scans overlap in part, a wrong orientation can lay more of the source near the target on the
+    # coarse grid than the right one (a real duck's two half-views: the right one ranked 3rd-5th). When the
+    # best fine fit is weak — too little overlap, residuals far above the σ — the next candidates get the
+    # fine step too before anything is chosen (a hard case pays for it, an easy one does not).
+    if fits and len(distinct) > n0:
+        top = max(fits, key=lambda f: f.overlap)
+        if top.overlap < 2 * options.min_overlap or top.rms > options.max_fit_ratio * top.sigma_rms:
+            refine(distinct[n0:n0 + ESCALATE_CANDIDATES])
     seconds["fine"] = time.perf_counter() - t1
     if not fits:
         return _no_overlap(source_name, target_name, distinct, seconds)
