@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -47,6 +47,9 @@ from reconstruct.pointcloud import PointCloud, median_spacing
 
 OVERLAP_SIGMAS = 3.0  # a source point is on the target's surface when its residual is within this many σ
 ESCALATE_CANDIDATES = 9  # more search results refined when the first ones' best fit is weak
+RIVAL_CANDIDATES = 12  # further search results checked, cheaply, for a rival orientation
+RIVAL_POINTS = 3000  # source points of that check
+NEAR_RIVAL_RATIO = 0.8  # a rival with this share of the best's overlap (below ambiguity_ratio) is warned of
 
 __all__ = [
     "RegistrationOptions",
@@ -393,6 +396,36 @@ def _fine(target: PointCloud, tree: cKDTree, source: PointCloud, T: np.ndarray, 
                            spacing, options.cluster_mm)
 
 
+def _rivals(target: PointCloud, tree: cKDTree, ranking: PointCloud, chosen: _Fit,
+            candidates: list[tuple[float, np.ndarray]], spacing: float, max_d: float, apart: float,
+            options: RegistrationOptions) -> list[_Fit]:
+    """Search results that, after a point-to-plane fit on :data:`RIVAL_POINTS` of the ranking points, lie
+    more than ``apart`` mm (RMS over those points) from ``chosen`` and overlap the target about as well: their
+    overlap is returned scaled to the ranking points' (chosen's overlap there over its overlap on the
+    subsample), so that they compare with the other fits."""
+    if not candidates:
+        return []
+    n = min(RIVAL_POINTS, len(ranking))
+    sub = ranking.select(np.sort(np.random.default_rng(options.seed + 1).choice(len(ranking), n, replace=False)))
+    try:
+        base = _point_to_plane(target, tree, sub, chosen.R, chosen.t, max_d, spacing, options.cluster_mm,
+                               iterations=0).overlap
+    except FabScanError:
+        return []
+    if base <= 0:
+        return []
+    out = []
+    for _, T in candidates:
+        try:
+            f = _point_to_plane(target, tree, sub, T[:3, :3], T[:3, 3], max_d, spacing, options.cluster_mm,
+                                iterations=8)
+        except FabScanError:
+            continue
+        if point_displacement_rms(f.R, f.t, chosen.R, chosen.t, sub.positions) > apart:
+            out.append(replace(f, overlap=f.overlap * chosen.overlap / base))
+    return out
+
+
 def _normals_or_estimate(cloud: PointCloud) -> PointCloud:
     if cloud.normals is not None:
         return cloud
@@ -447,6 +480,7 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
 
     n0 = max(1, options.refine_candidates)
     refine(distinct[:n0])
+    tried = n0
     # Where the scans overlap in part, a wrong orientation can lay more of the source near the target on the
     # coarse grid than the right one (a real duck's two half-views: the right one ranked 3rd-5th). When the
     # best fine fit is weak — too little overlap, residuals far above the σ — the next candidates get the
@@ -455,12 +489,18 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
         top = max(fits, key=lambda f: f.overlap)
         if top.overlap < 2 * options.min_overlap or top.rms > options.max_fit_ratio * top.sigma_rms:
             refine(distinct[n0:n0 + ESCALATE_CANDIDATES])
+            tried += ESCALATE_CANDIDATES
     seconds["fine"] = time.perf_counter() - t1
     if not fits:
         return _no_overlap(source_name, target_name, distinct, seconds)
     fits.sort(key=lambda f: -f.overlap)
     # distinct fine results (the fine step may bring two search results together)
     others = [f for f in fits[1:] if point_displacement_rms(f.R, f.t, fits[0].R, fits[0].t, ranking.positions) > 2 * fine]
+    # rivals the fine step did not see: the next search results, each given a short point-to-plane fit on a
+    # small subsample, count when they settle elsewhere and fit about as well (a symmetric object's other
+    # orientations, where the first ones all settled on one: a real cup's half-views 170° off were trusted)
+    others += _rivals(target, tree, ranking, fits[0], distinct[tried:tried + RIVAL_CANDIDATES], spacing,
+                      max(3.0 * spacing, voxel), 2 * fine, options)
     best = fits[0]
     if ranking is not source:
         t2 = time.perf_counter()
@@ -509,6 +549,12 @@ def register_clouds(target: PointCloud, source: PointCloud, options: Registratio
     if not problems and fit_ratio > options.max_fit_ratio:
         problems.append(f"{source_name} does not fit {target_name}: the residuals are {fit_ratio:.1f} times the points' "
                         f"σ (RMS {best.rms:.3f} mm) — another object, or a scan that changed shape?")
+    near = [f for f in others if f.overlap >= NEAR_RIVAL_RATIO * fits[0].overlap]
+    if not problems and near:
+        f = max(near, key=lambda g: g.overlap)
+        warnings.append(f"another orientation of {source_name}, {rotation_angle_deg(f.R @ best.R.T):.0f}° from the "
+                        f"chosen one, fits {target_name} nearly as well ({100 * f.overlap:.0f} % against "
+                        f"{100 * fits[0].overlap:.0f} % overlap): check the merged result — a symmetric object?")
     if not problems and best.overlap < 2 * options.min_overlap:
         warnings.append(f"{source_name} overlaps {target_name} by only {pct}: check the merged result")
     if not problems and fit_ratio > 2.0:

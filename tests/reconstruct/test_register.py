@@ -223,12 +223,24 @@ def test_real_fabscan100_half_views_register_without_a_guess(name, shared_data):
     assert trusted >= 4
 
 
-def test_real_fabscan100_cup_is_refused_as_symmetric(shared_data):
-    """A real cup (a surface of revolution with a handle too small to fix it on a coarse grid) is refused."""
+@pytest.mark.parametrize("name", ["cup", "UHU"])
+def test_real_fabscan100_surfaces_of_revolution_are_refused_or_warned(name, shared_data):
+    """A real cup and a glue stick (surfaces of revolution; the cup's handle too small to fix it): never merged
+    silently — refused as ambiguous, or trusted with a warning that another orientation fits nearly as well.
+    Measured: of five cup draws four are refused; the fifth is trusted 170.6 degrees off, its right
+    orientation overlapping 0.40 against the wrong one's 0.47 (no overlap rule picks the right one there),
+    with the warning. The glue stick's draws are trusted within 0.55-1.01 degrees (its rotation about its axis
+    is what the data leave loose), with the warning."""
     from reconstruct.export import read_pcd
 
-    d = read_pcd(shared_data("fabscan100", "scans", "cup.pcd"))
+    d = read_pcd(shared_data("fabscan100", "scans", f"{name}.pcd"))
     p = 10.0 * np.column_stack([d["x"], -d["z"], d["y"]]).astype(float)
-    A, B, R, t = _real_half_views(p, np.random.default_rng(0))
-    reg = register_clouds(A, B)
-    assert not reg.trusted and "ambiguous" in reg.problems[0]
+    rng = np.random.default_rng(0)
+    for _ in range(5 if name == "cup" else 2):
+        A, B, R, t = _real_half_views(p, rng)
+        reg = register_clouds(A, B)
+        if reg.trusted:
+            assert any("nearly as well" in w for w in reg.warnings), (rotation_angle_deg(reg.R_target_source @ R.T),
+                                                                       reg.warnings)
+        else:
+            assert "ambiguous" in reg.problems[0]
