@@ -28,8 +28,11 @@ How (chosen by measurement, see docs/multipose.md and bench/bench_multipose.py):
 4. **checks**: the overlap (share of source points with a partner within ``OVERLAP_SIGMAS`` of their
    σ: an absolute gate, so that a loose wrong fit scores low), the fit ratio (RMS of the
    residuals over their σ), the second-best distinct orientation's overlap against the best's
-   (``ambiguity_ratio``: a symmetric object fits in several), the rotation's σ (a surface of revolution
-   leaves one rotation free). Any failed check is a ``problem``: the registration is not to be trusted.
+   (``ambiguity_ratio``: a symmetric object fits in several; :data:`RIVAL_CANDIDATES` more search results
+   get a short point-to-plane fit to find such a rival; one within :data:`NEAR_RIVAL_RATIO` is a warning), the
+   rotation's σ (a surface of revolution leaves one rotation free). Any failed check is a ``problem``: the
+   registration is not to be trusted. Where the first fine fits are weak (too little overlap, residuals far
+   above σ), :data:`ESCALATE_CANDIDATES` more search results get the fine step first.
 """
 
 from __future__ import annotations
