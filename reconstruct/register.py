@@ -339,8 +339,15 @@ def _point_to_plane(target: PointCloud, tree: cKDTree, source: PointCloud, R: np
         n = nt_all[j]
         x = p[idx]
         if ns0 is not None:
-            agree = np.einsum("ij,ij->i", ns0[idx] @ R.T, n) > math.cos(math.radians(45.0))
-            idx, j, q, n, x = idx[agree], j[agree], q[agree], n[agree], x[agree]
+            ns = ns0[idx] @ R.T
+            agree = np.einsum("ij,ij->i", ns, n) > math.cos(math.radians(45.0))
+            idx, j, q, n, x, ns = idx[agree], j[agree], q[agree], n[agree], x[agree], ns[agree]
+            # the symmetric objective (Rusinkiewicz 2019): the residual along the mean of the two normals is
+            # exact to second order for points on a curved surface, where the target's tangent plane at its
+            # nearest point is off by curvature x lateral distance^2 / 2 between a sparse scan's stripes (90
+            # steps, the bunny: observed/predicted error 1.99 -> 1.44 over 10 seeds, error 0.057 -> 0.034 mm)
+            n = n + ns
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
         r = np.einsum("ij,ij->i", x - q, n)
         if s_t is not None and s_s is not None:
             sig = np.sqrt(s_t[j] ** 2 + s_s[idx] ** 2)

@@ -203,9 +203,10 @@ def _real_half_views(points_mm: np.ndarray, rng: np.random.Generator):
 def test_real_fabscan100_half_views_register_without_a_guess(name, shared_data):
     """Real, noisy FabScan100 scans (no σ): two half-views turned over against each other register without
     a guess, or are refused — never trusted and wrong. Measured over 8 draws each of three ducks: 22 of 24
-    trusted, within 0.11-1.13 degrees and 0.05-0.48 mm over the source's points; the 2 refused were wrong
-    poses (128-132 degrees off). Without refining more search results when the first fits are weak, 3 of 5
-    duckHQ views were refused: a wrong orientation overlapped more on the coarse grid than the right one."""
+    trusted, within 0.04-0.52 degrees and 0.03-0.30 mm over the source's points (0.11-1.13 degrees and
+    0.05-0.48 mm with the one-sided point-to-plane residual); the 2 refused were wrong poses (129-131 degrees
+    off). Without refining more search results when the first fits are weak, 3 of 5 duckHQ views were
+    refused: a wrong orientation overlapped more on the coarse grid than the right one."""
     from reconstruct.export import read_pcd
 
     d = read_pcd(shared_data("fabscan100", "scans", f"{name}.pcd"))
@@ -218,8 +219,8 @@ def test_real_fabscan100_half_views_register_without_a_guess(name, shared_data):
         if not reg.trusted:
             continue
         trusted += 1
-        assert rotation_angle_deg(reg.R_target_source @ R.T) < 1.5
-        assert point_displacement_rms(reg.R_target_source, reg.t_target_source, R, t, B.positions) < 0.6
+        assert rotation_angle_deg(reg.R_target_source @ R.T) < 1.0
+        assert point_displacement_rms(reg.R_target_source, reg.t_target_source, R, t, B.positions) < 0.45
     assert trusted >= 4
 
 
@@ -227,10 +228,10 @@ def test_real_fabscan100_half_views_register_without_a_guess(name, shared_data):
 def test_real_fabscan100_surfaces_of_revolution_are_refused_or_warned(name, shared_data):
     """A real cup and a glue stick (surfaces of revolution; the cup's handle too small to fix it): never merged
     silently — refused as ambiguous, or trusted with a warning that another orientation fits nearly as well.
-    Measured: of five cup draws four are refused; the fifth is trusted 170.6 degrees off, its right
-    orientation overlapping 0.40 against the wrong one's 0.47 (no overlap rule picks the right one there),
-    with the warning. The glue stick's draws are trusted within 0.55-1.01 degrees (its rotation about its axis
-    is what the data leave loose), with the warning."""
+    Measured: all five cup draws refused (with the one-sided point-to-plane residual one was trusted 170.6
+    degrees off, its right orientation overlapping 0.40 against the wrong one's 0.47, then with the warning);
+    the glue stick's: four trusted within 0.19-0.69 degrees with the warning (its rotation about its axis is
+    what the data leave loose), one refused."""
     from reconstruct.export import read_pcd
 
     d = read_pcd(shared_data("fabscan100", "scans", f"{name}.pcd"))
