@@ -254,13 +254,13 @@ def clustered_covariance(J: np.ndarray, residual: np.ndarray, cluster: np.ndarra
     label per residual: residuals of one cluster may be correlated in any way, those of different
     clusters not. On independent errors it estimates the same as ``A σ²``.
     """
+    from calib.uncertainty import cluster_score_outer
+
     A = np.linalg.inv(J.T @ J)
-    labels, inverse = np.unique(cluster, return_inverse=True)
-    scores = np.zeros((len(labels), J.shape[1]))
-    np.add.at(scores, inverse, J * residual[:, None])  # per cluster: J_g^T r_g
-    m, g = len(residual), len(labels)
+    meat, g = cluster_score_outer(J * residual[:, None], cluster)  # per cluster: J_g^T r_g
+    m = len(residual)
     factor = g / max(g - 1, 1) * (m - 1) / max(m - n_params, 1)
-    return A @ (scores.T @ scores) @ A * factor
+    return A @ meat @ A * factor
 
 
 # ---------------------------------------------------------------------------------------------

@@ -35,3 +35,15 @@ def camera_covariance_contribution(
         Jt[:, j] = (residuals_for(tp) - r0) / h
     dx = -np.linalg.solve(J.T @ J, J.T @ Jt)
     return dx @ C[np.ix_(idx, idx)] @ dx.T
+
+
+def cluster_score_outer(contributions: np.ndarray, cluster: np.ndarray) -> tuple[np.ndarray, int]:
+    """The "meat" of a cluster-robust (sandwich) covariance: ``sum_g s_g s_g^T`` with ``s_g`` the sum of the
+    rows of ``contributions`` (m, n) — each residual's ``J_i^T w_i r_i`` — over the residuals of cluster g,
+    ``cluster`` (m,) a label per residual; and the number of clusters G (for the small-sample factor
+    ``G / (G - 1)`` the callers apply). Residuals of one cluster may be correlated in any way, those of
+    different clusters not."""
+    labels, inverse = np.unique(cluster, return_inverse=True)
+    scores = np.zeros((len(labels), contributions.shape[1]))
+    np.add.at(scores, inverse.reshape(-1), contributions)
+    return scores.T @ scores, len(labels)

@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import norm
 
 from calib.errors import FabScanError
+from calib.uncertainty import cluster_score_outer
 
 __all__ = ["AngleJump", "AngleRefinement", "estimate_angle_corrections", "apply_angle_corrections",
            "ONE_SHEET_MESSAGE"]
@@ -376,11 +377,8 @@ def _sandwich(H: np.ndarray, X: Any, w: np.ndarray, r: np.ndarray, M: np.ndarray
     """Covariance of θ: the clustered sandwich, at least the white-noise one scaled by the reduced χ²."""
     Hinv = np.linalg.inv(H)
     Xm = X @ M  # (P, m): d r / d θ (up to sign)
-    contrib = Xm * (w * r)[:, None]
-    G = int(cluster.max()) + 1
-    gc = np.zeros((G, M.shape[1]))
-    np.add.at(gc, cluster, contrib)
-    meat = gc.T @ gc * (G / max(G - 1, 1))
+    meat, G = cluster_score_outer(Xm * (w * r)[:, None], cluster)
+    meat = meat * (G / max(G - 1, 1))
     live = w > 0
     dof = max(int(live.sum()) - M.shape[1], 1)
     chi2_red = float(np.sum(w * r**2)) / dof

@@ -46,6 +46,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from calib.errors import FabScanError
+from calib.uncertainty import cluster_score_outer
 from reconstruct.pointcloud import PointCloud, median_spacing
 
 OVERLAP_SIGMAS = 3.0  # a source point is on the target's surface when its residual is within this many σ
@@ -377,14 +378,9 @@ def _point_to_plane(target: PointCloud, tree: cKDTree, source: PointCloud, R: np
         R = dR @ R
         t = dR @ (t - c) + c + delta[3:]
     # clustered meat: residuals summed per cube, so that what neighbours share counts once
-    cell = np.floor(x / cluster_mm).astype(np.int64)
-    _, inv = np.unique(cell, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    contrib = J * (w * r)[:, None]
-    gc = np.zeros((inv.max() + 1, 6))
-    np.add.at(gc, inv, contrib)
-    G = len(gc)
-    meat = gc.T @ gc * (G / max(G - 1, 1))  # the usual small-sample factor of a clustered sandwich
+    _, cell = np.unique(np.floor(x / cluster_mm).astype(np.int64), axis=0, return_inverse=True)
+    meat, G = cluster_score_outer(J * (w * r)[:, None], cell.reshape(-1))
+    meat = meat * (G / max(G - 1, 1))  # the usual small-sample factor of a clustered sandwich
     chi2 = float(np.sum(w * r**2))
     return _Fit(R, t, H, meat, chi2, len(r), on_surface / len(ps0), float(np.sqrt(np.mean(r**2))),
                 float(np.sqrt(np.mean(sig**2))), c)

@@ -882,13 +882,9 @@ def _with_edge_ends(scan: ScanInput, meshed: PointCloud, ends: dict[str, np.ndar
     """The meshed cloud with the stripe's ends at the rims its measured surface takes for the object's edges
     (:func:`reconstruct.range_mesh.edge_rim_points` of the range grid's measured surface, holes not closed:
     :func:`_with_stripe_ends`), and the counts; None when no end joins it or the grid cannot be meshed."""
-    from reconstruct.mesh import camera_viewpoints
     from reconstruct.range_mesh import edge_rim_points, mesh_range_grid
 
-    frames = scan.capture.frames
-    steps = np.array([f.turntable_step for f in frames], dtype=np.int64)
-    laser_steps = np.array([f.laser_step or 0 for f in frames], dtype=np.int64)
-    cams = camera_viewpoints(scan.rig.turntable, steps)
+    steps, laser_steps, cams = _grid_frames(scan)
     try:
         measured = mesh_range_grid(meshed, steps, scan.rig.turntable.steps_per_revolution, frame_laser_step=laser_steps,
                                    camera_centres=cams, table_z_mm=0.0, measured_only=True)
@@ -900,20 +896,27 @@ def _with_edge_ends(scan: ScanInput, meshed: PointCloud, ends: dict[str, np.ndar
     return (with_ends if counts["stripe_ends_meshed"] else None), counts
 
 
+def _grid_frames(scan: ScanInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the range-grid mesher needs of the capture's frames: each frame's turntable step and laser step
+    (int) and the camera's centre in the turntable frame at it (F,3) mm."""
+    from reconstruct.mesh import camera_viewpoints
+
+    frames = scan.capture.frames
+    steps = np.array([f.turntable_step for f in frames], dtype=np.int64)
+    laser_steps = np.array([f.laser_step or 0 for f in frames], dtype=np.int64)
+    return steps, laser_steps, camera_viewpoints(scan.rig.turntable, steps)
+
+
 def _mesh(scan: ScanInput, cloud: PointCloud, options: ReconstructOptions) -> tuple[Any, dict[str, Any]]:
     """The mesh of the meshed cloud by ``options.mesher`` (the range grid falls back to Poisson when its
     mesh fails the check), and its part of the report."""
-    from reconstruct.mesh import camera_viewpoints
     from reconstruct.range_mesh import mesh_range_grid
 
     attempts: list[dict[str, Any]] = []
     info: dict[str, Any] = {"mesher": options.mesher}
     mesh = None
     if options.mesher == "range":
-        frames = scan.capture.frames
-        steps = np.array([f.turntable_step for f in frames], dtype=np.int64)
-        laser_steps = np.array([f.laser_step or 0 for f in frames], dtype=np.int64)
-        cams = camera_viewpoints(scan.rig.turntable, steps)
+        steps, laser_steps, cams = _grid_frames(scan)
         try:
             mesh = mesh_range_grid(cloud, steps, scan.rig.turntable.steps_per_revolution,
                                    frame_laser_step=laser_steps, camera_centres=cams, table_z_mm=0.0)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -26,3 +29,24 @@ def shared_data():
 import sys
 
 sys.path.insert(0, str(Path(__file__).parent / "calib"))  # synthetic_rig helpers
+
+
+@contextmanager
+def _folder_held(path: Path, command: str):
+    """Another process holds ``path``'s FolderLock (as ``command``) while the block runs; yields its PID."""
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time; from calib.fileformat import FolderLock\n"
+        f"with FolderLock({str(path)!r}, {command!r}):\n    print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, cwd=REPO)
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        yield holder.pid
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+@pytest.fixture
+def folder_held():
+    """``with folder_held(path, "reconstruct") as pid:`` — a second process holds the folder's lock."""
+    return _folder_held

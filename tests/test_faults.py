@@ -222,43 +222,27 @@ def test_reconstruct_refuses_result_files_it_did_not_write(world, tmp_path, capf
     assert (out / "points.ply").read_text() == "someone else's"
 
 
-def test_reconstruct_second_run_is_refused_naming_the_first(world, tmp_path, capfd):
+def test_reconstruct_second_run_is_refused_naming_the_first(world, tmp_path, capfd, folder_held):
     out = world["result"]
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from calib.fileformat import FolderLock\n"
-        f"with FolderLock({str(out)!r}, 'reconstruct'):\n    print('held', flush=True); time.sleep(60)")],
-        stdout=subprocess.PIPE, cwd=REPO)
-    try:
-        assert holder.stdout.readline().strip() == b"held"
+    with folder_held(out, "reconstruct") as pid:
         before = snapshot(out)
         rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet"])
         line = expect_one_line(capfd, rc, 2, "in use by another run")
-        assert f"pid {holder.pid}" in line
+        assert f"pid {pid}" in line
         assert snapshot(out) == before
-    finally:
-        holder.kill()
-        holder.wait()
 
 
-def test_reconstruct_second_run_into_a_half_published_folder_names_the_first(world, tmp_path, capfd):
+def test_reconstruct_second_run_into_a_half_published_folder_names_the_first(world, tmp_path, capfd, folder_held):
     # The first run has published its points, not yet its report: the second is told the folder is in use
     # (not that its files are someone else's, to be replaced with --overwrite).
     out = tmp_path / "out"
     out.mkdir()
     (out / "points.ply").write_text("the first run's points")
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from calib.fileformat import FolderLock\n"
-        f"with FolderLock({str(out)!r}, 'reconstruct'):\n    print('held', flush=True); time.sleep(60)")],
-        stdout=subprocess.PIPE, cwd=REPO)
-    try:
-        assert holder.stdout.readline().strip() == b"held"
+    with folder_held(out, "reconstruct") as pid:
         rc = run_main("reconstruct", [str(world["scan"]), "--rig", str(world["rig"]), "-o", str(out), "--quiet"])
         line = expect_one_line(capfd, rc, 2, "in use by another run")
-        assert f"pid {holder.pid}" in line and "--overwrite" not in line
+        assert f"pid {pid}" in line and "--overwrite" not in line
         assert (out / "points.ply").read_text() == "the first run's points"
-    finally:
-        holder.kill()
-        holder.wait()
 
 
 # ---------------------------------------------------------------- full disk, read-only filesystem

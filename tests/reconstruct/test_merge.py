@@ -198,27 +198,16 @@ def test_output_that_is_a_file_is_refused(two_poses, tmp_path, capsys):
     assert f.read_text() == "mine"
 
 
-def test_second_run_is_refused_naming_the_first(two_poses, tmp_path, capsys):
-    import subprocess
-
+def test_second_run_is_refused_naming_the_first(two_poses, tmp_path, capsys, folder_held):
     out = tmp_path / "out"
     merge_scans(list(two_poses), out, MergeOptions(FAST.registration, mesh=False))
     before = {p.name: _digest(p) for p in out.iterdir()}
-    repo = Path(__file__).resolve().parents[2]
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import time; from calib.fileformat import FolderLock\n"
-        f"with FolderLock({str(out)!r}, 'reconstruct merge'):\n    print('held', flush=True); time.sleep(60)")],
-        stdout=subprocess.PIPE, cwd=repo)
-    try:
-        assert holder.stdout.readline().strip() == b"held"
+    with folder_held(out, "reconstruct merge") as pid:
         rc = cli.main(["merge", str(two_poses[0]), str(two_poses[1]), "-o", str(out), "--hypotheses", "32"])
         err = capsys.readouterr().err.strip()
         assert rc == 2 and len(err.splitlines()) == 1 and "in use by another run" in err, err
-        assert f"pid {holder.pid}" in err
+        assert f"pid {pid}" in err
         assert {p.name: _digest(p) for p in out.iterdir() if p.name != ".fabscan.lock"} == before
-    finally:
-        holder.kill()
-        holder.wait()
 
 
 def test_a_pose_whose_points_changed_after_reconstruct_is_refused(two_poses, tmp_path, capsys):
